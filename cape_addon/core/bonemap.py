@@ -1,0 +1,50 @@
+"""Automatic bone maps from SMPL joints to an armature's bone names (pure Python)."""
+from __future__ import annotations
+
+import re
+
+#: Joints a dressing needs: the 14 conditioning joints plus Pelvis, the reference for the hips
+#: and Spine1 (their SMPL parent).
+REFERENCE_JOINT = "Pelvis"
+
+_SIDE_WORDS = {"L": ("l", "left"), "R": ("r", "right")}
+_PREFIXES = ("m_avg_", "f_avg_", "smpl_", "smplx_", "mixamorig:", "mixamorig_", "def-", "def_")
+
+
+def normalise(name: str) -> str:
+    n = name.lower()
+    for p in _PREFIXES:
+        if n.startswith(p):
+            n = n[len(p):]
+    return re.sub(r"[\s_.\-:]", "", n)
+
+
+def _candidates(joint: str) -> list[str]:
+    """Normalised spellings of an SMPL joint, most specific first."""
+    if joint[:2] in ("L_", "R_"):
+        side, base = joint[0], joint[2:]
+        b = base.lower()
+        return [c for w in _SIDE_WORDS[side] for c in (w + b, b + w)]
+    return [joint.lower()]
+
+
+def auto_bone_map(bone_names: list[str], joints: list[str]) -> dict[str, str]:
+    """Map SMPL joint names to bones by name: exact SMPL spellings (``L_Hip``,
+    ``m_avg_L_Hip``, ``f_avg_L_Hip``, ``left_hip``, ``hip.L``, ...). Joints with no confident
+    match are left out (the UI lets the user pick them)."""
+    norm = {}
+    for b in bone_names:
+        norm.setdefault(normalise(b), b)
+    out = {}
+    for j in joints:
+        for c in _candidates(j):
+            if c in norm and norm[c] not in out.values():
+                out[j] = norm[c]
+                break
+    return out
+
+
+def required_joints(condition_joints: list[str]) -> list[str]:
+    """Joints a bone map must cover: Pelvis first, then the bundle's conditioning joints."""
+    return [REFERENCE_JOINT] + [j for j in condition_joints if j != REFERENCE_JOINT]
+

@@ -1,0 +1,43 @@
+"""Byte-for-byte reproducible ``.npz`` files (numpy only).
+
+``numpy.savez`` stamps every member with the current time, so two runs that store the same
+arrays give different files. This writer fixes the timestamp, the member order and the
+compression so that regenerated assets diff cleanly in git.
+"""
+from __future__ import annotations
+
+import io
+import os
+import zipfile
+
+import numpy as np
+
+_EPOCH = (1980, 1, 1, 0, 0, 0)
+
+
+def save_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> None:
+    """Write ``arrays`` to ``path`` as a compressed npz, deterministically.
+
+    Object arrays are refused (files must load with ``allow_pickle=False``). The file is written
+    to a temporary name first and moved into place, so a crash never leaves a half file.
+    """
+    path = os.fspath(path)
+    tmp = path + ".tmp"
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name in sorted(arrays):
+            arr = np.asarray(arrays[name])
+            if arr.dtype == object:
+                raise TypeError(f"{name}: object arrays cannot be stored without pickle")
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(arr), allow_pickle=False)
+            info = zipfile.ZipInfo(name + ".npy", date_time=_EPOCH)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, buf.getvalue(), compresslevel=9)
+    os.replace(tmp, path)
+
+
+def load_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Load every array of an npz file (no pickle) into a plain dict."""
+    with np.load(os.fspath(path), allow_pickle=False) as data:
+        return {k: data[k] for k in data.files}

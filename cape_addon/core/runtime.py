@@ -1,0 +1,93 @@
+"""Running a bundle's networks with onnxruntime (numpy in, numpy out; no bpy, no torch)."""
+from __future__ import annotations
+
+import numpy as np
+
+from .body import SMPL_TO_ZUP
+from .bundle import Bundle, BundleError
+
+
+def bundle_to_zup(bundle: Bundle) -> np.ndarray:
+    """(3, 3) rotation taking bundle-frame vectors to Blender's frame (Z up, body facing −Y)."""
+    up, fwd = bundle.manifest["up_axis"], bundle.manifest["forward_axis"]
+    if (up, fwd) == ("Z", "-Y"):
+        return np.eye(3)
+    if (up, fwd) == ("Y", "+Z"):
+        return SMPL_TO_ZUP.copy()
+    raise BundleError(f"bundle {bundle.path!r}: unsupported frame up {up} forward {fwd}")
+
+
+def sample_z(seed: int, latent_size: int) -> np.ndarray:
+    """The style code of a seed: z ~ N(0, I), (latent_size,) float32, identical on every platform."""
+    rng = np.random.Generator(np.random.PCG64(int(seed) & 0xFFFFFFFFFFFFFFFF))
+    return rng.standard_normal(latent_size).astype(np.float32)
+
+
+def outfit_one_hot(bundle: Bundle, outfit: str | int, batch: int = 1) -> np.ndarray:
+    """(batch, n_outfits) float32 one-hot of an outfit name or index."""
+    names = bundle.outfits
+    i = names.index(outfit) if isinstance(outfit, str) else int(outfit)
+    if not 0 <= i < len(names):
+        raise ValueError(f"outfit {outfit!r} is not one of {names}")
+    out = np.zeros((batch, len(names)), np.float32)
+    out[:, i] = 1.0
+    return out
+
+
+class Decoder:
+    """Batched decoding with a bundle's ``decoder.onnx``.
+
+    Args:
+        bundle: a validated :class:`Bundle`.
+        threads: onnxruntime intra-op threads (0: onnxruntime's default).
+        max_batch: frames per onnxruntime call when decoding a long sequence.
+    """
+
+    def __init__(self, bundle: Bundle, threads: int = 0, max_batch: int = 16):
+        self.bundle = bundle
+        self.session = bundle.session("decoder", threads)
+        self.max_batch = max_batch
+
+    def decode(self, z: np.ndarray, pose: np.ndarray, outfit: np.ndarray, progress=None) -> np.ndarray:
+        """Clothing displacements in the bundle frame.
+
+        Args:
+            z: (B, nz) or (nz,) latent codes (broadcast over frames).
+            pose: (B, 9·n_joints) pose features (:func:`cape_addon.core.body.pose_features`).
+            outfit: (B, n_outfits) or (n_outfits,) one-hot.
+            progress: optional callable(done, total) after each chunk; may raise to cancel.
+        Returns:
+            (B, V, 3) float32 metres.
+        """
+        pose = np.ascontiguousarray(pose, dtype=np.float32)
+        B = pose.shape[0]
+        z = np.broadcast_to(np.asarray(z, np.float32).reshape(-1, self.bundle.latent_size), (B, self.bundle.latent_size))
+        outfit = np.broadcast_to(np.asarray(outfit, np.float32).reshape(-1, len(self.bundle.outfits)), (B, len(self.bundle.outfits)))
+        for name, arr in (("z", z), ("pose", pose), ("outfit", outfit)):
+            if not np.isfinite(arr).all():
+                raise ValueError(f"{name} contains NaN or infinity")
+        out = np.empty((B, self.bundle.vertex_count, 3), np.float32)
+        for s in range(0, B, self.max_batch):
+            e = min(B, s + self.max_batch)
+            out[s:e] = self.session.run(
+                ["offsets"],
+                {"z": np.ascontiguousarray(z[s:e]), "pose": pose[s:e], "outfit": np.ascontiguousarray(outfit[s:e])},
+            )[0]
+            if progress is not None:
+                progress(e, B)
+        if not np.isfinite(out).all():
+            raise ValueError("the decoder produced NaN or infinite offsets")
+        return out
+
+
+def encode(bundle: Bundle, offsets: np.ndarray, threads: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Encode rest-pose displacements (B, V, 3) metres, bundle frame → (mean, logvar) (B, nz)."""
+    offsets = np.ascontiguousarray(offsets, dtype=np.float32)
+    if offsets.ndim == 2:
+        offsets = offsets[None]
+    if offsets.shape[1:] != (bundle.vertex_count, 3):
+        raise ValueError(f"offsets must be (B, {bundle.vertex_count}, 3), got {offsets.shape}")
+    if not np.isfinite(offsets).all():
+        raise ValueError("offsets contain NaN or infinity")
+    mean, logvar = bundle.session("encoder", threads).run(["mean", "logvar"], {"offsets": offsets})
+    return mean, logvar

@@ -1,0 +1,201 @@
+"""Derive the project's open default body from ``anny`` (default phenotype).
+
+The result is an SMPL-style body (:class:`cape_addon.core.body.Body`): SMPL's 24 joint names and
+kinematic tree, joints placed on the anny body where SMPL puts them, a T-pose rest pose, and
+skinning weights merged from anny's 104-bone rig onto the 24 joints. Everything comes from the
+assets bundled inside the ``anny`` wheel (CC0 MakeHuman data, Apache-2.0 code); nothing is
+downloaded. Run ``python -m capenet.body.anny_body OUT.npz`` (``make body``).
+
+Frame: Z up, the body faces −Y, +X is the body's left (anny's frame, the one Blender's SMPL
+add-ons use); feet on z = 0, pelvis joint above the origin.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+from cape_addon.core.body import SMPL_JOINT_NAMES, SMPL_PARENTS, SMPL_TO_ZUP, Body, forward_kinematics, skin
+from cape_addon.core.rotations import rotation_between
+
+#: SMPL joint → anny bones whose skinning weights it takes (left side; ``.R`` mirrors ``.L``).
+#: The first bone listed (or the mean of a ``*`` pattern) gives the joint position.
+JOINT_BONES: dict[str, list[str]] = {
+    "Pelvis": ["root", "pelvis.L", "pelvis.R", "spine05"],
+    "L_Hip": ["upperleg01.L", "upperleg02.L"],
+    "L_Knee": ["lowerleg01.L", "lowerleg02.L"],
+    "L_Ankle": ["foot.L"],
+    "L_Foot": ["toe*.L"],
+    "Spine1": ["spine04"],
+    "Spine2": ["spine03", "spine02"],
+    "Spine3": ["spine01"],
+    "Neck": ["neck01", "neck02", "neck03"],
+    "Head": ["head", "eye.L", "eye.R"],
+    "L_Collar": ["clavicle.L", "shoulder01.L"],
+    "L_Shoulder": ["upperarm01.L", "upperarm02.L"],
+    "L_Elbow": ["lowerarm01.L", "lowerarm02.L"],
+    "L_Wrist": ["wrist.L", "metacarpal*.L"],
+    "L_Hand": ["finger*.L"],
+}
+#: Where each joint sits: a bone head, or the mean of several bone heads.
+JOINT_POSITION_BONES: dict[str, list[str]] = {
+    "L_Foot": [f"toe{i}-1.L" for i in range(1, 6)],  # ball of the foot
+    "L_Hand": [f"finger{i}-1.L" for i in range(2, 6)],  # knuckles
+}
+
+
+def _mirror_name(name: str) -> str:
+    if name.startswith("L_"):
+        return "R_" + name[2:]
+    if name.startswith("R_"):
+        return "L_" + name[2:]
+    if name.endswith(".L"):
+        return name[:-2] + ".R"
+    if name.endswith(".R"):
+        return name[:-2] + ".L"
+    return name
+
+
+def _expand(patterns: list[str], labels: list[str]) -> list[int]:
+    out = []
+    for pat in patterns:
+        if "*" in pat:
+            pre, post = pat.split("*")
+            out += [i for i, lab in enumerate(labels) if lab.startswith(pre) and lab.endswith(post)]
+        else:
+            out.append(labels.index(pat))
+    return out
+
+
+def bone_to_joint_map(labels: list[str]) -> np.ndarray:
+    """(n_bones,) SMPL joint index of every anny bone; raises if a bone is left out or doubled."""
+    table = dict(JOINT_BONES)
+    for name, bones in JOINT_BONES.items():
+        if name.startswith("L_"):
+            table[_mirror_name(name)] = [_mirror_name(b) for b in bones]
+    owner = np.full(len(labels), -1)
+    for jname, pats in table.items():
+        for b in _expand(pats, labels):
+            if owner[b] >= 0 and owner[b] != SMPL_JOINT_NAMES.index(jname):
+                raise ValueError(f"anny bone {labels[b]} mapped twice")
+            owner[b] = SMPL_JOINT_NAMES.index(jname)
+    if (owner < 0).any():
+        raise ValueError(f"anny bones without an SMPL joint: {[labels[i] for i in np.flatnonzero(owner < 0)]}")
+    return owner
+
+
+def load_anny_default():
+    """Anny's default body: (vertices (V,3) m, faces (F,3), heads (B,3) m, parents, labels, weights (V,B))."""
+    import anny  # imported here: only the asset builder needs it
+    import torch
+
+    model = anny.Anny()  # default phenotype, default (bundled) topology and rig
+    with torch.no_grad():
+        out = model()
+    V = out["rest_vertices"][0].double().numpy()
+    heads = out["rest_bone_heads"][0].double().numpy()
+    faces = model.faces.numpy().astype(np.int64)
+    parents = np.asarray(model.bone_parents, dtype=np.int64)
+    labels = list(model.bone_labels)
+    idx = model.vertex_bone_indices.numpy()
+    w = model.vertex_bone_weights.double().numpy()
+    W = np.zeros((V.shape[0], len(labels)))
+    np.add.at(W, (np.repeat(np.arange(V.shape[0]), idx.shape[1]), idx.ravel()), w.ravel())
+    return V, faces, heads, parents, labels, W
+
+
+def vertex_mirror_map(vertices: np.ndarray, tol: float = 1e-4) -> np.ndarray:
+    """(V,) index of each vertex's mirror image across x = 0; raises if the mesh is not symmetric."""
+    from scipy.spatial import cKDTree
+
+    mirrored = vertices * np.array([-1.0, 1.0, 1.0])
+    d, idx = cKDTree(vertices).query(mirrored)
+    if d.max() > tol or not np.array_equal(idx[idx], np.arange(len(idx))):
+        raise ValueError(f"mesh is not left/right symmetric (worst mirror distance {d.max():.2e} m)")
+    return idx
+
+
+def t_pose_rotations(heads: np.ndarray, parents: np.ndarray, labels: list[str]) -> np.ndarray:
+    """World-axis rotations (n_bones, 3, 3) that bring anny's A-pose arms into a T-pose.
+
+    Upper arm, forearm and hand of each side are turned, root to tip, by the smallest rotation
+    that lays the bone chain along ±X (horizontal, sideways), as SMPL's rest pose has them.
+    """
+    R = np.tile(np.eye(3), (len(labels), 1, 1))
+    chain = [("upperarm01", "lowerarm01"), ("lowerarm01", "wrist"), ("wrist", "finger3-1")]
+    for side, sx in (("L", 1.0), ("R", -1.0)):
+        for bone, tip in chain:
+            T = forward_kinematics(heads, parents, R[None])
+            posed = T[0, :, :3, :3] @ heads[:, :, None]
+            posed = posed[..., 0] + T[0, :, :3, 3]
+            b, t = labels.index(f"{bone}.{side}"), labels.index(f"{tip}.{side}")
+            # rotation in world axes applied at the bone: local = G_parent^-1 * world * G_parent
+            world = rotation_between(posed[t] - posed[b], np.array([sx, 0.0, 0.0]))
+            Gp = T[0, parents[b], :3, :3]
+            R[b] = Gp.T @ world @ Gp @ R[b]
+    return R
+
+
+def build_default_body() -> Body:
+    """The open default body, deterministic; see the module docstring."""
+    V, faces, heads, parents, labels, W = load_anny_default()
+    # 1. exact left/right symmetry (anny is symmetric to ~1e-5 m; make it exact)
+    mirror = vertex_mirror_map(V)
+    M = np.array([-1.0, 1.0, 1.0])
+    V = 0.5 * (V + V[mirror] * M)
+    bone_mirror = np.array([labels.index(_mirror_name(l)) for l in labels])
+    heads = 0.5 * (heads + heads[bone_mirror] * M)
+    W = 0.5 * (W + W[mirror][:, bone_mirror])
+    # 2. T-pose with anny's own rig
+    R = t_pose_rotations(heads, parents, labels)
+    T = forward_kinematics(heads, parents, R[None])
+    V = skin(V, W, T)[0]
+    heads = (np.einsum("bik,bk->bi", T[0, :, :3, :3], heads) + T[0, :, :3, 3])
+    # 3. SMPL joints and merged weights
+    owner = bone_to_joint_map(labels)
+    J = len(SMPL_JOINT_NAMES)
+    joints = np.zeros((J, 3))
+    for j, name in enumerate(SMPL_JOINT_NAMES):
+        side_free = name if not name.startswith("R_") else _mirror_name(name)
+        pos_bones = JOINT_POSITION_BONES.get(side_free)
+        bones = pos_bones if pos_bones else JOINT_BONES[side_free][:1]
+        if name.startswith("R_"):
+            bones = [_mirror_name(b) for b in bones]
+        joints[j] = heads[[labels.index(b) for b in bones]].mean(0)
+    weights = np.zeros((V.shape[0], J))
+    np.add.at(weights.T, owner, W.T)
+    weights /= weights.sum(1, keepdims=True)
+    # 4. feet on the floor, pelvis above the origin
+    shift = np.array([-joints[0, 0], -joints[0, 1], -V[:, 2].min()])
+    V = V + shift
+    joints = joints + shift
+    # re-symmetrise what the T-pose arithmetic may have nudged at round-off level
+    V = 0.5 * (V + V[mirror] * M)
+    jm = np.array([SMPL_JOINT_NAMES.index(_mirror_name(n)) for n in SMPL_JOINT_NAMES])
+    joints = 0.5 * (joints + joints[jm] * M)
+    weights = 0.5 * (weights + weights[mirror][:, jm])
+    body = Body(
+        vertices=V, faces=faces, joints=joints, parents=np.array(SMPL_PARENTS), joint_names=SMPL_JOINT_NAMES,
+        weights=weights, smpl_to_body=SMPL_TO_ZUP.copy(),
+    )
+    body.validate("anny default body")
+    return body
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("out", help="output .npz path")
+    args = ap.parse_args(argv)
+    body = build_default_body()
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    body.save(args.out)
+    ext = body.vertices.max(0) - body.vertices.min(0)
+    print(f"wrote {args.out}: {body.n_vertices} vertices, {len(body.faces)} triangles, "
+          f"extent {ext.round(3).tolist()} m, {body.topology_hash[:23]}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

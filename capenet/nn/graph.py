@@ -1,0 +1,146 @@
+"""Graph operators of a mesh hierarchy (torch), fast to train and clean to export to ONNX.
+
+Inside the network tensors are **vertex-major**: ``(V, B, C)`` for V vertices of one level,
+B examples and C features, so that one vertex's features for the whole batch are one contiguous
+row of B·C floats. Every operator is a fixed-size gather, no sparse tensors:
+
+* the rescaled Laplacian ``L̃ = L − I = −D^{-1/2} A D^{-1/2}`` of each level is a padded
+  neighbour list (an index and a weight per slot; padded slots weigh 0);
+* up-sampling is a 3-neighbour barycentric gather; down-sampling selects rows.
+
+Training runs them as ``embedding_bag`` (gather, weight and sum fused in one kernel, about 25×
+faster on CPU than separate ops); :func:`export_mode` switches to plain Gather/Mul/ReduceSum,
+which export to ONNX as such. Both compute the same sums (tested).
+"""
+from __future__ import annotations
+
+import contextlib
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class MeshGraph(nn.Module):
+    """Buffers of every level of a :class:`capenet.mesh.MeshHierarchy`.
+
+    Level 0 is the full mesh; level l+1 keeps a subset of level l's vertices.
+    """
+
+    def __init__(self, hierarchy):
+        super().__init__()
+        self.sizes = list(hierarchy.sizes())
+        self.n_levels = len(self.sizes)
+        self.export = False
+        for l in range(self.n_levels):
+            idx, w = hierarchy.neighbours(l)
+            self.register_buffer(f"nbr_idx{l}", torch.as_tensor(np.asarray(idx), dtype=torch.long))
+            self.register_buffer(f"nbr_w{l}", torch.as_tensor(np.asarray(w), dtype=torch.float32))
+        for l in range(self.n_levels - 1):
+            self.register_buffer(f"down{l}", torch.as_tensor(np.asarray(hierarchy.down[l]), dtype=torch.long))
+            self.register_buffer(f"up_idx{l}", torch.as_tensor(np.asarray(hierarchy.up_index[l]), dtype=torch.long))
+            self.register_buffer(f"up_w{l}", torch.as_tensor(np.asarray(hierarchy.up_weight[l]), dtype=torch.float32))
+
+    def _weighted_gather(self, x: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """out[v] = Σ_k w[v, k] · x[idx[v, k]]. x: (Vin, B, C), idx/w: (Vout, K) → (Vout, B, C)."""
+        Vin, B, C = x.shape
+        if self.export:
+            g = x.reshape(Vin, B * C).index_select(0, idx.reshape(-1)).reshape(idx.shape[0], idx.shape[1], B * C)
+            return (g * w.to(x.dtype)[..., None]).sum(1).reshape(idx.shape[0], B, C)
+        out = F.embedding_bag(idx, x.reshape(Vin, B * C), mode="sum", per_sample_weights=w.to(x.dtype))
+        return out.reshape(idx.shape[0], B, C)
+
+    def laplacian(self, x: torch.Tensor, level: int) -> torch.Tensor:
+        """L̃ x on one level. x: (V_l, B, C) → (V_l, B, C)."""
+        return self._weighted_gather(x, getattr(self, f"nbr_idx{level}"), getattr(self, f"nbr_w{level}"))
+
+    def downsample(self, x: torch.Tensor, level: int) -> torch.Tensor:
+        """(V_l, B, C) → (V_{l+1}, B, C): keep the coarse level's vertices."""
+        return x.index_select(0, getattr(self, f"down{level}"))
+
+    def upsample(self, x: torch.Tensor, level: int) -> torch.Tensor:
+        """(V_{l+1}, B, C) → (V_l, B, C): barycentric interpolation on the coarse triangles."""
+        return self._weighted_gather(x, getattr(self, f"up_idx{level}"), getattr(self, f"up_w{level}"))
+
+
+@contextlib.contextmanager
+def export_mode(module: nn.Module):
+    """Within the block, every :class:`MeshGraph` in ``module`` uses ONNX-exportable gathers."""
+    graphs = [m for m in module.modules() if isinstance(m, MeshGraph)]
+    old = [g.export for g in graphs]
+    for g in graphs:
+        g.export = True
+    try:
+        yield module
+    finally:
+        for g, o in zip(graphs, old):
+            g.export = o
+
+
+def group_count(channels: int, max_groups: int = 32) -> int:
+    """min(32, C) groups when that divides C, else the largest divisor of C below it."""
+    for g in range(min(max_groups, channels), 0, -1):
+        if channels % g == 0:
+            return g
+    return 1
+
+
+class GroupNorm(nn.Module):
+    """Group normalisation of vertex-major ``(V, B, C)`` features: statistics per example and
+    group over all vertices and the group's channels, then a per-channel affine map."""
+
+    def __init__(self, channels: int, eps: float = 1e-5):
+        super().__init__()
+        self.groups = group_count(channels)
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(channels))
+        self.bias = nn.Parameter(torch.zeros(channels))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        V, B, C = x.shape
+        G = self.groups
+        xg = x.reshape(V, B, G, C // G)
+        mean = xg.mean(dim=(0, 3), keepdim=True)  # (1, B, G, 1)
+        xc = xg - mean  # two-pass variance: E[x²] − E[x]² loses float32 precision
+        var = (xc * xc).mean(dim=(0, 3), keepdim=True)
+        scale = torch.rsqrt(var + self.eps) * self.weight.reshape(1, 1, G, C // G)
+        return (xc * scale).reshape(V, B, C) + self.bias
+
+
+class ChebConv(nn.Module):
+    """Chebyshev graph convolution with K polynomial terms T0..T(K−1) of L̃ (K=1: per-vertex linear).
+
+    ``y = Σ_k T_k(L̃) x W_k + b`` on ``(V, B, C)``. The recurrence runs on whichever side has
+    fewer channels: on the input (``T_k x``, then one matrix product) when C_in ≤ C_out,
+    otherwise on the output (one product to K·C_out channels, then Clenshaw's recurrence), so
+    the gathers touch min(C_in, C_out) channels.
+    """
+
+    def __init__(self, graph: MeshGraph, level: int, c_in: int, c_out: int, K: int, bias: bool = True):
+        super().__init__()
+        self.graph, self.level, self.K = graph, level, K
+        self.c_in, self.c_out = c_in, c_out
+        self.lin = nn.Linear(K * c_in, c_out, bias=bias)
+        self.input_side = c_in <= c_out
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        lap = lambda t: self.graph.laplacian(t, self.level)  # noqa: E731
+        if self.K == 1:
+            return self.lin(x)
+        if self.input_side:
+            terms = [x, lap(x)]
+            for _ in range(2, self.K):
+                terms.append(2.0 * lap(terms[-1]) - terms[-2])
+            return self.lin(torch.cat(terms, dim=-1))
+        # output side: y_k = x W_k for every k, then Σ_k T_k(L̃) y_k by Clenshaw
+        W = self.lin.weight.reshape(self.c_out, self.K, self.c_in).transpose(0, 1).reshape(self.K * self.c_out, self.c_in)
+        ys = F.linear(x, W).split(self.c_out, dim=-1)
+        b1 = ys[-1]
+        b2 = None
+        for k in range(self.K - 2, 0, -1):
+            b1, b2 = ys[k] + 2.0 * lap(b1) - (b2 if b2 is not None else 0.0), b1
+        y = ys[0] + lap(b1)
+        if b2 is not None:
+            y = y - b2
+        return y + self.lin.bias if self.lin.bias is not None else y

@@ -1,0 +1,222 @@
+"""The CAPE network (Ma et al., CVPR 2020, supplementary S1.1) on any mesh hierarchy.
+
+Public inputs and outputs are example-major; inside, features are vertex-major ``(V, B, C)``
+(see :mod:`capenet.nn.graph`). With B examples and V_l vertices at level l of the hierarchy:
+
+* displacements ``x``: (B, V_0, 3) metres, in the body's canonical rest pose;
+* pose ``θ``: (B, 126): the 14 conditioning joints' local rotation matrices, row-major;
+* outfit ``c``: (B, n_outfits) one-hot;
+* latent ``z``: (B, nz).
+
+Encoder, decoder and discriminator use levels 0..3, 3..0 and 0..4 of the hierarchy; the paper's
+SMPL sizes are 6890, 3445, 1723, 862, 431.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import nn
+
+from .graph import ChebConv, GroupNorm, MeshGraph
+
+
+@dataclass
+class CapeConfig:
+    """Network sizes. Defaults are the paper's (S1.1, cape-spec)."""
+
+    nz: int = 18
+    pose_dim: int = 126
+    pose_hidden: int = 63
+    pose_emb: int = 24
+    n_outfits: int = 4
+    outfit_emb: int = 8
+    K: int = 2  # Chebyshev terms in the generator
+    Kd: int = 3  # Chebyshev terms in the discriminator
+    leaky_slope: float = 0.1
+    # encoder: one list of CONVBlock widths per level 0..3; DS between levels
+    enc_channels: list = field(default_factory=lambda: [[64], [64, 128], [128, 256], [256, 512, 512]])
+    enc_out: int = 64  # 1x1 conv before the FC heads
+    dec_fc: int = 64  # channels per node after the decoder's FC
+    dec_channels: list = field(default_factory=lambda: [512, 256, 128, 64])  # levels 3, 2, 1, 0
+    dec_blocks: int = 2  # CResBlocks per level
+    disc_channels: list = field(default_factory=lambda: [64, 64, 128, 128])  # levels 0..3, DS after each
+
+    @property
+    def cond_dim(self) -> int:
+        return self.pose_emb + self.outfit_emb
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CapeConfig":
+        return cls(**d)
+
+
+class ConditionModule(nn.Module):
+    """θ (B, 126) → FC 63 → LReLU → FC 24; c (B, 4) → FC 8. Returns (B, 24 + 8)."""
+
+    def __init__(self, cfg: CapeConfig):
+        super().__init__()
+        self.pose = nn.Sequential(
+            nn.Linear(cfg.pose_dim, cfg.pose_hidden), nn.LeakyReLU(cfg.leaky_slope), nn.Linear(cfg.pose_hidden, cfg.pose_emb)
+        )
+        self.outfit = nn.Linear(cfg.n_outfits, cfg.outfit_emb)
+
+    def forward(self, pose: torch.Tensor, outfit: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.pose(pose), self.outfit(outfit)], dim=-1)
+
+
+def tile(cond: torch.Tensor, n: int) -> torch.Tensor:
+    """(B, C) → (n, B, C): the same condition on every vertex."""
+    return cond[None].expand(n, -1, -1)
+
+
+class ConvBlock(nn.Module):
+    """CONVBlock: Chebyshev conv + bias + LeakyReLU."""
+
+    def __init__(self, graph, level, c_in, c_out, K, slope):
+        super().__init__()
+        self.conv = ChebConv(graph, level, c_in, c_out, K)
+        self.act = nn.LeakyReLU(slope)
+
+    def forward(self, x):
+        return self.act(self.conv(x))
+
+
+class CResBlock(nn.Module):
+    """Conditional residual block (Kolotouros et al. 2019 graph residual block, CAPE S1.1).
+
+    (V_in, B, i) → [upsample] → concat tiled condition → (V, B, i + cond)
+    → GN → ReLU → linear (j/2) → GN → ReLU → Chebyshev (j/2) → GN → ReLU → linear (j),
+    plus the concatenated input through a linear layer (its width never equals j).
+    """
+
+    def __init__(self, graph, level, c_in, c_out, cond_dim, K, upsample_from: int | None = None):
+        super().__init__()
+        self.graph, self.level, self.upsample_from = graph, level, upsample_from
+        c = c_in + cond_dim
+        mid = c_out // 2
+        self.norm1, self.lin1 = GroupNorm(c), nn.Linear(c, mid)
+        self.norm2, self.conv = GroupNorm(mid), ChebConv(graph, level, mid, mid, K)
+        self.norm3, self.lin2 = GroupNorm(mid), nn.Linear(mid, c_out)
+        self.skip = nn.Linear(c, c_out) if c != c_out else nn.Identity()
+        self.relu = nn.ReLU()
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        if self.upsample_from is not None:
+            x = self.graph.upsample(x, self.level)
+        h = torch.cat([x, tile(cond, x.shape[0])], dim=-1)
+        y = self.lin1(self.relu(self.norm1(h)))
+        y = self.conv(self.relu(self.norm2(y)))
+        y = self.lin2(self.relu(self.norm3(y)))
+        return y + self.skip(h)
+
+
+class Encoder(nn.Module):
+    """Displacements (B, V_0, 3) → (mean (B, nz), log-variance (B, nz)). Unconditioned."""
+
+    def __init__(self, graph: MeshGraph, cfg: CapeConfig):
+        super().__init__()
+        self.graph = graph
+        blocks, c = [], 3
+        for level, widths in enumerate(cfg.enc_channels):
+            for w in widths:
+                blocks.append(ConvBlock(graph, level, c, w, cfg.K, cfg.leaky_slope))
+                c = w
+        self.blocks = nn.ModuleList(blocks)
+        self.levels = [lvl for lvl, ws in enumerate(cfg.enc_channels) for _ in ws]
+        self.out_level = len(cfg.enc_channels) - 1
+        self.conv1x1 = nn.Linear(c, cfg.enc_out)
+        n = graph.sizes[self.out_level] * cfg.enc_out
+        self.fc_mu = nn.Linear(n, cfg.nz)
+        self.fc_logvar = nn.Linear(n, cfg.nz)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = x.transpose(0, 1)  # (B, V, 3) -> (V, B, 3)
+        level = 0
+        for blk, lvl in zip(self.blocks, self.levels):
+            while level < lvl:
+                x = self.graph.downsample(x, level)
+                level += 1
+            x = blk(x)
+        h = self.conv1x1(x).transpose(0, 1).flatten(1)  # (B, V_3 * enc_out)
+        return self.fc_mu(h), self.fc_logvar(h)
+
+
+class Decoder(nn.Module):
+    """(z (B, nz), θ (B, 126), c (B, n_outfits)) → displacements (B, V_0, 3) metres."""
+
+    def __init__(self, graph: MeshGraph, cfg: CapeConfig):
+        super().__init__()
+        self.graph, self.cfg = graph, cfg
+        self.cond = ConditionModule(cfg)
+        self.top = len(cfg.dec_channels) - 1  # coarsest level used (3)
+        self.fc = nn.Linear(cfg.nz + cfg.cond_dim, graph.sizes[self.top] * cfg.dec_fc)
+        self.conv1x1 = nn.Linear(cfg.dec_fc, cfg.dec_channels[0])
+        blocks, c = [], cfg.dec_channels[0]
+        for i, w in enumerate(cfg.dec_channels):
+            level = self.top - i
+            for b in range(cfg.dec_blocks):
+                up = level + 1 if (b == 0 and i > 0) else None
+                blocks.append(CResBlock(graph, level, c, w, cfg.cond_dim, cfg.K, upsample_from=up))
+                c = w
+        self.blocks = nn.ModuleList(blocks)
+        self.out_conv = ChebConv(graph, 0, c, 3, cfg.K, bias=False)
+        self.out_bias = nn.Parameter(torch.zeros(graph.sizes[0], 3))
+
+    def forward(self, z: torch.Tensor, pose: torch.Tensor, outfit: torch.Tensor) -> torch.Tensor:
+        cond = self.cond(pose, outfit)
+        x = self.fc(torch.cat([z, cond], dim=-1)).reshape(z.shape[0], self.graph.sizes[self.top], self.cfg.dec_fc)
+        x = self.conv1x1(x.transpose(0, 1))  # (V_3, B, 512)
+        for blk in self.blocks:
+            x = blk(x, cond)
+        return (self.out_conv(x) + self.out_bias[:, None, :]).transpose(0, 1)
+
+
+class Discriminator(nn.Module):
+    """Patch discriminator: (x (B, V_0, 3), θ, c) → logits (B, V_4) (1 × 431 nodes for SMPL)."""
+
+    def __init__(self, graph: MeshGraph, cfg: CapeConfig):
+        super().__init__()
+        self.graph = graph
+        self.cond = ConditionModule(cfg)
+        blocks, c = [], 3 + cfg.cond_dim
+        for level, w in enumerate(cfg.disc_channels):
+            blocks.append(ConvBlock(graph, level, c, w, cfg.Kd, cfg.leaky_slope))
+            c = w
+        self.blocks = nn.ModuleList(blocks)
+        self.out_level = len(cfg.disc_channels)
+        self.out_conv = ChebConv(graph, self.out_level, c, 1, cfg.Kd)
+
+    def forward(self, x: torch.Tensor, pose: torch.Tensor, outfit: torch.Tensor) -> torch.Tensor:
+        cond = self.cond(pose, outfit)
+        x = torch.cat([x.transpose(0, 1), tile(cond, x.shape[1])], dim=-1)
+        for level, blk in enumerate(self.blocks):
+            x = self.graph.downsample(blk(x), level)
+        return self.out_conv(x)[..., 0].transpose(0, 1)
+
+
+class CAPE(nn.Module):
+    """Conditional mesh VAE-GAN: encoder, decoder and patch discriminator sharing one graph."""
+
+    def __init__(self, hierarchy, cfg: CapeConfig | None = None):
+        super().__init__()
+        self.cfg = cfg or CapeConfig()
+        n_needed = max(len(self.cfg.enc_channels), len(self.cfg.dec_channels), len(self.cfg.disc_channels) + 1)
+        if hierarchy.n_levels() < n_needed:
+            raise ValueError(f"network needs {n_needed} mesh levels, hierarchy has {hierarchy.n_levels()}")
+        self.graph = MeshGraph(hierarchy)
+        self.encoder = Encoder(self.graph, self.cfg)
+        self.decoder = Decoder(self.graph, self.cfg)
+        self.discriminator = Discriminator(self.graph, self.cfg)
+
+    def generator_parameters(self):
+        return [p for n, p in self.named_parameters() if not n.startswith("discriminator.")]
+
+    def forward(self, x, pose, outfit, sample: bool = True):
+        """Auto-encode: returns (reconstruction (B, V, 3), mu (B, nz), logvar (B, nz))."""
+        mu, logvar = self.encoder(x)
+        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if sample else mu
+        return self.decoder(z, pose, outfit), mu, logvar

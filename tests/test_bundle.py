@@ -1,0 +1,159 @@
+"""ONNX export parity and the model-bundle loader's validation (one clear error per defect)."""
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from cape_addon.core.body import Body
+from cape_addon.core.bundle import BundleError, load_bundle, read_manifest
+from cape_addon.core.npzio import load_npz, save_npz
+from cape_addon.core.runtime import Decoder, encode, outfit_one_hot, sample_z
+
+BUNDLE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "models", "cape-anny-default")
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory, body, body_hier):
+    """A randomly initialised default-config network on the body (offsets of a few cm, like
+    clothing), and its exported bundle."""
+    from capenet.config import load_config
+    from capenet.export import ROOT, untrained_model, write_bundle
+
+    torch.manual_seed(3)
+    cfg = load_config(os.path.join(ROOT, "configs", "default.toml"))
+    model = untrained_model(body_hier, cfg.network)
+    out = str(tmp_path_factory.mktemp("export") / "bundle")
+    write_bundle(model, body, out, "test", trained=False, provenance={"data": "none"}, metrics={})
+    return model, load_bundle(out)
+
+
+@pytest.mark.parametrize("B", [1, 8])
+def test_decoder_parity_torch_vs_onnxruntime(exported, B):
+    model, bundle = exported
+    g = torch.Generator().manual_seed(B)
+    z = torch.randn(B, 18, generator=g)
+    pose = torch.randn(B, 126, generator=g)
+    outfit = torch.nn.functional.one_hot(torch.arange(B) % 4, 4).float()
+    with torch.no_grad():
+        want = model.decoder(z, pose, outfit).numpy()
+    got = Decoder(bundle, max_batch=B).decode(z.numpy(), pose.numpy(), outfit.numpy())
+    assert got.shape == (B, 13718, 3)
+    assert np.abs(want).max() > 2e-2, "the comparison must be on clothing-sized offsets"
+    assert np.abs(got - want).max() < 1e-5
+
+
+def test_encoder_parity_and_dynamic_batch(exported):
+    model, bundle = exported
+    x = 0.02 * torch.randn(3, 13718, 3, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        mu, logvar = model.encoder(x)
+    m, lv = encode(bundle, x.numpy())
+    assert np.abs(m - mu.numpy()).max() < 1e-5 and np.abs(lv - logvar.numpy()).max() < 1e-5
+
+
+def test_shipped_bundle_loads_and_runs():
+    bundle = load_bundle(BUNDLE)
+    m = bundle.manifest
+    assert m["vertex_count"] == bundle.body.n_vertices == 13718
+    assert m["outfits"] == ["shortlong", "shortshort", "longshort", "longlong"]
+    assert len(m["condition_joints"]) == 14 and m["units"] == "metres"
+    if not bundle.trained:
+        assert "UNTRAINED" in m["description"]
+    z = sample_z(7, bundle.latent_size)
+    np.testing.assert_array_equal(z, sample_z(7, bundle.latent_size))
+    assert not np.array_equal(z, sample_z(8, bundle.latent_size))
+    pose = np.tile(np.eye(3, dtype=np.float32).reshape(1, 9), (2, 14))
+    out = Decoder(bundle).decode(z, pose, outfit_one_hot(bundle, "longlong", 2))
+    assert out.shape == (2, 13718, 3) and np.isfinite(out).all()
+
+
+# ---------------------------------------------------------------- defects
+@pytest.fixture
+def copy(tmp_path):
+    dst = tmp_path / "bundle"
+    shutil.copytree(BUNDLE, dst)
+    return dst
+
+
+def edit_manifest(path, **changes):
+    m = json.loads((path / "bundle.json").read_text())
+    m.update(changes)
+    (path / "bundle.json").write_text(json.dumps(m))
+
+
+def fake_onnx(path, inputs, outputs):
+    """A tiny valid ONNX model with the given (name, shape) inputs and outputs."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    vi = lambda n, s: helper.make_tensor_value_info(n, TensorProto.FLOAT, s)  # noqa: E731
+    nodes = []
+    for i, (name, shape) in enumerate(outputs):
+        nodes.append(helper.make_node("ConstantOfShape", [f"shape{i}"], [name]))
+    inits = [helper.make_tensor(f"shape{i}", TensorProto.INT64, [len(s)], [1 if isinstance(d, str) else d for d in s])
+             for i, (_, s) in enumerate(outputs)]
+    graph = helper.make_graph(nodes, "fake", [vi(n, s) for n, s in inputs], [vi(n, s) for n, s in outputs], inits)
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(path))
+
+
+DEFECTS = {
+    "missing decoder": (lambda p: os.remove(p / "decoder.onnx"), "missing file decoder.onnx"),
+    "missing body": (lambda p: os.remove(p / "body.npz"), "missing file body.npz"),
+    "missing manifest": (lambda p: os.remove(p / "bundle.json"), "missing file bundle.json"),
+    "broken json": (lambda p: (p / "bundle.json").write_text("{ not json"), "not valid JSON"),
+    "corrupt onnx": (lambda p: (p / "decoder.onnx").write_bytes((p / "decoder.onnx").read_bytes()[:5000]), "decoder.onnx is not a loadable ONNX model"),
+    "unknown version": (lambda p: edit_manifest(p, format_version=99), "unknown format version 99"),
+    "vertex count": (lambda p: edit_manifest(p, vertex_count=6890), "vertex count mismatch"),
+    "topology hash": (lambda p: edit_manifest(p, topology_hash="sha256:" + "0" * 64), "topology hash mismatch"),
+    "missing key": (lambda p: edit_manifest(p, outfits=None) or _drop_key(p, "outfits"), "lacks outfits"),
+    "nan template": (lambda p: _nan_body(p), "NaN"),
+    "wrong input names": (lambda p: fake_onnx(p / "decoder.onnx", [("z", ["B", 18]), ("theta", ["B", 126]), ("outfit", ["B", 4])], [("offsets", ["B", 13718, 3])]),
+                          r"decoder.onnx has inputs \['z', 'theta', 'outfit'\], expected \['z', 'pose', 'outfit'\]"),
+    "wrong pose width": (lambda p: fake_onnx(p / "decoder.onnx", [("z", ["B", 18]), ("pose", ["B", 72]), ("outfit", ["B", 4])], [("offsets", ["B", 13718, 3])]),
+                         r"decoder.onnx input 'pose' has shape \['B', 72\], expected \['B', 126\]"),
+    "wrong output vertices": (lambda p: fake_onnx(p / "decoder.onnx", [("z", ["B", 18]), ("pose", ["B", 126]), ("outfit", ["B", 4])], [("offsets", ["B", 6890, 3])]),
+                              r"decoder.onnx output 'offsets' has shape \[.*6890, 3\], expected \['B', 13718, 3\]"),
+    "wrong encoder outputs": (lambda p: fake_onnx(p / "encoder.onnx", [("offsets", ["B", 13718, 3])], [("mu", ["B", 18]), ("logvar", ["B", 18])]),
+                              r"encoder.onnx has outputs \['mu', 'logvar'\]"),
+}
+
+
+def _drop_key(p, key):
+    m = json.loads((p / "bundle.json").read_text())
+    del m[key]
+    (p / "bundle.json").write_text(json.dumps(m))
+
+
+def _nan_body(p):
+    d = load_npz(p / "body.npz")
+    d["vertices"] = d["vertices"].copy()
+    d["vertices"][100, 1] = np.nan
+    save_npz(p / "body.npz", d)
+
+
+@pytest.mark.parametrize("defect", sorted(DEFECTS))
+def test_each_defect_gives_its_own_clear_error(copy, defect):
+    make, message = DEFECTS[defect]
+    load_bundle(copy)  # the copy is good before the defect
+    make(copy)
+    with pytest.raises(BundleError, match=message) as err:
+        load_bundle(copy)
+    assert str(copy) in str(err.value)  # the message names the bundle
+
+
+def test_manifest_is_enough_to_run_the_decoder():
+    """Any ONNX client can run a bundle from its manifest alone."""
+    import onnxruntime as ort
+
+    m = read_manifest(BUNDLE)
+    s = ort.InferenceSession(os.path.join(BUNDLE, m["decoder"]), providers=["CPUExecutionProvider"])
+    feeds = {"z": np.zeros((1, m["latent_size"]), np.float32),
+             "pose": np.tile(np.eye(3, dtype=np.float32).ravel(), len(m["condition_joints"]))[None],
+             "outfit": np.eye(len(m["outfits"]), dtype=np.float32)[:1]}
+    (off,) = s.run(["offsets"], feeds)
+    assert off.shape == (1, m["vertex_count"], 3)
+    body = Body.load(os.path.join(BUNDLE, m["body"]))
+    assert body.topology_hash == m["topology_hash"]

@@ -1,0 +1,133 @@
+"""The CAPE network in PyTorch: the paper's shapes on a 6,890-vertex mesh, training works."""
+import numpy as np
+import pytest
+import torch
+
+from capenet.losses import LossWeights, mesh_edges
+from capenet.nn.graph import ChebConv, GroupNorm, MeshGraph, export_mode
+from capenet.nn.model import CAPE, CapeConfig
+from capenet.training import train_step
+
+
+@pytest.fixture(scope="module")
+def net(dec_hier):
+    torch.manual_seed(0)
+    return CAPE(dec_hier, CapeConfig())
+
+
+def batch(B, V, seed=0, n_outfits=4):
+    g = torch.Generator().manual_seed(seed)
+    x = 0.01 * torch.randn(B, V, 3, generator=g)
+    pose = torch.randn(B, 126, generator=g)
+    outfit = torch.nn.functional.one_hot(torch.randint(0, n_outfits, (B,), generator=g), n_outfits).float()
+    return x, pose, outfit
+
+
+def test_paper_shapes_on_6890_vertices(net, dec_hier):
+    assert dec_hier.sizes() == [6890, 3445, 1723, 862, 431]
+    cfg = net.cfg
+    assert (cfg.nz, cfg.pose_emb, cfg.outfit_emb, cfg.K, cfg.Kd) == (18, 24, 8, 2, 3)
+    assert net.decoder.fc.out_features == 64 * 862  # FC to 64 x 862
+    x, pose, outfit = batch(2, 6890)
+    with torch.no_grad():
+        mu, logvar = net.encoder(x)
+        assert mu.shape == logvar.shape == (2, 18)  # encoder heads 18
+        out = net.decoder(mu, pose, outfit)
+        assert out.shape == (2, 6890, 3)
+        p = net.discriminator(x, pose, outfit)
+        assert p.shape == (2, 431)  # 1 x 431 patch logits per example
+    # pose and outfit embeddings: 126 -> 63 -> 24, 4 -> 8
+    assert [m.out_features for m in net.decoder.cond.pose if isinstance(m, torch.nn.Linear)] == [63, 24]
+    assert net.decoder.cond.outfit.out_features == 8
+    # residual blocks: 2 per level at 512, 256, 128, 64 channels; conditions tiled before each
+    widths = [b.lin2.out_features for b in net.decoder.blocks]
+    assert widths == [512, 512, 256, 256, 128, 128, 64, 64]
+    assert all(b.lin1.in_features == c + 32 for b, c in zip(net.decoder.blocks, [512, 512, 512, 256, 256, 128, 128, 64]))
+    assert net.decoder.out_bias.shape == (6890, 3)
+
+
+def test_condition_changes_the_output(net):
+    x, pose, outfit = batch(2, 6890)
+    z = torch.zeros(2, 18)
+    with torch.no_grad():
+        a = net.decoder(z, pose, outfit)
+        b = net.decoder(z, pose * 0.5, outfit)
+        c = net.decoder(z, pose, outfit.flip(1))
+    assert (a - b).abs().max() > 1e-6 and (a - c).abs().max() > 1e-6
+
+
+def test_cheb_conv_sides_agree_and_match_dense_polynomial(dec_hier):
+    """Input-side recurrence, output-side Clenshaw, export-mode gathers and the dense Chebyshev
+    polynomial of L̃ all agree."""
+    import scipy.sparse as sp
+
+    torch.manual_seed(1)
+    g = MeshGraph(dec_hier)
+    L = torch.tensor((dec_hier.laplacian(2) - sp.eye(1723)).toarray(), dtype=torch.float64)
+    lap = lambda t: torch.einsum("uv,vbc->ubc", L, t)  # noqa: E731
+    for K in (1, 2, 3):
+        for cin, cout in ((4, 7), (7, 4)):
+            conv = ChebConv(g, 2, cin, cout, K).double()
+            x = torch.randn(1723, 2, cin, dtype=torch.float64)  # (V, B, C)
+            terms = [x, lap(x)]
+            for _ in range(2, K):
+                terms.append(2 * lap(terms[-1]) - terms[-2])
+            want = conv.lin(torch.cat(terms[:K], -1))
+            for side in (True, False):
+                conv.input_side = side
+                torch.testing.assert_close(conv(x), want, atol=1e-6, rtol=0)  # L̃ weights are float32
+                with export_mode(conv):
+                    torch.testing.assert_close(conv(x), want, atol=1e-6, rtol=0)
+
+
+def test_sampling_ops_match_the_hierarchy(dec_hier):
+    g = MeshGraph(dec_hier)
+    x = np.random.default_rng(0).normal(size=(2, 3445, 5))
+    xt = torch.tensor(x.transpose(1, 0, 2), dtype=torch.float32)  # (V, B, C)
+    for mode in (False, True):
+        g.export = mode
+        up = g.upsample(xt, 1).numpy().transpose(1, 0, 2)
+        np.testing.assert_allclose(up, dec_hier.upsample(x, 1), atol=1e-5)
+        down = g.downsample(torch.tensor(up.transpose(1, 0, 2)), 1).numpy().transpose(1, 0, 2)
+        np.testing.assert_allclose(down, dec_hier.downsample(up, 1), atol=1e-6)
+
+
+def test_group_norm_matches_torch():
+    gn = GroupNorm(96)
+    with torch.no_grad():
+        gn.weight.normal_()
+        gn.bias.normal_()
+    ref = torch.nn.GroupNorm(gn.groups, 96)
+    ref.load_state_dict(gn.state_dict())
+    x = torch.randn(50, 3, 96) * 3 + 1  # (V, B, C)
+    torch.testing.assert_close(gn(x), ref(x.permute(1, 2, 0)).permute(2, 0, 1), atol=1e-4, rtol=1e-4)
+    assert GroupNorm(544).groups == 32 and GroupNorm(32).groups == 32 and GroupNorm(50).groups == 25
+
+
+def test_training_step_lowers_the_loss_and_reaches_every_parameter(dec_hier, dec_mesh):
+    torch.manual_seed(0)
+    cfg = CapeConfig(enc_channels=[[16], [16, 16], [16, 32], [32, 32]], dec_channels=[32, 16, 16, 16],
+                     disc_channels=[8, 8, 16, 16], dec_fc=8, enc_out=8)
+    model = CAPE(dec_hier, cfg)
+    edges = torch.as_tensor(mesh_edges(dec_mesh[1]))
+    w = LossWeights()
+    opt_g = torch.optim.Adam(model.generator_parameters(), lr=1e-3)
+    opt_d = torch.optim.Adam(model.discriminator.parameters(), lr=1e-4)
+    # a fixed small batch of smooth displacement fields
+    V = torch.as_tensor(dec_mesh[0], dtype=torch.float32)
+    x = torch.stack([0.02 * torch.sin(3 * V[:, [2, 0, 1]] + k) for k in range(4)])
+    _, pose, outfit = batch(4, 6890)
+    # gradients reach every parameter (G and D) after one backward of each
+    from capenet.training import discriminator_loss, generator_losses
+
+    total, _, recon = generator_losses(model, x, pose, outfit, edges, w)
+    total.backward()
+    discriminator_loss(model, x, recon, pose, outfit, w).backward()
+    dead = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0]
+    assert not dead, f"no gradient reaches {dead}"
+    model.zero_grad()
+    first = train_step(model, (x, pose, outfit), opt_g, opt_d, edges, w)
+    for _ in range(14):
+        last = train_step(model, (x, pose, outfit), opt_g, opt_d, edges, w)
+    assert last["recon"] + last["edge"] < 0.7 * (first["recon"] + first["edge"]), (first, last)
+    assert np.isfinite(last["gan_d"])
