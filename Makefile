@@ -12,7 +12,7 @@ export PIP_DISABLE_PIP_VERSION_CHECK := 1
 BODY := models/bodies/anny_default.npz
 BUNDLE := models/cape-anny-default
 
-.PHONY: venv test demo body bundle-untrained clean
+.PHONY: venv test demo body bundle-untrained extension clean
 
 $(STAMP): requirements.txt
 	@test -x $(PY) || $(PY_SYS) -m venv $(VENV)
@@ -33,10 +33,16 @@ body: $(STAMP)
 bundle-untrained: $(STAMP)
 	$(PY) -m capenet.export --untrained --config configs/default.toml --body $(BODY) --out $(BUNDLE)
 
-# Until the extension lands: the foundation (body, placeholder bundle, a render of the body).
-demo: body bundle-untrained
+# The extension zip (Blender's extension CLI, default bundle and onnxruntime wheels inside).
+extension: $(STAMP)
+	$(PY) scripts/build_extension.py
+
+# The demo: default body + built-in motion, baked in two outfits, Alembic, and a picture.
+demo: $(STAMP)
 	@mkdir -p out
-	$(PY) scripts/render_body.py out/body.png
+	$(PY) scripts/bake_anim.py --demo --outfit shortlong --seed 3 --alembic out/demo.abc --save out/demo.blend
+	$(PY) scripts/render_demo.py --blend out/demo.blend --out out/demo.png --outfits shortshort,longlong
+	@echo "demo: out/demo.abc, out/demo.blend, out/demo.png"
 
 clean:
-	rm -rf out dist .pytest_cache
+	rm -rf out dist build .pytest_cache

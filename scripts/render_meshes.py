@@ -1,12 +1,13 @@
-"""Render one or more meshes side by side to a PNG with Blender's Workbench engine.
+"""Render meshes side by side (optionally in rows) to a PNG with Blender's Workbench engine.
 
 Usage (bpy module or real Blender):
-    python scripts/render_meshes.py IN.npz OUT.png [--size 1600x800] [--view front|side|three-quarter]
+    python scripts/render_meshes.py IN.npz OUT.png [--size 1600x800] [--view front|side|three-quarter] [--rows N]
     blender -b -P scripts/render_meshes.py -- IN.npz OUT.png
 
 IN.npz holds ``faces`` (F, 3) and ``vertices`` (K, V, 3) metres (Z up, facing −Y), optionally
-``colors`` (K, 3) in 0..1 and ``labels`` (K,) strings drawn under each mesh. With
-``faces_<k>``/``vertices_<k>`` keys instead, meshes of different topology can be mixed.
+``colors`` (K, 3) in 0..1 and ``labels`` (K,) strings drawn under each mesh; or
+``faces_<k>``/``vertices_<k>`` pairs for meshes of different topology. With ``--rows N`` the K
+meshes fill N rows left to right, top to bottom. ``render()`` does the same from Python.
 """
 from __future__ import annotations
 
@@ -25,10 +26,11 @@ def _args():
     ap.add_argument("--size", default="1600x800")
     ap.add_argument("--view", default="front", choices=["front", "side", "three-quarter"])
     ap.add_argument("--gap", type=float, default=0.25, help="metres between meshes")
+    ap.add_argument("--rows", type=int, default=1)
     return ap.parse_args(argv)
 
 
-def _meshes(d):
+def load_meshes(d):
     if "vertices" in d:
         V = d["vertices"]
         V = V[None] if V.ndim == 2 else V
@@ -41,34 +43,35 @@ def _meshes(d):
     return out
 
 
-def main() -> int:
+def render(meshes, out, colors=None, labels=None, size=(1600, 800), view="front", gap=0.25, rows=1):
+    """Render ``meshes`` (list of (V (n, 3), F (m, 3))) to the PNG ``out``. Resets the session."""
     import bpy
     from mathutils import Vector
 
-    a = _args()
-    d = dict(np.load(a.inp, allow_pickle=False))
-    meshes = _meshes(d)
-    colors = d.get("colors", np.tile([0.8, 0.75, 0.7], (len(meshes), 1)))
-    labels = [str(s) for s in d.get("labels", [])]
+    colors = np.tile([0.8, 0.75, 0.7], (len(meshes), 1)) if colors is None else np.asarray(colors)
+    labels = list(labels) if labels is not None else []
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
-    x = 0.0
+    cols = math.ceil(len(meshes) / rows)
+    row_h = max(np.ptp(np.asarray(V)[:, 2]) for V, _ in meshes) + 0.35
     bbmin, bbmax = np.full(3, np.inf), np.full(3, -np.inf)
+    x = 0.0
     for k, (V, F) in enumerate(meshes):
+        r, c = divmod(k, cols)
+        if c == 0:
+            x = 0.0
         V = np.asarray(V, dtype=np.float64)
-        w = V[:, 0].max() - V[:, 0].min()
-        offset = np.array([x - V[:, 0].min(), 0.0, 0.0])
-        Vs = V + offset
-        x += w + a.gap
+        w = np.ptp(V[:, 0])
+        Vs = V + np.array([x - V[:, 0].min(), 0.0, -r * row_h])
+        x += w + gap
         me = bpy.data.meshes.new(f"mesh{k}")
         me.from_pydata(Vs.tolist(), [], np.asarray(F).tolist())
         me.update()
-        for p in me.polygons:
-            p.use_smooth = True
+        me.polygons.foreach_set("use_smooth", [True] * len(me.polygons))
         ob = bpy.data.objects.new(f"mesh{k}", me)
         scene.collection.objects.link(ob)
         mat = bpy.data.materials.new(f"mat{k}")
-        mat.diffuse_color = (*[float(c) for c in colors[k]], 1.0)
+        mat.diffuse_color = (*[float(v) for v in colors[k]], 1.0)
         me.materials.append(mat)
         bbmin = np.minimum(bbmin, Vs.min(0))
         bbmax = np.maximum(bbmax, Vs.max(0))
@@ -78,26 +81,26 @@ def main() -> int:
             cu.size = 0.07
             cu.align_x = "CENTER"
             t = bpy.data.objects.new(f"label{k}", cu)
-            t.location = (float(Vs[:, 0].mean()), float(Vs[:, 1].min()) - 0.05, float(V[:, 2].min()) - 0.12)
+            t.location = (float(Vs[:, 0].mean()), float(Vs[:, 1].min()) - 0.05, float(Vs[:, 2].min()) - 0.12)
             t.rotation_euler = (math.pi / 2, 0, 0)
             tm = bpy.data.materials.new(f"tmat{k}")
             tm.diffuse_color = (0.1, 0.1, 0.1, 1.0)
             cu.materials.append(tm)
             scene.collection.objects.link(t)
-            bbmin[2] = min(bbmin[2], V[:, 2].min() - 0.16)
+            bbmin[2] = min(bbmin[2], Vs[:, 2].min() - 0.16)
     center = (bbmin + bbmax) / 2
     ext = bbmax - bbmin
-    W, H = (int(s) for s in a.size.split("x"))
+    W, H = size
     cam_data = bpy.data.cameras.new("cam")
     cam_data.type = "ORTHO"
     cam_data.ortho_scale = float(max(ext[0], ext[2] * W / H) * 1.08)
     cam = bpy.data.objects.new("cam", cam_data)
     scene.collection.objects.link(cam)
     dirs = {"front": (0.0, -1.0, 0.0), "side": (1.0, 0.0, 0.0), "three-quarter": (0.7, -0.7, 0.15)}
-    dv = Vector(dirs[a.view]).normalized()
+    dv = Vector(dirs[view]).normalized()
     cam.location = Vector(center.tolist()) + dv * 10.0
     cam.rotation_euler = (-dv).to_track_quat("-Z", "Y").to_euler()
-    if a.view == "side":
+    if view == "side":
         cam_data.ortho_scale = float(max(ext[1] + 0.3, ext[2] * W / H) * 1.08)
     scene.camera = cam
     scene.render.engine = "BLENDER_WORKBENCH"
@@ -107,12 +110,18 @@ def main() -> int:
     scene.display.shading.cavity_type = "WORLD"
     scene.render.resolution_x, scene.render.resolution_y = W, H
     scene.render.resolution_percentage = 100
-    scene.render.film_transparent = False
     scene.world = bpy.data.worlds.new("w")
     scene.render.image_settings.file_format = "PNG"
-    scene.render.filepath = a.out
+    scene.render.filepath = out
     bpy.ops.render.render(write_still=True)
-    print(f"wrote {a.out}")
+    print(f"wrote {out}")
+
+
+def main() -> int:
+    a = _args()
+    d = dict(np.load(a.inp, allow_pickle=False))
+    W, H = (int(s) for s in a.size.split("x"))
+    render(load_meshes(d), a.out, d.get("colors"), [str(s) for s in d.get("labels", [])], (W, H), a.view, a.gap, a.rows)
     return 0
 
 

@@ -61,6 +61,7 @@ class Bundle:
     path: str
     manifest: dict
     body: Body
+    networks_checked: bool = False
     _sessions: dict = field(default_factory=dict, repr=False)
 
     # manifest accessors -------------------------------------------------
@@ -203,14 +204,22 @@ def load_bundle(path: str | os.PathLike, check_networks: bool = True) -> Bundle:
         raise _err(path, f"condition joints {missing} are not joints of the body asset")
     bundle = Bundle(path=path, manifest=m, body=body)
     if check_networks:
-        nz, V, n_out = m["latent_size"], m["vertex_count"], len(m["outfits"])
-        n_pose = 9 * len(m["condition_joints"])
-        _check_io(path, "decoder.onnx", bundle.session("decoder"),
-                  [("z", [None, nz]), ("pose", [None, n_pose]), ("outfit", [None, n_out])],
-                  [("offsets", [None, V, 3])])
-        _check_io(path, "encoder.onnx", bundle.session("encoder"),
-                  [("offsets", [None, V, 3])], [("mean", [None, nz]), ("logvar", [None, nz])])
+        check_bundle_networks(bundle)
     return bundle
+
+
+def check_bundle_networks(bundle: Bundle) -> None:
+    """Open both ONNX files and check their input/output names, shapes and types against the
+    manifest. Raises :class:`BundleError` or :class:`RuntimeMissing`."""
+    m, path = bundle.manifest, bundle.path
+    nz, V, n_out = m["latent_size"], m["vertex_count"], len(m["outfits"])
+    n_pose = 9 * len(m["condition_joints"])
+    _check_io(path, "decoder.onnx", bundle.session("decoder"),
+              [("z", [None, nz]), ("pose", [None, n_pose]), ("outfit", [None, n_out])],
+              [("offsets", [None, V, 3])])
+    _check_io(path, "encoder.onnx", bundle.session("encoder"),
+              [("offsets", [None, V, 3])], [("mean", [None, nz]), ("logvar", [None, nz])])
+    bundle.networks_checked = True
 
 
 def write_manifest(path: str, manifest: dict) -> None:

@@ -1,0 +1,18 @@
+"""CAPE Clothing: generated, pose-dependent clothing for rigged human bodies.
+
+Blender extension entry point. The pure core (``core/``: bundles, body model, pose features,
+decoding) has no bpy; the Blender layer (``blender/``) holds properties, operators, panels,
+handlers and shape-key writing.
+"""
+
+
+def register():
+    from . import blender
+
+    blender.register()
+
+
+def unregister():
+    from . import blender
+
+    blender.unregister()

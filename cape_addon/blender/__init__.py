@@ -1,0 +1,20 @@
+"""The Blender layer: properties, preferences, operators, panels and the live-preview handler."""
+import bpy
+
+from . import handlers, operators, panels, prefs, props
+
+_CLASSES = props.classes + prefs.classes + operators.classes + panels.classes
+
+
+def register():
+    for cls in _CLASSES:
+        bpy.utils.register_class(cls)
+    props.register_pointers()
+    handlers.register()
+
+
+def unregister():
+    handlers.unregister()
+    props.unregister_pointers()
+    for cls in reversed(_CLASSES):
+        bpy.utils.unregister_class(cls)

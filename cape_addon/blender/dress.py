@@ -1,0 +1,464 @@
+"""Orchestration between Blender objects and the pure core: dressing, live preview, baking,
+encoding, clearing, adding the default body."""
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+
+import bpy
+import numpy as np
+
+from ..core.bonemap import auto_bone_map, required_joints
+from ..core.bundle import BundleError, RuntimeMissing
+from ..core.dressing import Dresser, DressError, frame_range, rest_pose_features
+from ..core.runtime import bundle_to_zup, encode, outfit_one_hot, sample_z
+from . import scene, state
+
+#: errors that operators turn into a status-bar report
+USER_ERRORS = (DressError, BundleError, RuntimeMissing, ValueError)
+
+_MUTED: set[int] = set()  # objects whose z is being rewritten (one decode per change)
+_SUSPENDED = [0]  # >0 while a bake drives frame changes: the live handler stands aside
+
+
+# ------------------------------------------------------------------ settings helpers
+def bone_map_dict(settings) -> dict[str, str]:
+    return {it.joint: it.bone for it in settings.bone_map if it.bone}
+
+
+def set_bone_map(settings, mapping: dict[str, str], joints: list[str]) -> None:
+    settings.bone_map.clear()
+    for j in joints:
+        it = settings.bone_map.add()
+        it.joint = j
+        it.bone = mapping.get(j, "")
+
+
+def detect_bone_map(obj, overwrite: bool = False) -> list[str]:
+    """Fill the object's bone map from bone names; returns the joints left unmapped."""
+    arm = scene.armature_of(obj)
+    bundle = state.bundle_for(obj, networks=False)
+    joints = required_joints(bundle.condition_joints)
+    current = {} if overwrite else bone_map_dict(obj.cape)
+    found = auto_bone_map([b.name for b in arm.data.bones], joints)
+    merged = {j: current.get(j) or found.get(j, "") for j in joints}
+    set_bone_map(obj.cape, merged, joints)
+    return [j for j in joints if not merged[j]]
+
+
+def z_vector(settings, latent_size: int) -> np.ndarray:
+    """The object's style code; (latent_size,) float32 (from the seed while z is unset)."""
+    if len(settings.z) != latent_size:
+        return sample_z(settings.seed, latent_size)
+    return np.array([it.value for it in settings.z], np.float32)
+
+
+def set_z(obj, values: np.ndarray) -> None:
+    """Write z without one decode per component (the caller refreshes once)."""
+    s = obj.cape
+    _MUTED.add(obj.as_pointer())
+    try:
+        while len(s.z) > len(values):
+            s.z.remove(len(s.z) - 1)
+        while len(s.z) < len(values):
+            s.z.add()
+        for it, v in zip(s.z, values):
+            it.value = float(v)
+    finally:
+        _MUTED.discard(obj.as_pointer())
+
+
+def settings_signature(obj, bundle) -> str:
+    s = obj.cape
+    d = {"bundle": bundle.path, "outfit": s.outfit, "z": [round(float(v), 6) for v in z_vector(s, bundle.latent_size)],
+         "strength": round(s.strength, 6), "bones": sorted(bone_map_dict(s).items())}
+    return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+# ------------------------------------------------------------------ the dresser
+def make_dresser(obj) -> tuple[Dresser, object]:
+    """Check everything needed to dress ``obj`` and build its :class:`Dresser`.
+
+    Raises a USER_ERRORS exception with the reason, having changed nothing. An empty bone map
+    is detected from bone names and stored only once dressing is possible."""
+    arm = scene.armature_of(obj)
+    bundle = state.bundle_for(obj)
+    joints = required_joints(bundle.condition_joints)
+    mapping = bone_map_dict(obj.cape)
+    detected = not obj.cape.bone_map
+    if detected:
+        mapping = auto_bone_map([b.name for b in arm.data.bones], joints)
+    d = Dresser(bundle, scene.rest_coords(obj), scene.triangles(obj.data), mapping,
+                scene.bone_rest(arm), scene.arm_to_mesh(obj, arm), threads=state.threads())
+    if detected:
+        set_bone_map(obj.cape, mapping, joints)
+    return d, arm
+
+
+def outfit_vector(obj, bundle) -> np.ndarray:
+    name = obj.cape.outfit
+    if name not in bundle.outfits:
+        raise DressError(f"outfit {name!r} is not one of the bundle's outfits {bundle.outfits}")
+    return outfit_one_hot(bundle, name)
+
+
+def decode_frames(obj, dresser, posed: np.ndarray, progress=None) -> np.ndarray:
+    """(B, J, 4, 4) posed bone matrices → (B, V, 3) absolute shape-key coordinates."""
+    s = obj.cape
+    bundle = dresser.bundle
+    feats = dresser.pose_features(posed)
+    off = dresser.offsets(z_vector(s, bundle.latent_size), outfit_vector(obj, bundle), feats, s.strength, progress)
+    return dresser.rest_vertices.astype(np.float32)[None] + off
+
+
+def current_pose(dresser, arm, depsgraph=None) -> np.ndarray:
+    dg = depsgraph or bpy.context.evaluated_depsgraph_get()
+    names = [dresser.bone_map[j] for j in dresser.joints]
+    return scene.posed_bones(arm.evaluated_get(dg), names)[None]
+
+
+# ------------------------------------------------------------------ preview
+def has_preview(obj) -> bool:
+    keys = obj.data.shape_keys
+    return keys is not None and scene.PREVIEW_KEY in keys.key_blocks
+
+
+def dress(obj, depsgraph=None) -> Dresser:
+    """Write the preview shape key for the current pose (creating Basis and key if needed).
+    Validates first: on error nothing is changed."""
+    d, arm = make_dresser(obj)
+    coords = decode_frames(obj, d, current_pose(d, arm, depsgraph))
+    if len(obj.cape.z) != d.bundle.latent_size:
+        set_z(obj, sample_z(obj.cape.seed, d.bundle.latent_size))
+    scene.ensure_basis(obj, obj.cape)
+    scene.write_key(obj, scene.PREVIEW_KEY, coords)
+    mute_bake(obj, True)
+    obj.cape.status = ""
+    set_live(obj, True)
+    return d
+
+
+def refresh_preview(obj, depsgraph=None) -> None:
+    """Re-decode the preview key if the object has one (one decode)."""
+    if not has_preview(obj):
+        return
+    try:
+        d, arm = make_dresser(obj)
+        coords = decode_frames(obj, d, current_pose(d, arm, depsgraph))
+        scene.write_key(obj, scene.PREVIEW_KEY, coords)
+        obj.cape.status = ""
+    except USER_ERRORS as exc:
+        if obj.cape.status != str(exc):
+            obj.cape.status = str(exc)
+            print(f"CAPE: {obj.name}: {exc}")
+
+
+def mute_bake(obj, mute: bool) -> None:
+    keys = obj.data.shape_keys
+    if keys is None:
+        return
+    for kb in keys.key_blocks:
+        if kb.name.startswith(scene.BAKE_PREFIX):
+            kb.mute = mute
+
+
+def remove_preview(obj) -> None:
+    if has_preview(obj):
+        scene.remove_keys(obj, obj.cape, [scene.PREVIEW_KEY])
+    mute_bake(obj, False)
+
+
+def on_setting_changed(obj) -> None:
+    if obj.as_pointer() in _MUTED:
+        return
+    refresh_preview(obj)
+
+
+def on_seed_changed(obj) -> None:
+    try:
+        latent = state.bundle_for(obj, networks=False).latent_size
+    except USER_ERRORS:
+        return
+    set_z(obj, sample_z(obj.cape.seed, latent))
+    refresh_preview(obj)
+
+
+def on_live_changed(obj) -> None:
+    """Live on: dress now and follow frame changes (bake keys muted meanwhile). Live off:
+    remove the preview key (the bake, if any, shows again)."""
+    if obj.as_pointer() in _MUTED:
+        return
+    if obj.cape.live:
+        try:
+            dress(obj)
+        except USER_ERRORS as exc:
+            obj.cape.status = str(exc)
+            print(f"CAPE: {obj.name}: {exc}")
+            set_live(obj, False)
+    else:
+        remove_preview(obj)
+
+
+def set_live(obj, value: bool) -> None:
+    """Set the live flag without running its update (the caller has done the work)."""
+    _MUTED.add(obj.as_pointer())
+    try:
+        obj.cape.live = value
+    finally:
+        _MUTED.discard(obj.as_pointer())
+
+
+def frame_changed(scn, depsgraph) -> None:
+    """frame_change_post: re-dress every live object of the scene for its new pose."""
+    if _SUSPENDED[0]:
+        return
+    for obj in scn.objects:
+        if obj.type == "MESH" and obj.cape.live and has_preview(obj):
+            refresh_preview(obj, depsgraph)
+
+
+# ------------------------------------------------------------------ bake
+class BakeJob:
+    """Bake a frame range to one shape key per frame, in steps (so a modal operator can show
+    progress and cancel). Nothing is written before the last step; :meth:`cancel` (or any error)
+    leaves the object and the current frame exactly as they were.
+
+    Phases: ``pose`` (frame by frame: set the frame, read the mapped bones), ``decode``
+    (batched), ``write`` (shape keys and keyframes, at once). ``timings`` holds seconds per phase.
+    """
+
+    def __init__(self, context, obj, start: int, end: int):
+        self.scene = context.scene
+        self.obj = obj
+        self.frames = frame_range(start, end)
+        self.dresser, self.arm = make_dresser(obj)
+        outfit_vector(obj, self.dresser.bundle)  # fail now, not after posing every frame
+        self.names = [self.dresser.bone_map[j] for j in self.dresser.joints]
+        self.frame0 = (self.scene.frame_current, self.scene.frame_subframe)
+        self.posed = np.empty((len(self.frames), len(self.names), 4, 4))
+        self.coords = None
+        self.i = 0
+        self.phase = "pose"
+        self.timings = {"pose": 0.0, "decode": 0.0, "write": 0.0}
+        self.done = False
+        _SUSPENDED[0] += 1
+        self._released = False
+
+    @property
+    def progress(self) -> float:
+        n = len(self.frames)
+        if self.phase == "pose":
+            return 0.45 * self.i / n
+        if self.phase == "decode":
+            return 0.45 + 0.5 * self.i / n
+        return 0.95 if not self.done else 1.0
+
+    def _release(self):
+        if not self._released:
+            self._released = True
+            _SUSPENDED[0] -= 1
+            self.scene.frame_set(self.frame0[0], subframe=self.frame0[1])
+
+    def step(self, budget_s: float = 0.1) -> bool:
+        """Work for about ``budget_s`` seconds; returns True when the bake is complete."""
+        t0 = time.perf_counter()
+        try:
+            if self.phase == "pose":
+                while self.i < len(self.frames):  # at least one frame per step
+                    self.scene.frame_set(self.frames[self.i])
+                    dg = bpy.context.evaluated_depsgraph_get()
+                    self.posed[self.i] = scene.posed_bones(self.arm.evaluated_get(dg), self.names)
+                    self.i += 1
+                    if time.perf_counter() - t0 >= budget_s:
+                        break
+                self.timings["pose"] += time.perf_counter() - t0
+                if self.i == len(self.frames):
+                    self.phase, self.i = "decode", 0
+                    self.coords = np.empty((len(self.frames), self.dresser.bundle.vertex_count, 3), np.float32)
+            elif self.phase == "decode":
+                B = self.dresser.decoder.max_batch
+                while self.i < len(self.frames):  # at least one batch per step
+                    e = min(len(self.frames), self.i + B)
+                    self.coords[self.i:e] = decode_frames(self.obj, self.dresser, self.posed[self.i:e])
+                    self.i = e
+                    if time.perf_counter() - t0 >= budget_s:
+                        break
+                self.timings["decode"] += time.perf_counter() - t0
+                if self.i == len(self.frames):
+                    self.phase = "write"
+            elif self.phase == "write":
+                self._release()
+                self._write()
+                self.timings["write"] += time.perf_counter() - t0
+                self.done = True
+        except BaseException:
+            self._release()
+            raise
+        return self.done
+
+    def _write(self):
+        obj, s = self.obj, self.obj.cape
+        # replace the previous bake and the preview; then the new keys
+        set_live(obj, False)
+        scene.remove_keys(obj, s, scene.our_keys(obj))
+        scene.ensure_basis(obj, s)
+        scene.key_per_frame(obj, s, self.frames, self.coords)
+        s.baked, s.baked_start, s.baked_end = True, self.frames[0], self.frames[-1]
+        s.baked_settings = settings_signature(obj, self.dresser.bundle)
+        if len(s.z) != self.dresser.bundle.latent_size:
+            set_z(obj, z_vector(s, self.dresser.bundle.latent_size))
+
+    def cancel(self):
+        self._release()
+
+    def run(self, report=None) -> dict:
+        """Run to completion (scripts, background mode); ``report(fraction, phase)`` per step."""
+        while not self.step(0.5):
+            if report is not None:
+                report(self.progress, self.phase)
+        if report is not None:
+            report(1.0, "done")
+        return self.timings
+
+
+def bake(context, obj, start: int, end: int, report=None) -> dict:
+    return BakeJob(context, obj, start, end).run(report)
+
+
+# ------------------------------------------------------------------ clear / encode
+def clear(obj) -> None:
+    """Remove every shape key, keyframe and setting-driven effect the extension made."""
+    s = obj.cape
+    set_live(obj, False)
+    scene.remove_keys(obj, s, scene.our_keys(obj))
+    s.baked, s.baked_start, s.baked_end, s.baked_settings, s.status = False, 0, -1, "", ""
+
+
+def encode_from(obj, src) -> tuple[np.ndarray, float]:
+    """Set z (and strength) so the decoder reproduces the garment of ``src`` (same topology,
+    rest pose). Returns (z, strength)."""
+    if src is None or src.type != "MESH":
+        raise DressError("pick a source mesh (a clothed registration in the rest pose)")
+    if src == obj:
+        raise DressError("the source must be another mesh than the dressed body")
+    d, _ = make_dresser(obj)
+    if len(src.data.vertices) != d.bundle.vertex_count:
+        raise DressError(f"source {src.name} has {len(src.data.vertices)} vertices, the bundle needs {d.bundle.vertex_count}")
+    tri = scene.triangles(src.data)
+    if tri is None or not np.array_equal(tri, scene.triangles(obj.data)):
+        raise DressError(f"source {src.name} does not have the body's triangle list (topology)")
+    disp_mesh = scene.rest_coords(src).astype(np.float64) - d.rest_vertices
+    disp = d.to_bundle(disp_mesh)[None].astype(np.float32)
+    mean, _ = encode(d.bundle, disp, threads=state.threads())
+    z = mean[0]
+    onehot = outfit_vector(obj, d.bundle)
+    rec = d.decoder.decode(z, rest_pose_features(len(d.bundle.condition_joints)), onehot)[0]
+    denom = float((rec * rec).sum())
+    strength = float(np.clip((rec * disp[0]).sum() / denom, 0.0, 10.0)) if denom > 0 else 1.0
+    set_z(obj, z)
+    _MUTED.add(obj.as_pointer())
+    try:
+        obj.cape.strength = strength
+    finally:
+        _MUTED.discard(obj.as_pointer())
+    refresh_preview(obj)
+    return z, strength
+
+
+# ------------------------------------------------------------------ add body
+def _bone_tail(j, joints, parents, names):
+    children = [c for c in range(len(joints)) if parents[c] == j]
+    head = joints[j]
+    if children:
+        # the child on the body's midline above (spine), else the only/first one (limbs)
+        c = min(children, key=lambda c: (abs(joints[c][0]) > 1e-3, -joints[c][2] + head[2] if abs(joints[c][0]) < 1e-3 else 0))
+        tail = joints[c]
+    else:
+        p = parents[j]
+        d = head - joints[p]
+        tail = head + d / max(np.linalg.norm(d), 1e-6) * max(0.5 * np.linalg.norm(d), 0.05)
+    if np.linalg.norm(tail - head) < 0.01:
+        tail = head + np.array([0.0, 0.0, 0.05])
+    return tail
+
+
+def add_body(context, bundle):
+    """Create the bundle's body: an armature (one bone per joint, rest = the body's T-pose) and
+    the skinned mesh parented to it with an Armature modifier. Returns (mesh_obj, arm_obj)."""
+    body = bundle.body
+    unit = context.scene.unit_settings.scale_length or 1.0
+    C = bundle_to_zup(bundle) / unit  # bundle frame, metres → Blender frame, scene units
+    V = body.vertices @ C.T
+    J = body.joints @ C.T
+    coll = context.collection or context.scene.collection
+    arm_data = bpy.data.armatures.new("CAPE Armature")
+    arm = bpy.data.objects.new("CAPE Armature", arm_data)
+    arm.location = context.scene.cursor.location
+    coll.objects.link(arm)
+    view_layer = context.view_layer
+    for o in view_layer.objects:
+        o.select_set(False)
+    view_layer.objects.active = arm
+    arm.select_set(True)
+    bpy.ops.object.mode_set(mode="EDIT")
+    ebs = []
+    for j, name in enumerate(body.joint_names):
+        eb = arm_data.edit_bones.new(name)
+        eb.head = J[j]
+        eb.tail = _bone_tail(j, J, body.parents, body.joint_names)
+        ebs.append(eb)
+    for j, p in enumerate(body.parents):
+        if p >= 0:
+            ebs[j].parent = ebs[p]
+    bpy.ops.object.mode_set(mode="OBJECT")
+    me = bpy.data.meshes.new("CAPE Body")
+    me.from_pydata(V.tolist(), [], body.faces.tolist())
+    me.polygons.foreach_set("use_smooth", np.ones(len(me.polygons), bool))
+    me.update()
+    obj = bpy.data.objects.new("CAPE Body", me)
+    coll.objects.link(obj)
+    obj.parent = arm
+    W = body.weights
+    for j, name in enumerate(body.joint_names):
+        vg = obj.vertex_groups.new(name=name)
+        idx = np.flatnonzero(W[:, j] > 1e-6)
+        for i in idx:
+            vg.add([int(i)], float(W[i, j]), "REPLACE")
+    mod = obj.modifiers.new("Armature", "ARMATURE")
+    mod.object = arm
+    mod.use_vertex_groups = True
+    set_bone_map(obj.cape, {j: j for j in required_joints(bundle.condition_joints)}, required_joints(bundle.condition_joints))
+    set_z(obj, sample_z(obj.cape.seed, bundle.latent_size))
+    arm.select_set(False)
+    obj.select_set(True)
+    view_layer.objects.active = obj
+    return obj, arm
+
+
+# ------------------------------------------------------------------ alembic
+def export_alembic(context, obj, filepath: str) -> tuple[int, int]:
+    """Write the dressed object over its baked range to an Alembic file."""
+    s = obj.cape
+    if not s.baked:
+        raise DressError(f"{obj.name} has no bake: bake a frame range first")
+    if not filepath:
+        raise DressError("choose an Alembic file path")
+    path = bpy.path.abspath(filepath)
+    view_layer = context.view_layer
+    selected = [o for o in view_layer.objects if o.select_get()]
+    active = view_layer.objects.active
+    try:
+        for o in selected:
+            o.select_set(False)
+        obj.select_set(True)
+        view_layer.objects.active = obj
+        bpy.ops.wm.alembic_export(filepath=path, start=s.baked_start, end=s.baked_end, selected=True, flatten=False, uvs=True, normals=True,
+                                  face_sets=False, apply_subdiv=False, export_hair=False, export_particles=False,
+                                  as_background_job=False, evaluation_mode="RENDER")
+    finally:
+        obj.select_set(False)
+        for o in selected:
+            o.select_set(True)
+        view_layer.objects.active = active
+    return s.baked_start, s.baked_end

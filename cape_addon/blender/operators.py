@@ -1,0 +1,278 @@
+"""Operators: each polls, gathers settings, calls the core via :mod:`.dress`, and reports."""
+from __future__ import annotations
+
+import random
+
+import bpy
+from bpy.props import IntProperty, StringProperty
+
+from . import dress, scene, state
+
+
+def _mesh(context):
+    obj = context.object
+    return obj if obj is not None and obj.type == "MESH" else None
+
+
+def _report_error(op, exc) -> set:
+    op.report({"ERROR"}, str(exc))
+    return {"CANCELLED"}
+
+
+class CAPE_OT_add_body(bpy.types.Operator):
+    """Add the model bundle's body: a T-pose armature and the skinned mesh, ready to pose"""
+    bl_idname = "cape.add_body"
+    bl_label = "Add Body"
+    bl_options = {"REGISTER", "UNDO"}
+
+    bundle_path: StringProperty(name="Bundle", default="", subtype="DIR_PATH",
+                                description="Bundle whose body to add (default: the preferences' bundle)")
+
+    @classmethod
+    def poll(cls, context):
+        return context.mode == "OBJECT"
+
+    def execute(self, context):
+        try:
+            path = bpy.path.abspath(self.bundle_path) if self.bundle_path else state.bundle_dir_for(None)
+            bundle = state.get_bundle(path, networks=False)
+            obj, arm = dress.add_body(context, bundle)
+            if self.bundle_path:
+                obj.cape.bundle_path = path
+        except dress.USER_ERRORS as exc:
+            return _report_error(self, exc)
+        self.report({"INFO"}, f"Added {obj.name} rigged to {arm.name} ({bundle.name})")
+        return {"FINISHED"}
+
+
+class CAPE_OT_detect_bones(bpy.types.Operator):
+    """Fill the bone map from the armature's bone names (SMPL-style names)"""
+    bl_idname = "cape.detect_bones"
+    bl_label = "Detect Bones"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return _mesh(context) is not None
+
+    def execute(self, context):
+        try:
+            missing = dress.detect_bone_map(_mesh(context), overwrite=True)
+        except dress.USER_ERRORS as exc:
+            return _report_error(self, exc)
+        if missing:
+            self.report({"WARNING"}, f"No bone found for {', '.join(missing)}: pick them in the bone map")
+        else:
+            self.report({"INFO"}, "All joints mapped")
+        return {"FINISHED"}
+
+
+class CAPE_OT_dress(bpy.types.Operator):
+    """Dress the mesh: a preview shape key for the current pose, updated live on frame changes"""
+    bl_idname = "cape.dress"
+    bl_label = "Dress"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return _mesh(context) is not None and context.mode == "OBJECT"
+
+    def execute(self, context):
+        obj = _mesh(context)
+        try:
+            d = dress.dress(obj)
+        except dress.USER_ERRORS as exc:
+            return _report_error(self, exc)
+        note = "" if d.bundle.trained else " (placeholder bundle: untrained network)"
+        self.report({"INFO"}, f"Dressed {obj.name} with {d.bundle.name}{note}")
+        return {"FINISHED"}
+
+
+class CAPE_OT_resample(bpy.types.Operator):
+    """New style: pick a new seed and draw z ~ N(0, I) from it"""
+    bl_idname = "cape.resample"
+    bl_label = "Resample"
+    bl_options = {"REGISTER", "UNDO"}
+
+    seed: IntProperty(name="Seed", default=-1, min=-1, description="Seed to use (-1: a new random one)")
+
+    @classmethod
+    def poll(cls, context):
+        return _mesh(context) is not None
+
+    def execute(self, context):
+        obj = _mesh(context)
+        seed = self.seed if self.seed >= 0 else random.SystemRandom().randrange(0, 2**31 - 1)
+        obj.cape.seed = seed  # its update draws z and refreshes the preview once
+        if obj.cape.status:
+            self.report({"WARNING"}, obj.cape.status)
+        return {"FINISHED"}
+
+
+class CAPE_OT_bake(bpy.types.Operator):
+    """Bake the frame range to one shape key per frame (Esc cancels and changes nothing)"""
+    bl_idname = "cape.bake"
+    bl_label = "Bake"
+    bl_options = {"REGISTER", "UNDO"}
+
+    frame_start: IntProperty(name="Start", default=-(2**31))
+    frame_end: IntProperty(name="End", default=-(2**31))
+
+    _job = None
+    _timer = None
+
+    @classmethod
+    def poll(cls, context):
+        return _mesh(context) is not None and context.mode == "OBJECT"
+
+    def _range(self, obj):
+        s = obj.cape
+        a = self.frame_start if self.frame_start != -(2**31) else s.bake_start
+        b = self.frame_end if self.frame_end != -(2**31) else s.bake_end
+        return a, b
+
+    def _start(self, context):
+        obj = _mesh(context)
+        self._job = dress.BakeJob(context, obj, *self._range(obj))
+
+    def execute(self, context):
+        try:
+            self._start(context)
+            job = self._job
+            wm = context.window_manager
+            wm.progress_begin(0, 100)
+            last = [-1]
+
+            def report(frac, phase):
+                wm.progress_update(int(frac * 100))
+                pct = int(frac * 100) // 10 * 10
+                if bpy.app.background and pct != last[0]:
+                    last[0] = pct
+                    print(f"CAPE bake {job.obj.name}: {pct:3d}% ({phase})", flush=True)
+            try:
+                job.run(report)
+            finally:
+                wm.progress_end()
+        except dress.USER_ERRORS as exc:
+            return _report_error(self, exc)
+        self._finished()
+        return {"FINISHED"}
+
+    def _finished(self):
+        j = self._job
+        t = j.timings
+        self.report({"INFO"}, f"Baked frames {j.frames[0]}–{j.frames[-1]} of {j.obj.name} "
+                              f"(poses {t['pose']:.1f} s, decoding {t['decode']:.1f} s, keys {t['write']:.1f} s)")
+
+    def invoke(self, context, event):
+        try:
+            self._start(context)
+        except dress.USER_ERRORS as exc:
+            return _report_error(self, exc)
+        wm = context.window_manager
+        wm.progress_begin(0, 100)
+        self._timer = wm.event_timer_add(0.01, window=context.window)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        wm = context.window_manager
+        if event.type == "ESC":
+            self._job.cancel()
+            self._end(context)
+            self.report({"WARNING"}, "Bake cancelled: nothing was changed")
+            return {"CANCELLED"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        try:
+            done = self._job.step(0.1)
+        except dress.USER_ERRORS as exc:
+            self._end(context)
+            return _report_error(self, exc)
+        wm.progress_update(int(self._job.progress * 100))
+        if context.area:
+            context.area.header_text_set(f"CAPE bake: {int(self._job.progress * 100)}% ({self._job.phase}), Esc to cancel")
+        if done:
+            self._end(context)
+            self._finished()
+            return {"FINISHED"}
+        return {"RUNNING_MODAL"}
+
+    def _end(self, context):
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+        if context.area:
+            context.area.header_text_set(None)
+
+
+class CAPE_OT_encode(bpy.types.Operator):
+    """Set z and strength from a clothed mesh of the same topology in the rest pose (encoder)"""
+    bl_idname = "cape.encode"
+    bl_label = "Encode"
+    bl_options = {"REGISTER", "UNDO"}
+
+    source: StringProperty(name="Source", default="", description="Source object name (default: the panel's choice)")
+
+    @classmethod
+    def poll(cls, context):
+        return _mesh(context) is not None
+
+    def execute(self, context):
+        obj = _mesh(context)
+        src = bpy.data.objects.get(self.source) if self.source else obj.cape.encode_source
+        try:
+            z, strength = dress.encode_from(obj, src)
+        except dress.USER_ERRORS as exc:
+            return _report_error(self, exc)
+        self.report({"INFO"}, f"Encoded {src.name}: strength {strength:.2f}")
+        return {"FINISHED"}
+
+
+class CAPE_OT_clear(bpy.types.Operator):
+    """Remove every shape key and keyframe the extension made; the mesh is as before dressing"""
+    bl_idname = "cape.clear"
+    bl_label = "Clear"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return _mesh(context) is not None and context.mode == "OBJECT"
+
+    def execute(self, context):
+        obj = _mesh(context)
+        n = len(scene.our_keys(obj))
+        dress.clear(obj)
+        self.report({"INFO"}, f"Removed {n} CAPE shape keys from {obj.name}")
+        return {"FINISHED"}
+
+
+class CAPE_OT_export_alembic(bpy.types.Operator):
+    """Export the dressed object over its baked range to Alembic"""
+    bl_idname = "cape.export_alembic"
+    bl_label = "Export Alembic"
+    bl_options = {"REGISTER"}
+
+    filepath: StringProperty(name="File", subtype="FILE_PATH", default="", description="Default: the panel's path")
+
+    @classmethod
+    def poll(cls, context):
+        return _mesh(context) is not None and context.mode == "OBJECT"
+
+    def execute(self, context):
+        obj = _mesh(context)
+        path = self.filepath or obj.cape.alembic_path
+        try:
+            a, b = dress.export_alembic(context, obj, path)
+        except dress.USER_ERRORS as exc:
+            return _report_error(self, exc)
+        except RuntimeError as exc:  # the exporter's own errors (unwritable path, ...)
+            return _report_error(self, f"Alembic export failed: {exc}")
+        self.report({"INFO"}, f"Wrote {bpy.path.abspath(path)} (frames {a}–{b})")
+        return {"FINISHED"}
+
+
+classes = (CAPE_OT_add_body, CAPE_OT_detect_bones, CAPE_OT_dress, CAPE_OT_resample, CAPE_OT_bake,
+           CAPE_OT_encode, CAPE_OT_clear, CAPE_OT_export_alembic)

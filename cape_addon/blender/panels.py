@@ -1,0 +1,185 @@
+"""The N-panel (3D viewport sidebar, tab "CAPE"). Layout only."""
+import bpy
+
+from . import dress, scene, state
+
+
+class _Base:
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "CAPE"
+
+
+def _target(context):
+    obj = context.object
+    return obj if obj is not None and obj.type == "MESH" else None
+
+
+class CAPE_PT_main(_Base, bpy.types.Panel):
+    bl_idname = "CAPE_PT_main"
+    bl_label = "CAPE Clothing"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.operator("cape.add_body", icon="OUTLINER_OB_ARMATURE")
+        obj = _target(context)
+        box = layout.box()
+        if obj is None:
+            box.label(text="Select a rigged body mesh", icon="INFO")
+            return
+        box.label(text=f"Mesh: {obj.name}", icon="MESH_DATA")
+        try:
+            arm = scene.armature_of(obj)
+            box.label(text=f"Armature: {arm.name}", icon="ARMATURE_DATA")
+        except dress.USER_ERRORS as exc:
+            box.label(text=str(exc), icon="ERROR")
+        if obj.cape.status:
+            box.label(text=obj.cape.status, icon="ERROR")
+
+
+class CAPE_PT_model(_Base, bpy.types.Panel):
+    bl_idname = "CAPE_PT_model"
+    bl_label = "Model"
+    bl_parent_id = "CAPE_PT_main"
+
+    @classmethod
+    def poll(cls, context):
+        return _target(context) is not None
+
+    def draw(self, context):
+        obj = _target(context)
+        col = self.layout.column()
+        try:
+            b = state.bundle_for(obj)
+            col.label(text=f"Bundle: {b.name}", icon="FILE_3D")
+            col.label(text=f"{b.vertex_count} vertices, z {b.latent_size}, {len(b.outfits)} outfits")
+            if not b.trained:
+                col.label(text="Untrained placeholder network", icon="ERROR")
+        except dress.USER_ERRORS as exc:
+            col.label(text=str(exc), icon="ERROR")
+        col.prop(obj.cape, "bundle_path")
+
+
+class CAPE_PT_bone_map(_Base, bpy.types.Panel):
+    bl_idname = "CAPE_PT_bone_map"
+    bl_label = "Bone Map"
+    bl_parent_id = "CAPE_PT_model"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        obj = _target(context)
+        layout = self.layout
+        layout.operator("cape.detect_bones", icon="BONE_DATA")
+        try:
+            arm = scene.armature_of(obj)
+        except dress.USER_ERRORS:
+            arm = None
+        col = layout.column(align=True)
+        for it in obj.cape.bone_map:
+            row = col.row(align=True)
+            row.label(text=it.joint)
+            if arm is not None:
+                row.prop_search(it, "bone", arm.data, "bones", text="")
+            else:
+                row.prop(it, "bone", text="")
+
+
+class CAPE_PT_clothing(_Base, bpy.types.Panel):
+    bl_idname = "CAPE_PT_clothing"
+    bl_label = "Clothing"
+    bl_parent_id = "CAPE_PT_main"
+
+    @classmethod
+    def poll(cls, context):
+        return _target(context) is not None
+
+    def draw(self, context):
+        s = _target(context).cape
+        col = self.layout.column()
+        col.prop(s, "outfit")
+        row = col.row(align=True)
+        row.prop(s, "seed")
+        row.operator("cape.resample", text="", icon="FILE_REFRESH")
+        col.prop(s, "strength", slider=True)
+        row = col.row(align=True)
+        row.operator("cape.dress", icon="MOD_CLOTH")
+        row.prop(s, "live", toggle=True, icon="PLAY")
+
+
+class CAPE_PT_advanced(_Base, bpy.types.Panel):
+    bl_idname = "CAPE_PT_advanced"
+    bl_label = "Advanced"
+    bl_parent_id = "CAPE_PT_clothing"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        s = _target(context).cape
+        col = self.layout.column(align=True)
+        if not s.z:
+            col.label(text="z is drawn from the seed when you dress")
+        for i, it in enumerate(s.z):
+            col.prop(it, "value", text=f"z[{i}]")
+
+
+class CAPE_PT_bake(_Base, bpy.types.Panel):
+    bl_idname = "CAPE_PT_bake"
+    bl_label = "Bake"
+    bl_parent_id = "CAPE_PT_main"
+
+    @classmethod
+    def poll(cls, context):
+        return _target(context) is not None
+
+    def draw(self, context):
+        obj = _target(context)
+        s = obj.cape
+        col = self.layout.column()
+        row = col.row(align=True)
+        row.prop(s, "bake_start")
+        row.prop(s, "bake_end")
+        col.operator("cape.bake", icon="RENDER_ANIMATION")
+        if s.baked:
+            col.label(text=f"Baked frames {s.baked_start}–{s.baked_end}", icon="CHECKMARK")
+            try:
+                if dress.settings_signature(obj, state.bundle_for(obj, networks=False)) != s.baked_settings:
+                    col.label(text="Settings changed since the bake: re-bake", icon="ERROR")
+            except dress.USER_ERRORS:
+                pass
+        col.separator()
+        col.prop(s, "alembic_path")
+        col.operator("cape.export_alembic", icon="EXPORT")
+
+
+class CAPE_PT_encode(_Base, bpy.types.Panel):
+    bl_idname = "CAPE_PT_encode"
+    bl_label = "Encode"
+    bl_parent_id = "CAPE_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    @classmethod
+    def poll(cls, context):
+        return _target(context) is not None
+
+    def draw(self, context):
+        s = _target(context).cape
+        col = self.layout.column()
+        col.prop(s, "encode_source")
+        col.operator("cape.encode", icon="IMPORT")
+
+
+class CAPE_PT_clear(_Base, bpy.types.Panel):
+    bl_idname = "CAPE_PT_clear"
+    bl_label = "Clear"
+    bl_parent_id = "CAPE_PT_main"
+    bl_options = {"HIDE_HEADER"}
+
+    @classmethod
+    def poll(cls, context):
+        return _target(context) is not None
+
+    def draw(self, context):
+        self.layout.operator("cape.clear", icon="TRASH")
+
+
+classes = (CAPE_PT_main, CAPE_PT_model, CAPE_PT_bone_map, CAPE_PT_clothing, CAPE_PT_advanced, CAPE_PT_bake,
+           CAPE_PT_encode, CAPE_PT_clear)

@@ -1,0 +1,99 @@
+"""Settings stored on each dressed object (``Object.cape``); saved with the .blend file."""
+import bpy
+from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
+                       StringProperty)
+
+from . import state
+
+_ENUM_ITEMS: dict = {}  # keep enum item lists alive (Blender reads them after the callback returns)
+
+
+def _outfit_items(self, context):
+    try:
+        names = state.bundle_for(self.id_data, networks=False).outfits
+    except Exception:
+        names = []
+    key = tuple(names)
+    if key not in _ENUM_ITEMS:
+        _ENUM_ITEMS[key] = [(n, n, f"Outfit type '{n}' (one-hot index {i})", i) for i, n in enumerate(names)] or [
+            ("NONE", "(no valid bundle)", "The model bundle could not be loaded", 0)]
+    return _ENUM_ITEMS[key]
+
+
+def _changed(self, context):
+    from . import dress
+
+    dress.on_setting_changed(self.id_data)
+
+
+def _seed_changed(self, context):
+    from . import dress
+
+    dress.on_seed_changed(self.id_data)
+
+
+def _z_changed(self, context):
+    from . import dress
+
+    dress.on_setting_changed(self.id_data)
+
+
+def _live_changed(self, context):
+    from . import dress
+
+    dress.on_live_changed(self.id_data)
+
+
+def _is_mesh(self, obj):
+    return obj.type == "MESH" and obj != self.id_data
+
+
+class CAPE_BoneMapItem(bpy.types.PropertyGroup):
+    joint: StringProperty(name="Joint", description="SMPL joint of the bundle")
+    bone: StringProperty(name="Bone", description="Armature bone that drives this joint")
+
+
+class CAPE_ZValue(bpy.types.PropertyGroup):
+    value: FloatProperty(name="z", default=0.0, soft_min=-3.0, soft_max=3.0, update=_z_changed,
+                         description="One component of the style code z (a sample of N(0, 1))")
+
+
+class CAPE_ObjectSettings(bpy.types.PropertyGroup):
+    bundle_path: StringProperty(
+        name="Bundle Override", subtype="DIR_PATH", default="",
+        description="Model bundle for this object only; empty uses the add-on preferences' bundle")
+    bone_map: CollectionProperty(type=CAPE_BoneMapItem)
+    outfit: EnumProperty(name="Outfit", items=_outfit_items, update=_changed,
+                         description="Outfit type: upper garment sleeves, then lower garment legs")
+    seed: IntProperty(name="Style Seed", default=0, min=0, update=_seed_changed,
+                      description="Seed of the style code z ~ N(0, I); the same seed always gives the same clothing")
+    z: CollectionProperty(type=CAPE_ZValue)
+    strength: FloatProperty(name="Strength", default=1.0, min=0.0, soft_max=2.0, update=_changed,
+                            description="Scale of the clothing displacements (1: as generated)")
+    live: BoolProperty(name="Live Preview", default=False, update=_live_changed,
+                       description="Re-dress the preview shape key for the pose of every frame you go to")
+    bake_start: IntProperty(name="Start", default=1, description="First frame to bake")
+    bake_end: IntProperty(name="End", default=24, description="Last frame to bake")
+    # bookkeeping of what the extension made (Clear undoes exactly this)
+    baked: BoolProperty(default=False)
+    baked_start: IntProperty(default=0)
+    baked_end: IntProperty(default=-1)
+    baked_settings: StringProperty(default="")
+    created_basis: BoolProperty(default=False)
+    created_action: StringProperty(default="")
+    encode_source: PointerProperty(type=bpy.types.Object, poll=_is_mesh, name="Source",
+                                   description="Clothed mesh of the same topology, in the rest pose")
+    alembic_path: StringProperty(name="File", subtype="FILE_PATH", default="//cape_dressed.abc",
+                                 description="Alembic file to write")
+    status: StringProperty(default="", description="Last problem seen by the live preview")
+
+
+classes = (CAPE_BoneMapItem, CAPE_ZValue, CAPE_ObjectSettings)
+
+
+def register_pointers():
+    bpy.types.Object.cape = PointerProperty(type=CAPE_ObjectSettings)
+
+
+def unregister_pointers():
+    del bpy.types.Object.cape

@@ -1,0 +1,165 @@
+"""Reading and writing Blender data as numpy arrays (meshes, bones, shape keys, keyframes)."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..core.dressing import DressError
+from . import compat
+
+PREVIEW_KEY = "CAPE_preview"
+BAKE_PREFIX = "CAPE_bake_"
+BASIS_NAME = "Basis"
+
+
+def armature_of(obj):
+    """The armature object of the mesh's first Armature modifier, or raise DressError."""
+    if obj is None or obj.type != "MESH":
+        raise DressError("select a mesh object (the body to dress)")
+    for mod in obj.modifiers:
+        if mod.type == "ARMATURE":
+            if mod.object is None or mod.object.type != "ARMATURE":
+                raise DressError(f"the Armature modifier '{mod.name}' of {obj.name} has no armature object")
+            return mod.object
+    raise DressError(f"{obj.name} has no Armature modifier: rig it to an armature first (or use Add Body)")
+
+
+def triangles(mesh) -> np.ndarray | None:
+    """(F, 3) int64 triangle list in polygon order, or None if some face is not a triangle."""
+    n = len(mesh.polygons)
+    sizes = np.empty(n, np.int32)
+    mesh.polygons.foreach_get("loop_total", sizes)
+    if n == 0 or (sizes != 3).any():
+        return None
+    loops = np.empty(len(mesh.loops), np.int32)
+    mesh.loops.foreach_get("vertex_index", loops)
+    return loops.reshape(-1, 3).astype(np.int64)
+
+
+def vertex_coords(mesh) -> np.ndarray:
+    co = np.empty(len(mesh.vertices) * 3, np.float32)
+    mesh.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3)
+
+
+def key_coords(kb) -> np.ndarray:
+    co = np.empty(len(kb.data) * 3, np.float32)
+    kb.data.foreach_get("co", co)
+    return co.reshape(-1, 3)
+
+
+def rest_coords(obj) -> np.ndarray:
+    """(V, 3) float32 rest coordinates: the reference (Basis) shape key, else the vertices."""
+    keys = obj.data.shape_keys
+    if keys is not None and len(keys.key_blocks):
+        return key_coords(keys.reference_key)
+    return vertex_coords(obj.data)
+
+
+def bone_rest(arm) -> dict[str, np.ndarray]:
+    return {b.name: np.array(b.matrix_local, dtype=np.float64) for b in arm.data.bones}
+
+
+def posed_bones(arm_eval, names: list[str]) -> np.ndarray:
+    """(J, 4, 4) armature-space pose matrices of the named bones (evaluated armature)."""
+    pb = arm_eval.pose.bones
+    return np.stack([np.array(pb[n].matrix, dtype=np.float64) for n in names])
+
+
+def arm_to_mesh(obj, arm) -> np.ndarray:
+    return np.array(obj.matrix_world.inverted_safe() @ arm.matrix_world, dtype=np.float64)
+
+
+def ensure_basis(obj, settings):
+    """Give the mesh a Basis shape key if it has none (remembered, so Clear removes it)."""
+    if obj.data.shape_keys is None or len(obj.data.shape_keys.key_blocks) == 0:
+        obj.shape_key_add(name=BASIS_NAME, from_mix=False)
+        settings.created_basis = True
+    return obj.data.shape_keys.reference_key
+
+
+def write_key(obj, name: str, coords: np.ndarray, value: float = 1.0):
+    """Create or overwrite the shape key ``name`` with absolute coordinates (V, 3)."""
+    kbs = obj.data.shape_keys.key_blocks
+    kb = kbs.get(name)
+    if kb is None:
+        kb = obj.shape_key_add(name=name, from_mix=False)
+        kb.relative_key = obj.data.shape_keys.reference_key
+    kb.data.foreach_set("co", np.ascontiguousarray(coords, dtype=np.float32).ravel())
+    kb.value = value
+    obj.data.update()
+    return kb
+
+
+def our_keys(obj, include_preview: bool = True) -> list[str]:
+    keys = obj.data.shape_keys
+    if keys is None:
+        return []
+    return [kb.name for kb in keys.key_blocks
+            if kb.name.startswith(BAKE_PREFIX) or (include_preview and kb.name == PREVIEW_KEY)]
+
+
+def _fcurve_key_name(fc) -> str | None:
+    p = fc.data_path
+    if p.startswith('key_blocks["') and p.endswith('"].value'):
+        return p[len('key_blocks["'):-len('"].value')]
+    return None
+
+
+def remove_keys(obj, settings, names: list[str]) -> None:
+    """Remove shape keys and their F-curves; then the Basis and action if the extension made
+    them and nothing else uses them."""
+    import bpy
+
+    keys = obj.data.shape_keys
+    if keys is None:
+        return
+    names = set(names)
+    fcurves, action, _ = compat.key_fcurves(keys)
+    if fcurves is not None:
+        for fc in [fc for fc in fcurves if _fcurve_key_name(fc) in names]:
+            fcurves.remove(fc)
+    for name in names:
+        kb = keys.key_blocks.get(name)
+        if kb is not None:
+            obj.shape_key_remove(kb)
+    if settings.created_action:
+        act = bpy.data.actions.get(settings.created_action)
+        if act is not None and compat.action_is_empty(act):
+            if keys.animation_data is not None and keys.animation_data.action == act:
+                keys.animation_data.action = None
+            bpy.data.actions.remove(act)
+            settings.created_action = ""
+        elif act is None:
+            settings.created_action = ""
+    if keys.animation_data is not None and keys.animation_data.action is None and not keys.animation_data.drivers:
+        keys.animation_data_clear()
+    if settings.created_basis and len(keys.key_blocks) == 1:
+        obj.shape_key_remove(keys.key_blocks[0])
+        settings.created_basis = False
+    obj.data.update()
+
+
+def key_per_frame(obj, settings, frames: list[int], coords: np.ndarray) -> None:
+    """One shape key per frame, keyed (constant interpolation) so that exactly one is at 1 on
+    each frame of the range and all are at 0 outside it."""
+    import bpy
+
+    keys = obj.data.shape_keys
+    names = [f"{BAKE_PREFIX}{f}" for f in frames]
+    for name, co in zip(names, coords):
+        kb = obj.shape_key_add(name=name, from_mix=False)
+        kb.relative_key = keys.reference_key
+        kb.data.foreach_set("co", np.ascontiguousarray(co, dtype=np.float32).ravel())
+        kb.value = 0.0
+    fcurves, action, created = compat.key_fcurves(keys, create=True)
+    if created:
+        settings.created_action = action.name
+    constant = bpy.types.Keyframe.bl_rna.properties["interpolation"].enum_items["CONSTANT"].value
+    for name, f in zip(names, frames):
+        fc = fcurves.new(data_path=f'key_blocks["{name}"].value')
+        pts = np.array([(f - 1, 0.0), (f, 1.0), (f + 1, 0.0)], np.float32)
+        fc.keyframe_points.add(len(pts))
+        fc.keyframe_points.foreach_set("co", pts.ravel())
+        fc.keyframe_points.foreach_set("interpolation", [constant] * len(pts))
+        fc.update()
+    obj.data.update()

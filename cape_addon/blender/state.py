@@ -1,0 +1,86 @@
+"""Which bundle an object uses, and a cache of loaded bundles (validated once per file change)."""
+from __future__ import annotations
+
+import os
+
+import bpy
+
+from ..core.bundle import Bundle, BundleError, check_bundle_networks, load_bundle
+
+PACKAGE = __package__.rsplit(".", 1)[0]  # "bl_ext.<repo>.cape_clothing", or "cape_addon" from a checkout
+_PKG_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DEFAULT_BUNDLE_NAME = "cape-anny-default"
+
+
+def default_bundle_dir() -> str:
+    """The bundle shipped inside the extension (or, from a source checkout, in ``models/``)."""
+    for cand in (os.path.join(_PKG_DIR, "models", DEFAULT_BUNDLE_NAME),
+                 os.path.join(os.path.dirname(_PKG_DIR), "models", DEFAULT_BUNDLE_NAME)):
+        if os.path.isdir(cand):
+            return cand
+    return os.path.join(_PKG_DIR, "models", DEFAULT_BUNDLE_NAME)
+
+
+def preferences():
+    addon = bpy.context.preferences.addons.get(PACKAGE)
+    return addon.preferences if addon else None
+
+
+def bundle_dir_for(obj=None) -> str:
+    """Bundle folder: the object's own choice, else the preferences', else the shipped default."""
+    path = ""
+    if obj is not None and getattr(obj, "cape", None) is not None and obj.cape.bundle_path:
+        path = obj.cape.bundle_path
+    else:
+        prefs = preferences()
+        if prefs is not None and prefs.bundle_dir:
+            path = prefs.bundle_dir
+    if not path:
+        return default_bundle_dir()
+    return os.path.normpath(bpy.path.abspath(path))
+
+
+def threads() -> int:
+    prefs = preferences()
+    return int(prefs.threads) if prefs is not None else 0
+
+
+_CACHE: dict[str, tuple[tuple, Bundle]] = {}
+
+
+def _stamp(path: str) -> tuple:
+    out = []
+    for name in sorted(os.listdir(path)) if os.path.isdir(path) else []:
+        try:
+            st = os.stat(os.path.join(path, name))
+            out.append((name, st.st_size, st.st_mtime_ns))
+        except OSError:
+            pass
+    return tuple(out)
+
+
+def get_bundle(path: str, networks: bool = True) -> Bundle:
+    """Load (or reuse) a validated bundle; raises BundleError / RuntimeMissing.
+
+    With ``networks=False`` only the manifest and body asset are checked (enough to add the
+    body, and possible without onnxruntime); the ONNX checks run on first use for decoding."""
+    if not os.path.isdir(path):
+        raise BundleError(f"bundle {path!r}: is not a folder (set the model bundle in the add-on preferences)")
+    stamp = _stamp(path)
+    hit = _CACHE.get(path)
+    if hit and hit[0] == stamp:
+        bundle = hit[1]
+    else:
+        bundle = load_bundle(path, check_networks=False)
+        _CACHE[path] = (stamp, bundle)
+    if networks and not bundle.networks_checked:
+        check_bundle_networks(bundle)
+    return bundle
+
+
+def bundle_for(obj, networks: bool = True) -> Bundle:
+    return get_bundle(bundle_dir_for(obj), networks)
+
+
+def forget_bundles() -> None:
+    _CACHE.clear()

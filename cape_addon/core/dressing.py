@@ -1,0 +1,122 @@
+"""Dressing a mesh: everything between a Blender scene and the decoder that is not Blender API.
+
+A :class:`Dresser` is built once per target mesh from plain arrays (the mesh's rest vertices and
+triangles, the armature's bone rest matrices and the armature → mesh transform). It checks the
+mesh against the bundle, works out the similarity that maps mesh coordinates onto the bundle's
+body (so mesh data in centimetres, or Y up, works), turns posed bone matrices into the
+decoder's pose features and brings decoded offsets back into mesh coordinates.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .body import topology_hash
+from .bonemap import required_joints
+from .bundle import Bundle
+from .pose import bone_deltas, orthonormalize, similarity_fit, smpl_local_rotations
+from .runtime import Decoder
+
+#: Longest bake (frames) accepted in one go: 5,000 frames of the default body's offsets are
+#: 3.3 GB of shape keys in a .blend file.
+MAX_BAKE_FRAMES = 5000
+
+
+class DressError(ValueError):
+    """The target cannot be dressed; the message says why and what to do."""
+
+
+def check_topology(bundle: Bundle, n_vertices: int, triangles: np.ndarray | None) -> None:
+    """Raise :class:`DressError` unless the mesh has the bundle body's vertices and triangles.
+
+    Args:
+        n_vertices: the mesh's vertex count.
+        triangles: (F, 3) its faces, or None when it has faces that are not triangles.
+    """
+    V = bundle.vertex_count
+    if n_vertices != V:
+        raise DressError(f"mesh has {n_vertices} vertices, the bundle {bundle.name!r} needs {V} (its body's topology)")
+    if triangles is None:
+        raise DressError(f"mesh has faces that are not triangles; the bundle {bundle.name!r} needs its body's triangle list")
+    if topology_hash(triangles) != bundle.manifest["topology_hash"]:
+        raise DressError(f"mesh has {V} vertices but a different triangle list (topology) than the bundle {bundle.name!r}")
+
+
+def check_bone_map(bone_map: dict[str, str], bone_names: set[str], condition_joints: list[str]) -> None:
+    missing = [j for j in required_joints(condition_joints) if not bone_map.get(j)]
+    if missing:
+        raise DressError(f"bone map incomplete: {', '.join(missing)} not mapped (CAPE panel ▸ Bone Map)")
+    absent = [f"{j} → {bone_map[j]}" for j in required_joints(condition_joints) if bone_map[j] not in bone_names]
+    if absent:
+        raise DressError(f"bone map names bones the armature lacks: {', '.join(absent)}")
+
+
+class Dresser:
+    """Pose features and offsets for one mesh + armature.
+
+    Args:
+        bundle: validated bundle.
+        rest_vertices: (V, 3) the mesh's rest coordinates (its Basis), mesh data units.
+        triangles: (F, 3) or None (non-triangle faces).
+        bone_map: SMPL joint name → bone name (Pelvis and the bundle's conditioning joints).
+        bone_rest: bone name → (4, 4) rest matrix in armature space (``bone.matrix_local``).
+        arm_to_mesh: (4, 4) armature object space → mesh object space
+            (``mesh.matrix_world⁻¹ @ armature.matrix_world``).
+        threads: onnxruntime threads (0 = default).
+    """
+
+    def __init__(self, bundle: Bundle, rest_vertices, triangles, bone_map, bone_rest, arm_to_mesh, threads: int = 0):
+        rest_vertices = np.asarray(rest_vertices, dtype=np.float64)
+        check_topology(bundle, len(rest_vertices), triangles)
+        if not np.isfinite(rest_vertices).all():
+            raise DressError("mesh rest coordinates contain NaN or infinity")
+        check_bone_map(bone_map, set(bone_rest), bundle.condition_joints)
+        self.bundle = bundle
+        self.rest_vertices = rest_vertices
+        self.joints = required_joints(bundle.condition_joints)
+        self.bone_map = {j: bone_map[j] for j in self.joints}
+        self.bone_rest = np.stack([np.asarray(bone_rest[self.bone_map[j]], dtype=np.float64) for j in self.joints])
+        # mesh coordinates → bundle body: body ≈ s · R · mesh + t
+        s, R, _ = similarity_fit(rest_vertices, bundle.body.vertices)
+        if not np.isfinite(s) or s <= 0:
+            raise DressError("cannot relate the mesh to the bundle body (degenerate rest shape)")
+        self.scale, self.mesh_to_bundle = s, R
+        A = orthonormalize(np.asarray(arm_to_mesh, dtype=np.float64)[:3, :3])
+        self.arm_to_bundle = R @ A
+        self.decoder = Decoder(bundle, threads=threads)
+
+    def pose_features(self, posed: np.ndarray) -> np.ndarray:
+        """(B, len(joints), 4, 4) posed bone matrices (armature space, order of ``self.joints``)
+        → (B, 9·14) decoder pose input."""
+        posed = np.asarray(posed, dtype=np.float64)
+        if not np.isfinite(posed).all():
+            raise DressError("armature pose contains NaN or infinity")
+        deltas = bone_deltas(self.bone_rest[None], posed)  # (B, J, 3, 3)
+        by_joint = {j: deltas[:, k] for k, j in enumerate(self.joints)}
+        R = smpl_local_rotations(by_joint, self.bundle.condition_joints, self.arm_to_bundle)
+        return R.reshape(R.shape[0], -1).astype(np.float32)
+
+    def offsets(self, z, outfit_one_hot, features, strength: float = 1.0, progress=None) -> np.ndarray:
+        """Decode and bring into mesh coordinates: (B, V, 3) float32, mesh data units."""
+        d = self.decoder.decode(z, features, outfit_one_hot, progress=progress)  # bundle frame, metres
+        return (strength / self.scale) * (d @ self.mesh_to_bundle.astype(np.float32))
+
+    def to_bundle(self, offsets_mesh: np.ndarray) -> np.ndarray:
+        """Mesh-space displacements (B, V, 3) → bundle frame, metres (for the encoder)."""
+        return self.scale * (np.asarray(offsets_mesh, np.float64) @ self.mesh_to_bundle.T)
+
+
+def rest_pose_features(n_joints: int) -> np.ndarray:
+    """(1, 9·n_joints) pose input of the rest pose (identity rotations)."""
+    return np.tile(np.eye(3, dtype=np.float32).reshape(1, 9), (1, n_joints))
+
+
+def frame_range(start: int, end: int) -> list[int]:
+    """Frames of an inclusive range; raises :class:`DressError` for an empty or huge range."""
+    if end < start:
+        raise DressError(f"frame range {start}–{end} is empty (end before start)")
+    n = end - start + 1
+    if n > MAX_BAKE_FRAMES:
+        raise DressError(f"frame range {start}–{end} has {n} frames; at most {MAX_BAKE_FRAMES} per bake (bake in parts)")
+    return list(range(start, end + 1))
+
+

@@ -1,0 +1,152 @@
+"""Bake CAPE clothing for an animated body, headless.
+
+    blender -b scene.blend --python-exit-code 1 -P scripts/bake_anim.py -- [options]
+    python scripts/bake_anim.py [options]          (with the bpy module)
+
+Options:
+    --blend PATH        open this .blend first (the python form's way to give a scene)
+    --demo              build a demo scene instead: the default body with a built-in motion
+    --object NAME       mesh to dress (default: the active mesh, else the only rigged mesh)
+    --bundle DIR        model bundle folder (default: the add-on's)
+    --outfit NAME       outfit type, e.g. longlong (default: the object's setting)
+    --seed N            style seed (z ~ N(0, I) from it)
+    --strength X        displacement scale (default 1)
+    --frames A-B        frame range (default: the scene's)
+    --alembic PATH      write the dressed object over the range to Alembic
+    --save PATH         save the .blend (bake and settings included)
+
+Prints progress; exits non-zero with a one-line reason on any error. Uses the installed
+extension when it is enabled, else the add-on from this checkout.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from cape_cli import Fail, addon_module, ensure_addon, op, run_main  # noqa: E402
+
+
+def parse(argv):
+    ap = argparse.ArgumentParser(prog="bake_anim.py", description="Bake CAPE clothing for an animated body")
+    ap.add_argument("--blend")
+    ap.add_argument("--demo", action="store_true")
+    ap.add_argument("--object")
+    ap.add_argument("--bundle")
+    ap.add_argument("--outfit")
+    ap.add_argument("--seed", type=int)
+    ap.add_argument("--strength", type=float)
+    ap.add_argument("--frames")
+    ap.add_argument("--alembic")
+    ap.add_argument("--save")
+    ap.add_argument("--demo-frames", type=int, default=120, help=argparse.SUPPRESS)
+    return ap.parse_args(argv)
+
+
+def build_demo(bpy, n_frames: int, bundle_dir: str | None):
+    """An empty scene with the default body walking, raising its arms and squatting."""
+    motion = addon_module(bpy, "core.motion")
+    animate = addon_module(bpy, "blender.animate")
+    runtime = addon_module(bpy, "core.runtime")
+    state = addon_module(bpy, "blender.state")
+    for o in list(bpy.data.objects):
+        bpy.data.objects.remove(o)
+    scn = bpy.context.scene
+    scn.render.fps = 24
+    op(bpy.ops.cape.add_body, bundle_path=bundle_dir or "")
+    obj = bpy.context.view_layer.objects.active
+    arm = obj.parent
+    bundle = state.bundle_for(obj)
+    poses, transl = motion.demo_motion(n_frames, fps=24)
+    C = runtime.bundle_to_zup(bundle) @ bundle.body.smpl_to_body
+    bone_map = {it.joint: it.bone for it in obj.cape.bone_map}
+    bone_map.update({n: n for n in bundle.body.joint_names})
+    animate.keyframe_smpl_motion(arm, poses, transl, C, bone_map, frame_start=1,
+                                 scale=1.0 / (scn.unit_settings.scale_length or 1.0))
+    scn.frame_start, scn.frame_end = 1, n_frames
+    scn.frame_set(1)
+    return obj
+
+
+def find_object(bpy, name):
+    if name:
+        obj = bpy.data.objects.get(name)
+        if obj is None:
+            raise Fail(f"no object named {name!r} in the scene")
+        return obj
+    obj = bpy.context.view_layer.objects.active
+    if obj is not None and obj.type == "MESH":
+        return obj
+    rigged = [o for o in bpy.context.scene.objects if o.type == "MESH" and any(m.type == "ARMATURE" for m in o.modifiers)]
+    if len(rigged) == 1:
+        return rigged[0]
+    raise Fail(f"say which mesh to dress with --object ({len(rigged)} rigged meshes in the scene)")
+
+
+def parse_frames(text, scn):
+    if not text:
+        return scn.frame_start, scn.frame_end
+    try:
+        a, b = text.split("-", 1) if not text.startswith("-") else ("-" + text[1:].split("-", 1)[0], text[1:].split("-", 1)[1])
+        return int(a), int(b)
+    except (ValueError, IndexError):
+        raise Fail(f"--frames must look like A-B (e.g. 1-120), got {text!r}") from None
+
+
+def main(argv) -> int:
+    a = parse(argv)
+    t0 = time.perf_counter()
+    import bpy
+
+    if a.blend:
+        if not os.path.isfile(a.blend):
+            raise Fail(f"--blend: no such file {a.blend}")
+        bpy.ops.wm.open_mainfile(filepath=os.path.abspath(a.blend))
+    where = ensure_addon()
+    print(f"bake_anim: CAPE add-on from {where}", flush=True)
+    if a.bundle and not os.path.isdir(a.bundle):
+        raise Fail(f"--bundle: no such folder {a.bundle}")
+    if a.demo:
+        obj = build_demo(bpy, a.demo_frames, os.path.abspath(a.bundle) if a.bundle else None)
+        print(f"bake_anim: demo scene: {obj.name}, frames {bpy.context.scene.frame_start}-{bpy.context.scene.frame_end}", flush=True)
+    else:
+        obj = find_object(bpy, a.object)
+    view_layer = bpy.context.view_layer
+    view_layer.objects.active = obj
+    s = obj.cape
+    if a.bundle:
+        s.bundle_path = os.path.abspath(a.bundle)
+    if a.outfit:
+        try:
+            s.outfit = a.outfit
+        except TypeError:
+            try:
+                names = addon_module(bpy, "blender.state").bundle_for(obj).outfits
+            except Exception as exc:  # the bundle itself does not load
+                raise Fail(str(exc)) from None
+            raise Fail(f"--outfit {a.outfit!r} is not one of the bundle's outfits {names}") from None
+    if a.seed is not None:
+        if a.seed < 0:
+            raise Fail("--seed must be >= 0")
+        s.seed = a.seed
+    if a.strength is not None:
+        s.strength = a.strength
+    start, end = parse_frames(a.frames, bpy.context.scene)
+    print(f"bake_anim: baking {obj.name} frames {start}-{end}, outfit {s.outfit}, seed {s.seed}", flush=True)
+    op(bpy.ops.cape.bake, frame_start=start, frame_end=end)
+    if a.alembic:
+        os.makedirs(os.path.dirname(os.path.abspath(a.alembic)) or ".", exist_ok=True)
+        op(bpy.ops.cape.export_alembic, filepath=os.path.abspath(a.alembic))
+        print(f"bake_anim: wrote {a.alembic}", flush=True)
+    if a.save:
+        os.makedirs(os.path.dirname(os.path.abspath(a.save)) or ".", exist_ok=True)
+        bpy.ops.wm.save_as_mainfile(filepath=os.path.abspath(a.save))
+        print(f"bake_anim: saved {a.save}", flush=True)
+    print(f"bake_anim: done in {time.perf_counter() - t0:.1f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    run_main(main, "bake_anim")

@@ -1,0 +1,91 @@
+"""Build the extension zip: ``python scripts/build_extension.py`` (``make extension``).
+
+Stages ``build/extension/`` (the add-on package, the top-level ``blender_manifest.toml`` beside
+its ``__init__.py``, the default model bundle under ``models/``, the wheels the manifest lists),
+then runs Blender's own extension CLI (``blender_ext.py build`` and ``validate``) from the bpy
+package. Wheels are downloaded once into ``.cache/wheels`` (pip, PyPI) and reused.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tomllib
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+STAGE = os.path.join(ROOT, "build", "extension")
+WHEEL_CACHE = os.path.join(ROOT, ".cache", "wheels")
+BUNDLE = os.path.join(ROOT, "models", "cape-anny-default")
+PLATFORM_TAGS = {"manylinux": "manylinux_2_28_x86_64", "win_amd64": "win_amd64", "macosx": "macosx_14_0_arm64"}
+
+
+def blender_ext() -> str:
+    import importlib.util
+
+    spec = importlib.util.find_spec("bpy")  # the CLI ships inside the bpy package (not imported)
+    if spec is None or not spec.origin:
+        raise SystemExit("the bpy package is not installed in this Python")
+    base = os.path.dirname(spec.origin)
+    for ver in sorted(os.listdir(base), reverse=True):
+        p = os.path.join(base, ver, "scripts", "addons_core", "bl_pkg", "cli", "blender_ext.py")
+        if os.path.isfile(p):
+            return p
+    raise SystemExit("blender_ext.py not found inside the bpy package")
+
+
+def fetch_wheel(filename: str) -> str:
+    """Download one wheel named in the manifest (exact file name) into the cache."""
+    path = os.path.join(WHEEL_CACHE, filename)
+    if os.path.isfile(path):
+        return path
+    os.makedirs(WHEEL_CACHE, exist_ok=True)
+    name, version = filename.split("-")[:2]
+    m = re.search(r"-(cp\d+)-(cp\d+|abi3|none)-(.+)\.whl$", filename)
+    cmd = [sys.executable, "-m", "pip", "download", "-q", "--no-deps", "--only-binary=:all:", "-d", WHEEL_CACHE,
+           f"{name}=={version}", "--python-version", "3.11"]
+    if m:  # platform wheel
+        plat = m.group(3).split(".")[-1]
+        cmd += ["--platform", plat, "--implementation", "cp"]
+    else:
+        cmd += ["--platform", "any", "--implementation", "py"]
+    subprocess.run(cmd, check=True)
+    if not os.path.isfile(path):
+        raise SystemExit(f"pip did not produce {filename} (got {sorted(os.listdir(WHEEL_CACHE))})")
+    return path
+
+
+def stage() -> dict:
+    with open(os.path.join(ROOT, "blender_manifest.toml"), "rb") as fh:
+        manifest = tomllib.load(fh)
+    if os.path.isdir(STAGE):
+        shutil.rmtree(STAGE)
+    shutil.copytree(os.path.join(ROOT, "cape_addon"), STAGE, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    shutil.copy2(os.path.join(ROOT, "blender_manifest.toml"), STAGE)
+    shutil.copytree(BUNDLE, os.path.join(STAGE, "models", os.path.basename(BUNDLE)))
+    os.makedirs(os.path.join(STAGE, "wheels"))
+    for rel in manifest["wheels"]:
+        shutil.copy2(fetch_wheel(os.path.basename(rel)), os.path.join(STAGE, rel))
+    return manifest
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=os.path.join(ROOT, "dist"))
+    a = ap.parse_args(argv)
+    m = stage()
+    os.makedirs(a.out, exist_ok=True)
+    zip_path = os.path.join(a.out, f"{m['id']}-{m['version']}.zip")
+    if os.path.exists(zip_path):
+        os.remove(zip_path)
+    cli = blender_ext()
+    subprocess.run([sys.executable, cli, "build", "--source-dir", STAGE, "--output-filepath", zip_path], check=True)
+    subprocess.run([sys.executable, cli, "validate", zip_path], check=True)
+    print(f"built {zip_path} ({os.path.getsize(zip_path) / 1e6:.1f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

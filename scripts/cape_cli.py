@@ -1,0 +1,72 @@
+"""Shared by the command-line scripts: find the CAPE add-on, run its operators, fail in one line."""
+from __future__ import annotations
+
+import os
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+class Fail(Exception):
+    """An error for the user: printed as one line, exit code 1."""
+
+
+def ensure_addon() -> str:
+    """Register the CAPE operators: the installed extension if present, else this checkout's.
+    Returns where the add-on came from."""
+    import bpy
+
+    if getattr(bpy.types, "CAPE_OT_bake", None) is not None:
+        return bpy.types.CAPE_OT_bake.__module__.rsplit(".blender", 1)[0]
+    import addon_utils
+
+    for mod in addon_utils.modules(refresh=False):
+        if mod.__name__.endswith(".cape_clothing"):
+            addon_utils.enable(mod.__name__, default_set=False)
+            if getattr(bpy.types, "CAPE_OT_bake", None) is not None:
+                return mod.__name__
+    if ROOT not in sys.path:
+        sys.path.insert(0, ROOT)
+    import cape_addon
+
+    cape_addon.register()
+    return "checkout " + os.path.join(ROOT, "cape_addon")
+
+
+def addon_module(bpy, name: str):
+    """A submodule of the registered add-on (installed extension or checkout)."""
+    from importlib import import_module
+
+    pkg = bpy.types.CAPE_OT_bake.__module__.rsplit(".blender", 1)[0]
+    return import_module(f"{pkg}.{name}")
+
+
+def op(fn, **kw):
+    """Run an operator; turn its error report into Fail(message)."""
+    try:
+        r = fn(**kw)
+    except RuntimeError as exc:
+        msg = str(exc).strip()
+        for prefix in ("Error: ", "Warning: "):
+            if msg.startswith(prefix):
+                msg = msg[len(prefix):]
+        raise Fail(msg.splitlines()[0]) from None
+    if "FINISHED" not in r:
+        raise Fail(f"{fn.idname_py()} did not finish ({', '.join(r)})")
+
+
+def script_args() -> list[str]:
+    """Arguments after ``--`` (Blender) or after the script name (python)."""
+    return sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+
+
+def run_main(main, prog: str) -> None:
+    try:
+        code = main(script_args())
+    except Fail as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr, flush=True)
+        code = 1
+    except Exception as exc:  # unexpected: still one line, and a non-zero exit
+        print(f"{prog}: error: {exc.__class__.__name__}: {exc}", file=sys.stderr, flush=True)
+        code = 2
+    sys.exit(code)

@@ -1,0 +1,93 @@
+"""Render the demo picture: a few frames of a baked scene side by side, undressed and in two
+outfit types.
+
+    python scripts/render_demo.py --blend out/demo.blend --out out/demo.png [--frames 12,40,70,100]
+        [--outfits shortshort,longlong] [--object "CAPE Body"]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from cape_cli import Fail, addon_module, ensure_addon, op, run_main  # noqa: E402
+
+
+def evaluated(bpy, obj) -> np.ndarray:
+    dg = bpy.context.evaluated_depsgraph_get()
+    ev = obj.evaluated_get(dg)
+    me = ev.to_mesh()
+    co = np.empty(len(me.vertices) * 3, np.float32)
+    me.vertices.foreach_get("co", co)
+    M = np.array(ev.matrix_world)
+    ev.to_mesh_clear()
+    return co.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
+
+
+def main(argv) -> int:
+    ap = argparse.ArgumentParser(prog="render_demo.py")
+    ap.add_argument("--blend", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--object", default="CAPE Body")
+    ap.add_argument("--frames", default="12,40,70,100")
+    ap.add_argument("--outfits", default="shortshort,longlong")
+    ap.add_argument("--size", default="1800x1900")
+    a = ap.parse_args(argv)
+    import bpy
+
+    if not os.path.isfile(a.blend):
+        raise Fail(f"no such file {a.blend}")
+    bpy.ops.wm.open_mainfile(filepath=os.path.abspath(a.blend))
+    ensure_addon()
+    obj = bpy.data.objects.get(a.object)
+    if obj is None:
+        raise Fail(f"no object {a.object!r} in {a.blend}")
+    frames = [int(f) for f in a.frames.split(",")]
+    outfits = a.outfits.split(",")
+    scn = bpy.context.scene
+    bpy.context.view_layer.objects.active = obj
+    faces = np.array([p.vertices[:] for p in obj.data.polygons])
+    keys = obj.data.shape_keys
+    rows = {"undressed": [], **{o: [] for o in outfits}}
+    for f in frames:  # undressed: the CAPE keys muted
+        for kb in keys.key_blocks[1:]:
+            kb.mute = True
+        scn.frame_set(f)
+        rows["undressed"].append(evaluated(bpy, obj))
+    for kb in keys.key_blocks[1:]:
+        kb.mute = False
+    for outfit in outfits:  # each outfit through the live preview, same seed
+        obj.cape.outfit = outfit
+        op(bpy.ops.cape.dress)
+        for f in frames:
+            scn.frame_set(f)
+            rows[outfit].append(evaluated(bpy, obj))
+        obj.cape.live = False
+    seed = obj.cape.seed
+    bundle = addon_module(bpy, "blender.state").bundle_for(obj)
+    meshes, colors, labels = [], [], []
+    palette = {"undressed": (0.80, 0.70, 0.62)}
+    tones = [(0.35, 0.50, 0.75), (0.40, 0.65, 0.45), (0.70, 0.45, 0.40)]
+    for r, (name, verts) in enumerate(rows.items()):
+        for f, V in zip(frames, verts):
+            meshes.append((V, faces))
+            colors.append(palette.get(name, tones[(r - 1) % len(tones)]))
+            labels.append(f"frame {f} · {name}" + ("" if name == "undressed" else f" (seed {seed})"))
+    render = addon_free_render()
+    W, H = (int(s) for s in a.size.split("x"))
+    render(meshes, os.path.abspath(a.out), colors, labels, (W, H), "front", 0.3, len(rows))
+    print(f"render_demo: {bundle.name}{'' if bundle.trained else ' (UNTRAINED placeholder)'}: wrote {a.out}")
+    return 0
+
+
+def addon_free_render():
+    from render_meshes import render
+
+    return render
+
+
+if __name__ == "__main__":
+    run_main(main, "render_demo")

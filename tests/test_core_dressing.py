@@ -1,0 +1,127 @@
+"""The add-on's pure core between Blender and the decoder (no bpy): pose features from bone
+matrices, frames and units, topology and bone-map checks, name-based bone maps."""
+import numpy as np
+import pytest
+
+from cape_addon.core.body import SMPL_JOINT_NAMES, forward_kinematics, pose_features
+from cape_addon.core.bonemap import auto_bone_map, required_joints
+from cape_addon.core.bundle import load_bundle
+from cape_addon.core.dressing import MAX_BAKE_FRAMES, Dresser, DressError, frame_range
+from cape_addon.core.motion import demo_motion
+from cape_addon.core.rotations import axis_angle_to_matrix
+
+BUNDLE = __import__("tests.test_bundle", fromlist=["BUNDLE"]).BUNDLE
+
+
+@pytest.fixture(scope="module")
+def bundle():
+    return load_bundle(BUNDLE)
+
+
+def bone_matrices(body, rotmats, rolls, arm_rot=np.eye(3)):
+    """Blender-like rest and posed bone matrices (armature space) for an SMPL-tree armature
+    whose bones have arbitrary rest orientations (``rolls``: (J, 3, 3))."""
+    T = forward_kinematics(body.joints, body.parents, rotmats)  # rest -> posed
+    rest = np.tile(np.eye(4), (len(SMPL_JOINT_NAMES), 1, 1))
+    rest[:, :3, :3] = arm_rot.T @ rolls
+    rest[:, :3, 3] = body.joints @ arm_rot  # armature axes = arm_rot^T body axes
+    posed = np.empty((len(rotmats),) + rest.shape)
+    for b in range(len(rotmats)):
+        G = np.eye(4)[None].repeat(len(rest), 0)
+        G[:, :3, :3] = arm_rot.T @ T[b, :, :3, :3] @ arm_rot
+        G[:, :3, 3] = T[b, :, :3, 3] @ arm_rot
+        posed[b] = G @ rest
+    return {n: rest[i] for i, n in enumerate(SMPL_JOINT_NAMES)}, posed
+
+
+def random_rotations(n, seed):
+    rng = np.random.default_rng(seed)
+    return axis_angle_to_matrix(rng.normal(size=(n, 3)))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_features_from_bones_equal_the_smpl_pose_whatever_the_roll_and_frame(bundle, seed):
+    body = bundle.body
+    poses, _ = demo_motion(30, 24)
+    R = body.smpl_pose_to_rotmats(poses[::7])
+    rolls = random_rotations(24, seed)
+    arm_rot = random_rotations(1, seed + 10)[0]  # armature axes rotated against the mesh
+    rest, posed = bone_matrices(body, R, rolls, arm_rot)
+    A = np.eye(4)
+    A[:3, :3] = arm_rot  # armature -> mesh: armature axes hold arm_rot^T v for a mesh vector v
+    bone_map = {j: j for j in required_joints(bundle.condition_joints)}
+    d = Dresser(bundle, body.vertices, body.faces, bone_map, rest, A)
+    idx = [SMPL_JOINT_NAMES.index(j) for j in d.joints]
+    got = d.pose_features(posed[:, idx])
+    np.testing.assert_allclose(got, pose_features(R), atol=1e-6)
+
+
+def test_mesh_in_centimetres_and_y_up_gets_offsets_in_its_own_units(bundle):
+    body = bundle.body
+    C = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # Z-up body -> a Y-up mesh
+    mesh = 100.0 * body.vertices @ C.T
+    bone_map = {j: j for j in required_joints(bundle.condition_joints)}
+    rest = {n: np.eye(4) for n in SMPL_JOINT_NAMES}
+    d_m = Dresser(bundle, body.vertices, body.faces, bone_map, rest, np.eye(4))
+    d_cm = Dresser(bundle, mesh, body.faces, bone_map, rest, np.eye(4))
+    assert abs(d_cm.scale - 0.01) < 1e-9
+    feats = np.tile(np.eye(3, dtype=np.float32).reshape(1, 9), (1, 14))
+    z = np.zeros(bundle.latent_size, np.float32)
+    oh = np.eye(len(bundle.outfits), dtype=np.float32)[:1]
+    a = d_m.offsets(z, oh, feats)
+    b = d_cm.offsets(z, oh, feats)
+    np.testing.assert_allclose(b, 100.0 * a @ C.T, atol=1e-4)
+    np.testing.assert_allclose(d_cm.to_bundle(b[0]), a[0], atol=1e-6)
+
+
+def test_topology_and_bone_map_errors(bundle):
+    body = bundle.body
+    full = {j: j for j in required_joints(bundle.condition_joints)}
+    rest = {n: np.eye(4) for n in SMPL_JOINT_NAMES}
+    with pytest.raises(DressError, match="mesh has 100 vertices"):
+        Dresser(bundle, body.vertices[:100], body.faces[:10], full, rest, np.eye(4))
+    with pytest.raises(DressError, match="not triangles"):
+        Dresser(bundle, body.vertices, None, full, rest, np.eye(4))
+    with pytest.raises(DressError, match="different triangle list"):
+        Dresser(bundle, body.vertices, body.faces[:, [0, 2, 1]], full, rest, np.eye(4))
+    partial = dict(full)
+    del partial["R_Knee"]
+    with pytest.raises(DressError, match="R_Knee not mapped"):
+        Dresser(bundle, body.vertices, body.faces, partial, rest, np.eye(4))
+    with pytest.raises(DressError, match="lacks: Neck → neck_01"):
+        Dresser(bundle, body.vertices, body.faces, dict(full, Neck="neck_01"), rest, np.eye(4))
+    bad = body.vertices.copy()
+    bad[3, 0] = np.nan
+    with pytest.raises(DressError, match="NaN"):
+        Dresser(bundle, bad, body.faces, full, rest, np.eye(4))
+    d = Dresser(bundle, body.vertices, body.faces, full, rest, np.eye(4))
+    posed = np.tile(np.eye(4), (1, 15, 1, 1))
+    posed[0, 3, 0, 0] = np.nan
+    with pytest.raises(DressError, match="pose contains NaN"):
+        d.pose_features(posed)
+
+
+def test_frame_ranges():
+    assert frame_range(-2, 2) == [-2, -1, 0, 1, 2]
+    with pytest.raises(DressError, match="empty"):
+        frame_range(5, 4)
+    with pytest.raises(DressError, match=f"at most {MAX_BAKE_FRAMES}"):
+        frame_range(1, MAX_BAKE_FRAMES + 1)
+
+
+@pytest.mark.parametrize("style", ["{}", "m_avg_{}", "f_avg_{}", "smplx:{}"])
+def test_bone_maps_detected_for_smpl_style_names(style):
+    joints = required_joints(list(SMPL_JOINT_NAMES[1:15]))
+    names = [style.format(j) for j in SMPL_JOINT_NAMES] + ["Root", "jaw"]
+    if style.startswith("smplx"):
+        smplx = {"Pelvis": "pelvis", "Spine1": "spine1", "Spine2": "spine2", "Spine3": "spine3", "Neck": "neck", "Head": "head"}
+        names = [smplx.get(j) or ("left_" if j.startswith("L_") else "right_") + j[2:].lower() for j in SMPL_JOINT_NAMES]
+    m = auto_bone_map(names, joints)
+    assert set(m) == set(joints)
+    assert m["L_Hip"].lower().endswith("l_hip") or m["L_Hip"] == "left_hip"
+    assert len(set(m.values())) == len(m)
+
+
+def test_blender_style_side_suffixes():
+    m = auto_bone_map(["pelvis", "hip.L", "hip.R", "Knee_L", "knee_R", "spine1"], ["Pelvis", "L_Hip", "R_Hip", "L_Knee", "R_Knee", "Spine1"])
+    assert m == {"Pelvis": "pelvis", "L_Hip": "hip.L", "R_Hip": "hip.R", "L_Knee": "Knee_L", "R_Knee": "knee_R", "Spine1": "spine1"}

@@ -1,0 +1,117 @@
+"""The Blender extension, tested the way it is used: build the zip with Blender's extension CLI,
+install and enable it in a fresh user repository (headless bpy, user resources in a temp dir),
+then drive it through its operators in subprocesses (tests/bl/*.py)."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCEN = os.path.join(ROOT, "tests", "bl")
+
+
+def run_py(args, env, timeout=900, check=True):
+    p = subprocess.run([sys.executable, *args], env=env, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    if check and p.returncode != 0:
+        raise AssertionError(f"{' '.join(args)} exited {p.returncode}\n--- stdout\n{p.stdout[-6000:]}\n--- stderr\n{p.stderr[-6000:]}")
+    return p
+
+
+@pytest.fixture(scope="session")
+def ext_zip():
+    run_py([os.path.join(ROOT, "scripts", "build_extension.py")], dict(os.environ))
+    import tomllib
+
+    with open(os.path.join(ROOT, "blender_manifest.toml"), "rb") as fh:
+        m = tomllib.load(fh)
+    path = os.path.join(ROOT, "dist", f"{m['id']}-{m['version']}.zip")
+    assert os.path.isfile(path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def blender_env(ext_zip, tmp_path_factory):
+    user = tmp_path_factory.mktemp("blender_user")
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(user), PYTHONPATH=SCEN)
+    p = run_py([os.path.join(SCEN, "install.py"), ext_zip], env)
+    assert "INSTALLED" in p.stdout
+    return env
+
+
+def scenario(name, env, *args, **kw):
+    return run_py([os.path.join(SCEN, name), *map(str, args)], env, **kw)
+
+
+def test_zip_validates_and_declares_platform_wheels(ext_zip):
+    import tomllib
+    import zipfile
+
+    with zipfile.ZipFile(ext_zip) as z:
+        names = z.namelist()
+        m = tomllib.loads(z.read("blender_manifest.toml").decode())
+    assert "__init__.py" in names and "blender_manifest.toml" in names
+    assert "models/cape-anny-default/decoder.onnx" in names
+    assert m["blender_version_min"] == "4.2.0"
+    assert set(m["platforms"]) == {"linux-x64", "windows-x64", "macos-arm64"}
+    wheels = [os.path.basename(w) for w in m["wheels"]]
+    for tag in ("manylinux", "win_amd64", "macosx"):
+        assert any(w.startswith("onnxruntime-") and tag in w and "cp311" in w for w in wheels), tag
+    for w in m["wheels"]:
+        assert w.lstrip("./") in names
+    assert "network" not in m.get("permissions", {}) and "files" in m["permissions"]
+    assert not any("__pycache__" in n for n in names)
+
+
+def test_workflow_dress_resample_outfit_live_bake_alembic_clear(blender_env, tmp_path):
+    p = scenario("workflow.py", blender_env, tmp_path)
+    assert "WORKFLOW OK" in p.stdout, p.stdout[-3000:]
+    # reload in a new process: bake and settings intact
+    p = scenario("reload.py", blender_env, tmp_path)
+    assert "RELOAD OK" in p.stdout, p.stdout[-3000:]
+
+
+def test_user_shape_keys_survive_dress_bake_clear(blender_env):
+    p = scenario("user_keys.py", blender_env)
+    assert "USER KEYS OK" in p.stdout
+
+
+def test_displacements_ignore_object_transform_bone_roll_and_unit_scale(blender_env):
+    p = scenario("invariance.py", blender_env)
+    assert "INVARIANCE OK" in p.stdout, p.stdout[-3000:]
+
+
+def test_bad_inputs_give_one_clear_message_and_change_nothing(blender_env, tmp_path):
+    p = scenario("bad_inputs.py", blender_env, tmp_path)
+    assert "BAD INPUTS OK" in p.stdout, p.stdout[-3000:]
+
+
+def test_missing_onnxruntime_is_reported_and_changes_nothing(blender_env):
+    p = scenario("no_onnxruntime.py", blender_env)
+    assert "NO ORT OK" in p.stdout, p.stdout[-3000:]
+
+
+def test_bake_anim_script_demo_writes_a_readable_alembic(blender_env, tmp_path):
+    abc, blend = tmp_path / "demo.abc", tmp_path / "demo.blend"
+    p = run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), "--demo", "--demo-frames", "30", "--outfit", "longlong",
+                "--seed", "4", "--alembic", str(abc), "--save", str(blend)], blender_env)
+    assert "CAPE add-on from bl_ext.user_default.cape_clothing" in p.stdout  # the installed extension
+    assert "100%" in p.stdout and abc.is_file() and blend.is_file()
+    p = scenario("check_alembic.py", blender_env, abc, blend)
+    assert "ALEMBIC OK" in p.stdout, p.stdout[-3000:]
+
+
+@pytest.mark.parametrize("args,fragment", [
+    (["--blend", "/nonexistent/scene.blend"], "no such file"),
+    (["--demo", "--demo-frames", "10", "--frames", "1-100000"], "at most 5000"),
+    (["--demo", "--demo-frames", "10", "--outfit", "ballgown"], "not one of the bundle's outfits"),
+    (["--demo", "--demo-frames", "10", "--frames", "ten-twenty"], "--frames must look like A-B"),
+    (["--demo", "--demo-frames", "10", "--bundle", "/nonexistent/bundle"], "no such folder"),
+])
+def test_bake_anim_script_errors_exit_nonzero_with_one_line(blender_env, args, fragment):
+    p = run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), *args], blender_env, check=False)
+    assert p.returncode != 0
+    lines = [l for l in p.stderr.strip().splitlines() if l.startswith("bake_anim: error:")]
+    assert len(lines) == 1 and fragment in lines[0], p.stderr[-2000:]
