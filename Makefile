@@ -11,8 +11,16 @@ export PIP_DISABLE_PIP_VERSION_CHECK := 1
 
 BODY := models/bodies/anny_default.npz
 BUNDLE := models/cape-anny-default
+# training: DATA is a packed dataset folder (make data), or a CAPE release folder (then give
+# SMPL_MODEL=your licensed SMPL .npz/.pkl, optionally FACES=...), converted first into data/cape
+DATA ?= data/synthetic
+CONFIG ?= configs/default.toml
+RUN ?= runs/default
+HOURS ?= 0
+SMPL_MODEL ?=
+FACES ?=
 
-.PHONY: venv test demo body bundle-untrained extension clean
+.PHONY: venv test demo body bundle-untrained extension data train train-baseline eval bundle clean
 
 $(STAMP): requirements.txt
 	@test -x $(PY) || $(PY_SYS) -m venv $(VENV)
@@ -43,6 +51,27 @@ demo: $(STAMP)
 	$(PY) scripts/bake_anim.py --demo --outfit shortlong --seed 3 --alembic out/demo.abc --save out/demo.blend
 	$(PY) scripts/render_demo.py --blend out/demo.blend --out out/demo.png --outfits shortshort,longlong
 	@echo "demo: out/demo.abc, out/demo.blend, out/demo.png"
+
+# Synthetic training data on the default body (deterministic by seed).
+data: $(STAMP)
+	$(PY) -m capenet.data.synthetic --out data/synthetic --seed 0
+
+# Train CAPE with the config's schedule; resumes a stopped run. HOURS=3 stops cleanly after 3 h.
+train: $(STAMP)
+	$(PY) -m capenet.train --config $(CONFIG) --data $(DATA) --run $(RUN) --resume --max-hours $(HOURS) \
+	  $(if $(SMPL_MODEL),--smpl-model $(SMPL_MODEL)) $(if $(FACES),--faces $(FACES))
+
+# The unconditioned CoMA-style autoencoder baseline of the evaluation, same data and schedule.
+train-baseline: $(STAMP)
+	$(PY) -m capenet.train --model coma --config $(CONFIG) --data $(DATA) --run runs/coma --resume --max-hours $(HOURS)
+
+# Export the best checkpoint of RUN as the default bundle.
+bundle: $(STAMP)
+	$(PY) -m capenet.export --checkpoint $(RUN)/best.pt --body $(DATA)/body.npz --out $(BUNDLE)
+
+# Evaluate the shipped bundle on the test split: eval/report.json, docs/evaluation.md.
+eval: $(STAMP)
+	$(PY) -m capenet.evaluate --bundle $(BUNDLE) --data $(DATA) --coma runs/coma/best.pt
 
 clean:
 	rm -rf out dist build .pytest_cache

@@ -17,11 +17,21 @@ class OptimConfig:
     weight_decay: float = 2e-3
     d_lr_scale: float = 0.1
     warmup_epochs: int = 4
+    warmup_step: float = 2e-3  # lr grows by this much per warm-up epoch (supplementary S1.2)
     decay: float = 0.99
     decay_every: int = 1
     epochs: int = 60
     batch_size: int = 16
     seed: int = 0
+    grad_clip: float = 0.0  # 0: off
+
+    def lr_at(self, epoch: float) -> float:
+        """Generator learning rate at a (fractional) epoch: linear warm-up from ``lr`` by
+        ``warmup_step`` per epoch, then ×``decay`` every ``decay_every`` epochs."""
+        if epoch < self.warmup_epochs:
+            return self.lr + self.warmup_step * epoch
+        peak = self.lr + self.warmup_step * self.warmup_epochs
+        return peak * self.decay ** int((epoch - self.warmup_epochs) // self.decay_every)
 
 
 @dataclass
@@ -32,6 +42,7 @@ class Config:
     data: dict = field(default_factory=dict)
     run: dict = field(default_factory=dict)
     source: str = ""
+    raw: dict = field(default_factory=dict)  # the file's tables as read (stored in checkpoints)
 
 
 def _build(cls, table: dict, where: str):
@@ -45,6 +56,10 @@ def _build(cls, table: dict, where: str):
 def load_config(path: str) -> Config:
     with open(path, "rb") as fh:
         d = tomllib.load(fh)
+    return config_from_dict(d, path)
+
+
+def config_from_dict(d: dict, path: str = "<dict>") -> Config:
     unknown = set(d) - {"network", "loss", "optim", "data", "run"}
     if unknown:
         raise ValueError(f"{path}: unknown tables {sorted(unknown)}")
@@ -55,4 +70,5 @@ def load_config(path: str) -> Config:
         data=d.get("data", {}),
         run=d.get("run", {}),
         source=path,
+        raw=d,
     )

@@ -1,4 +1,5 @@
-"""One optimisation step of the CAPE VAE-GAN (generator and discriminator)."""
+"""One optimisation step of the CAPE VAE-GAN: a generator (encoder + decoder) step against a
+frozen discriminator, then a discriminator step (cape-spec "Losses and optimiser")."""
 from __future__ import annotations
 
 import torch
@@ -6,46 +7,56 @@ import torch
 from .losses import LossWeights, edge_loss, gan_loss, kl_divergence, recon_l1
 
 
-def generator_losses(model, x, pose, outfit, edges, w: LossWeights, use_gan: bool = True):
-    """Losses of the encoder + decoder on a batch. Returns (total, dict of floats, reconstruction)."""
-    recon, mu, logvar = model(x, pose, outfit)
+def generator_losses(gen, disc, x, pose, outfit, edges, w: LossWeights):
+    """Losses of the generator on a batch; ``gen(x, pose, outfit) -> (recon, mu, logvar)``.
+    Returns (total, dict of floats, reconstruction)."""
+    recon, mu, logvar = gen(x, pose, outfit)
     l_rec = recon_l1(recon, x)
     l_edge = edge_loss(recon, x, edges)
     l_kl = kl_divergence(mu, logvar)
     total = w.recon * l_rec + w.edge * l_edge + w.kl * l_kl
     parts = {"recon": l_rec.item(), "edge": l_edge.item(), "kl": l_kl.item()}
-    if use_gan and w.gan > 0:
-        l_g = gan_loss(model.discriminator(recon, pose, outfit), real=True)
+    if disc is not None and w.gan > 0:
+        l_g = gan_loss(disc(recon, pose, outfit), real=True)
         total = total + w.gan * l_g
         parts["gan_g"] = l_g.item()
     parts["total"] = total.item()
     return total, parts, recon
 
 
-def discriminator_loss(model, x, recon, pose, outfit, w: LossWeights):
-    real = model.discriminator(x, pose, outfit)
-    fake = model.discriminator(recon.detach(), pose, outfit)
-    return w.gan * 0.5 * (gan_loss(real, True) + gan_loss(fake, False))
+def discriminator_loss(disc, x, recon, pose, outfit):
+    """Sigmoid cross-entropy of real vs reconstructed displacements (unweighted)."""
+    return 0.5 * (gan_loss(disc(x, pose, outfit), True) + gan_loss(disc(recon.detach(), pose, outfit), False))
 
 
-def train_step(model, batch, opt_g, opt_d, edges, w: LossWeights) -> dict:
-    """One G step then one D step on ``batch = (x (B,V,3), pose (B,126), outfit (B,n))``."""
+def train_step(gen, disc, batch, opt_g, opt_d, edges, w: LossWeights, disc_train=None, grad_clip: float = 0.0) -> dict:
+    """One G step then one D step on ``batch = (x (B,V,3), pose (B,126), outfit (B,n))``.
+
+    ``disc`` is the discriminator used (frozen) in the generator's adversarial term;
+    ``disc_train`` the one trained in the D step (its DistributedDataParallel wrapper when
+    training on several devices; default ``disc``). ``opt_d=None`` or ``w.gan == 0`` skips D.
+    """
     x, pose, outfit = batch
-    model.train()
-    use_gan = opt_d is not None and w.gan > 0
-    # freeze D while the generator adapts to it
-    for p in model.discriminator.parameters():
+    use_gan = disc is not None and opt_d is not None and w.gan > 0
+    d_params = list(disc.parameters()) if disc is not None else []
+    for p in d_params:
         p.requires_grad_(False)
-    total, parts, recon = generator_losses(model, x, pose, outfit, edges, w, use_gan)
-    opt_g.zero_grad(set_to_none=True)
-    total.backward()
-    opt_g.step()
-    for p in model.discriminator.parameters():
-        p.requires_grad_(True)
+    try:
+        total, parts, recon = generator_losses(gen, disc if use_gan else None, x, pose, outfit, edges, w)
+        if not torch.isfinite(total):
+            raise FloatingPointError(f"non-finite generator loss {parts}")
+        opt_g.zero_grad(set_to_none=True)
+        total.backward()
+        if grad_clip:
+            torch.nn.utils.clip_grad_norm_([p for g in opt_g.param_groups for p in g["params"]], grad_clip)
+        opt_g.step()
+    finally:
+        for p in d_params:
+            p.requires_grad_(True)
     if use_gan:
-        l_d = discriminator_loss(model, x, recon, pose, outfit, w)
+        l_d = discriminator_loss(disc_train or disc, x, recon, pose, outfit)
         opt_d.zero_grad(set_to_none=True)
-        l_d.backward()
+        (w.gan * l_d).backward()
         opt_d.step()
-        parts["gan_d"] = l_d.item() / w.gan
+        parts["gan_d"] = l_d.item()
     return parts

@@ -100,8 +100,30 @@ def test_group_norm_matches_torch():
     ref = torch.nn.GroupNorm(gn.groups, 96)
     ref.load_state_dict(gn.state_dict())
     x = torch.randn(50, 3, 96) * 3 + 1  # (V, B, C)
-    torch.testing.assert_close(gn(x), ref(x.permute(1, 2, 0)).permute(2, 0, 1), atol=1e-4, rtol=1e-4)
+    want = ref(x.permute(1, 2, 0)).permute(2, 0, 1)
+    torch.testing.assert_close(gn(x), want, atol=1e-4, rtol=1e-4)
+    # node-constant channels passed as `const` equal normalising the tiled concatenation
+    const = torch.randn(3, 17)
+    xx = x[..., :79]
+    y, c = gn(xx, const)
+    full = torch.cat([xx, const[None].expand(50, -1, -1)], -1)
+    want = ref(full.permute(1, 2, 0)).permute(2, 0, 1)
+    torch.testing.assert_close(y, want[..., :79], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(c[None].expand(50, -1, -1), want[..., 79:], atol=1e-4, rtol=1e-4)
     assert GroupNorm(544).groups == 32 and GroupNorm(32).groups == 32 and GroupNorm(50).groups == 25
+
+
+def test_conditional_block_equals_the_literal_concatenation(net):
+    """The factored block (condition as a per-example bias) is the paper's block exactly."""
+    torch.manual_seed(2)
+    for blk in (net.decoder.blocks[0], net.decoder.blocks[2], net.decoder.blocks[-1]):
+        for p in blk.parameters():
+            torch.nn.init.normal_(p, std=0.3)
+        V_in = net.graph.sizes[blk.upsample_from if blk.upsample_from is not None else blk.level]
+        x = torch.randn(V_in, 2, blk.c_in)
+        cond = torch.randn(2, 32) * 2
+        with torch.no_grad():
+            torch.testing.assert_close(blk(x, cond), blk.forward_concat(x, cond), atol=2e-4, rtol=1e-4)
 
 
 def test_training_step_lowers_the_loss_and_reaches_every_parameter(dec_hier, dec_mesh):
@@ -120,14 +142,14 @@ def test_training_step_lowers_the_loss_and_reaches_every_parameter(dec_hier, dec
     # gradients reach every parameter (G and D) after one backward of each
     from capenet.training import discriminator_loss, generator_losses
 
-    total, _, recon = generator_losses(model, x, pose, outfit, edges, w)
+    total, _, recon = generator_losses(model, model.discriminator, x, pose, outfit, edges, w)
     total.backward()
-    discriminator_loss(model, x, recon, pose, outfit, w).backward()
+    discriminator_loss(model.discriminator, x, recon, pose, outfit).backward()
     dead = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0]
     assert not dead, f"no gradient reaches {dead}"
     model.zero_grad()
-    first = train_step(model, (x, pose, outfit), opt_g, opt_d, edges, w)
+    first = train_step(model, model.discriminator, (x, pose, outfit), opt_g, opt_d, edges, w)
     for _ in range(14):
-        last = train_step(model, (x, pose, outfit), opt_g, opt_d, edges, w)
+        last = train_step(model, model.discriminator, (x, pose, outfit), opt_g, opt_d, edges, w)
     assert last["recon"] + last["edge"] < 0.7 * (first["recon"] + first["edge"]), (first, last)
     assert np.isfinite(last["gan_d"])

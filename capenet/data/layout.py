@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass, field
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -45,34 +46,74 @@ class Sequence:
     info: dict = field(default_factory=dict)  # style parameters, motion name, ...
 
 
-def write_dataset(out_dir: str, phases: dict[str, list[Sequence]], meta: dict) -> dict:
-    """Write sequences in the packed layout; returns the full meta written to ``meta.json``."""
+@dataclass
+class SequenceSource:
+    """A sequence to write without holding it in memory.
+
+    ``chunks()`` yields ``(pose (t, 72), rot (t, 24, 3, 3) or (t, 216), disp (t, V, 3))`` whose
+    lengths add up to ``n_frames``.
+    """
+
+    name: str
+    n_frames: int
+    outfit: int
+    chunks: Callable[[], Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]]
+    info: dict = field(default_factory=dict)
+
+
+def source_from_sequence(seq: Sequence) -> SequenceSource:
+    """Wrap an in-memory :class:`Sequence`."""
+    return SequenceSource(seq.name, len(seq.pose), seq.outfit, lambda: iter([(seq.pose, seq.rot, seq.disp)]), seq.info)
+
+
+def write_dataset(out_dir: str, phases: dict[str, list], meta: dict, vertex_count: int | None = None,
+                  log: Callable[[str], None] | None = None) -> dict:
+    """Write sequences (:class:`Sequence` or streamed :class:`SequenceSource`) in the packed
+    layout; returns the full meta written to ``meta.json``.
+
+    Displacements go straight into the ``<phase>_disp.npy`` memmap chunk by chunk; the small
+    arrays (pose, rot, labels, ids) are kept in memory (N × 300 floats).
+    """
+    if vertex_count is None:
+        in_memory = [s for seqs in phases.values() for s in seqs if isinstance(s, Sequence)]
+        if not in_memory:
+            raise ValueError("write_dataset: give vertex_count for streamed sequences")
+        vertex_count = int(in_memory[0].disp.shape[1])
+    phases = {ph: [source_from_sequence(s) if isinstance(s, Sequence) else s for s in seqs] for ph, seqs in phases.items()}
     os.makedirs(out_dir, exist_ok=True)
     meta = dict(meta)
     meta["phases"] = {}
+    total = sum(s.n_frames for seqs in phases.values() for s in seqs)
+    done = 0
     for phase, seqs in phases.items():
-        n = sum(len(s.pose) for s in seqs)
-        V = seqs[0].disp.shape[1] if seqs else 0
-        arrays = {
-            "disp": np.lib.format.open_memmap(os.path.join(out_dir, f"{phase}_disp.npy"), "w+", np.float32, (n, V, 3)),
-            "pose": np.empty((n, 72), np.float32), "rot": np.empty((n, 216), np.float32),
-            "clo_label": np.zeros((n, len(OUTFITS)), np.float32), "seq": np.empty(n, np.int32),
-        }
+        n = sum(s.n_frames for s in seqs)
+        V = int(vertex_count)
+        disp = np.lib.format.open_memmap(os.path.join(out_dir, f"{phase}_disp.npy"), "w+", np.float32, (n, V, 3))
+        arrays = {"pose": np.empty((n, 72), np.float32), "rot": np.empty((n, 216), np.float32),
+                  "clo_label": np.zeros((n, len(OUTFITS)), np.float32), "seq": np.empty(n, np.int32)}
         i = 0
         for k, s in enumerate(seqs):
-            T = len(s.pose)
-            arrays["disp"][i:i + T] = s.disp
-            arrays["pose"][i:i + T] = s.pose
-            arrays["rot"][i:i + T] = s.rot.reshape(T, 216)
-            arrays["clo_label"][i:i + T, s.outfit] = 1.0
-            arrays["seq"][i:i + T] = k
-            i += T
-        arrays["disp"].flush()
-        del arrays["disp"]
+            start = i
+            for pose, rot, d in s.chunks():
+                t = len(pose)
+                if i + t > start + s.n_frames:
+                    raise RuntimeError(f"{s.name}: more frames than the {s.n_frames} announced")
+                disp[i:i + t] = d
+                arrays["pose"][i:i + t] = np.asarray(pose).reshape(t, 72)
+                arrays["rot"][i:i + t] = np.asarray(rot).reshape(t, 216)
+                i += t
+            if i != start + s.n_frames:
+                raise RuntimeError(f"{s.name}: {i - start} frames, {s.n_frames} announced")
+            arrays["clo_label"][start:i, s.outfit] = 1.0
+            arrays["seq"][start:i] = k
+            done += s.n_frames
+            if log:
+                log(f"{phase} {k + 1}/{len(seqs)} sequences, {done}/{total} frames: {s.name}")
+        disp.flush()
+        del disp
         for name, arr in arrays.items():
             np.save(os.path.join(out_dir, f"{phase}_{name}.npy"), arr)
-        meta["phases"][phase] = {"frames": n, "sequences": [s.name for s in seqs],
-                                 "info": [s.info for s in seqs]}
+        meta["phases"][phase] = {"frames": n, "sequences": [s.name for s in seqs], "info": [s.info for s in seqs]}
     with open(os.path.join(out_dir, "meta.json"), "w") as fh:
         json.dump(meta, fh, indent=1, sort_keys=True)
     return meta

@@ -88,24 +88,48 @@ def group_count(channels: int, max_groups: int = 32) -> int:
 
 class GroupNorm(nn.Module):
     """Group normalisation of vertex-major ``(V, B, C)`` features: statistics per example and
-    group over all vertices and the group's channels, then a per-channel affine map."""
+    group over all vertices and the group's channels, then a per-channel affine map
+    (``torch.nn.GroupNorm`` semantics, min(32, C) groups).
+
+    Statistics are built from per-channel mean and variance over the vertices (one stable pass,
+    ``var_mean``), combined per group with the law of total variance. That lets some channels be
+    *node-constant* (the same value on every vertex, like CAPE's tiled condition): pass them as
+    ``const`` (B, C_c) instead of tiling them; they take the last C_c channels of the layer. Their
+    normalised values are node-constant too and come back as (B, C_c), so a following linear
+    layer turns them into a per-example bias: the exact algebra of normalising the concatenation
+    without ever building it.
+    """
 
     def __init__(self, channels: int, eps: float = 1e-5):
         super().__init__()
+        self.channels = channels
         self.groups = group_count(channels)
         self.eps = eps
         self.weight = nn.Parameter(torch.ones(channels))
         self.bias = nn.Parameter(torch.zeros(channels))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        V, B, C = x.shape
-        G = self.groups
-        xg = x.reshape(V, B, G, C // G)
-        mean = xg.mean(dim=(0, 3), keepdim=True)  # (1, B, G, 1)
-        xc = xg - mean  # two-pass variance: E[x²] − E[x]² loses float32 precision
-        var = (xc * xc).mean(dim=(0, 3), keepdim=True)
-        scale = torch.rsqrt(var + self.eps) * self.weight.reshape(1, 1, G, C // G)
-        return (xc * scale).reshape(V, B, C) + self.bias
+    def forward(self, x: torch.Tensor, const: torch.Tensor | None = None):
+        """x: (V, B, C_x); const: optional (B, C_c) with C_x + C_c = channels.
+        Returns the normalised x (V, B, C_x), and the normalised const (B, C_c) if given."""
+        V, B, Cx = x.shape
+        G, Cg = self.groups, self.channels // self.groups
+        var_x, mean_x = torch.var_mean(x, dim=0, unbiased=False)  # (B, C_x) each
+        if const is not None:
+            mean_c = torch.cat([mean_x, const], dim=1)
+            var_c = torch.cat([var_x, torch.zeros_like(const)], dim=1)
+        else:
+            mean_c, var_c = mean_x, var_x
+        mean_c, var_c = mean_c.reshape(B, G, Cg), var_c.reshape(B, G, Cg)
+        mean_g = mean_c.mean(-1, keepdim=True)
+        var_g = (var_c + (mean_c - mean_g).pow(2)).mean(-1, keepdim=True)  # total variance
+        # per (example, channel); parameters are used unreshaped (the TorchScript exporter
+        # misorders constant-folded reshapes of parameters)
+        scale = torch.rsqrt(var_g + self.eps).expand(B, G, Cg).reshape(B, self.channels) * self.weight
+        shift = self.bias - mean_g.expand(B, G, Cg).reshape(B, self.channels) * scale
+        y = torch.addcmul(shift[:, :Cx], x, scale[:, :Cx])  # one pass over the big tensor
+        if const is None:
+            return y
+        return y, const * scale[:, Cx:] + shift[:, Cx:]
 
 
 class ChebConv(nn.Module):

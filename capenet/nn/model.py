@@ -91,27 +91,49 @@ class CResBlock(nn.Module):
     (V_in, B, i) → [upsample] → concat tiled condition → (V, B, i + cond)
     → GN → ReLU → linear (j/2) → GN → ReLU → Chebyshev (j/2) → GN → ReLU → linear (j),
     plus the concatenated input through a linear layer (its width never equals j).
+
+    :meth:`forward` computes exactly this without building the tiled concatenation: the
+    condition is the same on every vertex, so its normalised channels are per-example constants
+    and their share of the first linear layer and of the skip layer is a per-example bias
+    (:class:`GroupNorm` with ``const``). :meth:`forward_concat` is the literal version (tests).
     """
 
     def __init__(self, graph, level, c_in, c_out, cond_dim, K, upsample_from: int | None = None):
         super().__init__()
         self.graph, self.level, self.upsample_from = graph, level, upsample_from
+        self.c_in = c_in
         c = c_in + cond_dim
         mid = c_out // 2
         self.norm1, self.lin1 = GroupNorm(c), nn.Linear(c, mid)
         self.norm2, self.conv = GroupNorm(mid), ChebConv(graph, level, mid, mid, K)
         self.norm3, self.lin2 = GroupNorm(mid), nn.Linear(mid, c_out)
-        self.skip = nn.Linear(c, c_out) if c != c_out else nn.Identity()
+        self.skip = nn.Linear(c, c_out)
         self.relu = nn.ReLU()
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    def _tail(self, y):
+        y = self.conv(self.relu(self.norm2(y)))
+        return self.lin2(self.relu(self.norm3(y)))
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor | None) -> torch.Tensor:
+        if self.upsample_from is not None:
+            x = self.graph.upsample(x, self.level)
+        if cond is None:  # unconditioned block (the CoMA-style baseline)
+            return self._tail(self.lin1(self.relu(self.norm1(x)))) + self.skip(x)
+        i = self.c_in
+        xn, cn = self.norm1(x, cond)
+        y = torch.nn.functional.linear(self.relu(xn), self.lin1.weight[:, :i])
+        y = y + (torch.nn.functional.linear(self.relu(cn), self.lin1.weight[:, i:], self.lin1.bias))[None]
+        skip = torch.nn.functional.linear(x, self.skip.weight[:, :i])
+        skip = skip + torch.nn.functional.linear(cond, self.skip.weight[:, i:], self.skip.bias)[None]
+        return self._tail(y) + skip
+
+    def forward_concat(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """The block as the paper writes it: tile, concatenate, normalise (reference)."""
         if self.upsample_from is not None:
             x = self.graph.upsample(x, self.level)
         h = torch.cat([x, tile(cond, x.shape[0])], dim=-1)
         y = self.lin1(self.relu(self.norm1(h)))
-        y = self.conv(self.relu(self.norm2(y)))
-        y = self.lin2(self.relu(self.norm3(y)))
-        return y + self.skip(h)
+        return self._tail(y) + self.skip(h)
 
 
 class Encoder(nn.Module):
@@ -146,29 +168,35 @@ class Encoder(nn.Module):
 
 
 class Decoder(nn.Module):
-    """(z (B, nz), θ (B, 126), c (B, n_outfits)) → displacements (B, V_0, 3) metres."""
+    """(z (B, nz), θ (B, 126), c (B, n_outfits)) → displacements (B, V_0, 3) metres.
 
-    def __init__(self, graph: MeshGraph, cfg: CapeConfig):
+    ``conditioned=False`` drops the condition module and the tiled conditions (an
+    unconditioned mesh decoder, for the CoMA-style baseline): then ``pose``/``outfit`` are
+    ignored and may be None."""
+
+    def __init__(self, graph: MeshGraph, cfg: CapeConfig, conditioned: bool = True):
         super().__init__()
-        self.graph, self.cfg = graph, cfg
-        self.cond = ConditionModule(cfg)
+        self.graph, self.cfg, self.conditioned = graph, cfg, conditioned
+        cond_dim = cfg.cond_dim if conditioned else 0
+        self.cond = ConditionModule(cfg) if conditioned else None
         self.top = len(cfg.dec_channels) - 1  # coarsest level used (3)
-        self.fc = nn.Linear(cfg.nz + cfg.cond_dim, graph.sizes[self.top] * cfg.dec_fc)
+        self.fc = nn.Linear(cfg.nz + cond_dim, graph.sizes[self.top] * cfg.dec_fc)
         self.conv1x1 = nn.Linear(cfg.dec_fc, cfg.dec_channels[0])
         blocks, c = [], cfg.dec_channels[0]
         for i, w in enumerate(cfg.dec_channels):
             level = self.top - i
             for b in range(cfg.dec_blocks):
                 up = level + 1 if (b == 0 and i > 0) else None
-                blocks.append(CResBlock(graph, level, c, w, cfg.cond_dim, cfg.K, upsample_from=up))
+                blocks.append(CResBlock(graph, level, c, w, cond_dim, cfg.K, upsample_from=up))
                 c = w
         self.blocks = nn.ModuleList(blocks)
         self.out_conv = ChebConv(graph, 0, c, 3, cfg.K, bias=False)
         self.out_bias = nn.Parameter(torch.zeros(graph.sizes[0], 3))
 
-    def forward(self, z: torch.Tensor, pose: torch.Tensor, outfit: torch.Tensor) -> torch.Tensor:
-        cond = self.cond(pose, outfit)
-        x = self.fc(torch.cat([z, cond], dim=-1)).reshape(z.shape[0], self.graph.sizes[self.top], self.cfg.dec_fc)
+    def forward(self, z: torch.Tensor, pose: torch.Tensor | None = None, outfit: torch.Tensor | None = None) -> torch.Tensor:
+        cond = self.cond(pose, outfit) if self.conditioned else None
+        h = torch.cat([z, cond], dim=-1) if cond is not None else z
+        x = self.fc(h).reshape(z.shape[0], self.graph.sizes[self.top], self.cfg.dec_fc)
         x = self.conv1x1(x.transpose(0, 1))  # (V_3, B, 512)
         for blk in self.blocks:
             x = blk(x, cond)
@@ -196,6 +224,23 @@ class Discriminator(nn.Module):
         for level, blk in enumerate(self.blocks):
             x = self.graph.downsample(blk(x), level)
         return self.out_conv(x)[..., 0].transpose(0, 1)
+
+
+class MeshAutoencoder(nn.Module):
+    """The CoMA-style baseline: CAPE's encoder and decoder on the same hierarchy, without any
+    condition, deterministic (z = the encoder's mean), trained with the reconstruction and edge
+    losses only."""
+
+    def __init__(self, hierarchy, cfg: CapeConfig | None = None):
+        super().__init__()
+        self.cfg = cfg or CapeConfig()
+        self.graph = MeshGraph(hierarchy)
+        self.encoder = Encoder(self.graph, self.cfg)
+        self.decoder = Decoder(self.graph, self.cfg, conditioned=False)
+
+    def forward(self, x, pose=None, outfit=None):
+        mu, logvar = self.encoder(x)
+        return self.decoder(mu), mu, torch.zeros_like(logvar)
 
 
 class CAPE(nn.Module):

@@ -1,0 +1,249 @@
+"""Evaluate a model bundle on a dataset's held-out test split, as in the paper (``make eval``).
+
+    python -m capenet.evaluate --bundle models/cape-anny-default --data data/synthetic \\
+        [--coma runs/coma/best.pt] [--out eval] [--doc docs/evaluation.md]
+
+* Auto-encoding: per-vertex Euclidean error (mm) of encode → decode with the frame's own pose
+  and outfit, for the bundle (its ONNX networks, as shipped), PCA with the same latent size (fit
+  on the training split) and the unconditioned CoMA-style mesh autoencoder (if given).
+* Pose dependence (supplementary S3.2): per test sequence, encode one frame (the middle one),
+  decode every frame from its own pose; against reusing that frame's displacements on every
+  frame (the rigid "rig-and-skin" baseline).
+* Samples: for random z, the fraction of garment vertices pushed inside the body and the spread
+  of displacements across samples.
+Writes ``<out>/report.json``, pictures under ``docs/images/`` and the results section of
+``docs/evaluation.md``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from cape_addon.core.body import CONDITION_JOINTS, Body
+from cape_addon.core.bundle import load_bundle
+from cape_addon.core.runtime import Decoder, encode, sample_z
+
+from .data.layout import read_dataset
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
+
+
+def _pose126(rot: np.ndarray) -> np.ndarray:
+    r = np.asarray(rot, np.float32).reshape(len(rot), 24, 9)
+    return np.ascontiguousarray(r[:, list(CONDITION_JOINTS)].reshape(len(rot), -1))
+
+
+def _stats(err_mm: np.ndarray) -> dict:
+    e = err_mm.ravel()
+    return {"ae_mean_mm": float(e.mean()), "ae_sd_mm": float(e.std()), "ae_median_mm": float(np.median(e))}
+
+
+def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    n = np.zeros_like(V)
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    for k in range(3):
+        np.add.at(n, F[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+class PCA:
+    """Linear baseline: the mean and the top-k principal directions of training displacements."""
+
+    def __init__(self, disp_train: np.ndarray, k: int, max_frames: int = 8000, seed: int = 0):
+        import torch
+
+        idx = np.sort(np.random.default_rng(seed).choice(len(disp_train), min(max_frames, len(disp_train)), replace=False))
+        X = torch.from_numpy(np.asarray(disp_train[idx], np.float32).reshape(len(idx), -1))
+        self.mean = X.mean(0)
+        torch.manual_seed(seed)
+        _, _, Vt = torch.svd_lowrank(X - self.mean, q=k + 12, niter=6)
+        self.basis = Vt[:, :k].T.contiguous()  # (k, D)
+
+    def reconstruct(self, disp: np.ndarray) -> np.ndarray:
+        import torch
+
+        X = torch.from_numpy(np.asarray(disp, np.float32).reshape(len(disp), -1)) - self.mean
+        return ((X @ self.basis.T) @ self.basis + self.mean).numpy().reshape(disp.shape)
+
+
+def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch: int = 16, n_frames: int = 0,
+             n_samples: int = 24, threads: int = 0, log=print) -> dict:
+    t0 = time.time()
+    bundle = load_bundle(bundle_dir)
+    test = read_dataset(data_dir, "test")
+    train = read_dataset(data_dir, "train")
+    body = Body.load(os.path.join(data_dir, "body.npz"))
+    if body.topology_hash != bundle.manifest["topology_hash"]:
+        raise SystemExit(f"{data_dir}: its body's topology differs from the bundle's; evaluate on the bundle's own data")
+    N = len(test) if not n_frames else min(n_frames, len(test))
+    idx = np.arange(N)
+    pose = _pose126(test.rot[:N])
+    outfit = np.asarray(test.clo_label[:N], np.float32)
+    dec = Decoder(bundle, threads=threads, max_batch=batch)
+    pca = PCA(train.disp, bundle.latent_size)
+    coma = None
+    if coma_ckpt and os.path.isfile(coma_ckpt):
+        import torch
+
+        from .checkpoint import load_checkpoint
+        from .mesh import cached_hierarchy
+
+        hier = cached_hierarchy(body.vertices, body.faces, os.path.join(ROOT, ".cache", "hierarchy"))
+        coma, _ = load_checkpoint(coma_ckpt, hier)
+    err = {"cape": [], "pca": [], "coma": []}
+    for s in range(0, N, batch):
+        e = min(N, s + batch)
+        gt = np.asarray(test.disp[s:e], np.float32)
+        mu, _ = encode(bundle, gt, threads=threads)
+        rec = dec.decode(mu, pose[s:e], outfit[s:e])
+        err["cape"].append(np.linalg.norm(rec - gt, axis=-1))
+        err["pca"].append(np.linalg.norm(pca.reconstruct(gt) - gt, axis=-1))
+        if coma is not None:
+            import torch
+
+            with torch.no_grad():
+                r, _, _ = coma(torch.from_numpy(gt))
+            err["coma"].append(np.linalg.norm(r.numpy() - gt, axis=-1))
+        log(f"auto-encoding {e}/{N}")
+    report = {"bundle": bundle.name, "data": os.path.relpath(os.path.abspath(data_dir), ROOT), "test_frames": int(N)}
+    for k, v in err.items():
+        if v:
+            report[k] = _stats(np.concatenate(v) * 1000)
+    # pose dependence: one frame's code decoded with every frame's pose, vs that frame reused
+    seqs = np.asarray(test.seq[:N])
+    pd_cape, pd_rigid = [], []
+    for sid in np.unique(seqs):
+        rows = idx[seqs == sid]
+        if len(rows) < 3:
+            continue
+        k0 = rows[len(rows) // 2]
+        g0 = np.asarray(test.disp[k0:k0 + 1], np.float32)
+        mu, _ = encode(bundle, g0, threads=threads)
+        rec = dec.decode(mu, pose[rows], outfit[rows])
+        gt = np.asarray(test.disp[rows[0]:rows[-1] + 1], np.float32)
+        pd_cape.append(np.linalg.norm(rec - gt, axis=-1).mean(1))
+        pd_rigid.append(np.linalg.norm(g0 - gt, axis=-1).mean(1))
+    report["cape"]["posedep_mean_mm"] = float(np.concatenate(pd_cape).mean() * 1000)
+    report["rigid"] = {"posedep_mean_mm": float(np.concatenate(pd_rigid).mean() * 1000)}
+    report["posedep_sequences"] = len(pd_cape)
+    # samples: validity and diversity
+    normals = vertex_normals(body.vertices, body.faces)
+    garment = np.abs(np.asarray(test.disp[: min(N, 200)])).max(axis=(0, 2)) > 1e-4  # vertices any garment covers
+    rng = np.random.default_rng(0)
+    picks = rng.choice(N, min(8, N), replace=False)
+    inside, spread = [], []
+    for k in picks:
+        Z = np.stack([sample_z(1000 + j, bundle.latent_size) for j in range(n_samples)])
+        S = dec.decode(Z, np.repeat(pose[k:k + 1], n_samples, 0), np.repeat(outfit[k:k + 1], n_samples, 0))
+        dn = np.einsum("svk,vk->sv", S, normals)
+        inside.append((dn[:, garment] < -1e-3).mean())
+        spread.append(S.std(0).mean() * 1000)
+    report["samples"] = {"inside_fraction": float(np.mean(inside)), "spread_mm": float(np.mean(spread)),
+                         "n_samples": n_samples, "inside_threshold_mm": 1.0}
+    report["seconds"] = round(time.time() - t0, 1)
+    return report
+
+
+def render_pictures(bundle_dir: str, data_dir: str, out_png: str, frames=(0, 1, 2), n_samples: int = 2) -> None:
+    """Ground truth vs reconstruction vs samples, clothed and posed, one row per test frame."""
+    bundle = load_bundle(bundle_dir)
+    test = read_dataset(data_dir, "test")
+    body = bundle.body
+    dec = Decoder(bundle)
+    seqs = np.asarray(test.seq)
+    starts = [int(np.flatnonzero(seqs == s)[len(np.flatnonzero(seqs == s)) // 2]) for s in np.unique(seqs)[: len(frames) * 3: 3]]
+    meshes, labels, colors = [], [], []
+    for k in starts[: len(frames)]:
+        gt = np.asarray(test.disp[k:k + 1], np.float32)
+        rot = np.asarray(test.rot[k], np.float64).reshape(1, 24, 3, 3)
+        p126, oh = _pose126(test.rot[k:k + 1]), np.asarray(test.clo_label[k:k + 1], np.float32)
+        mu, _ = encode(bundle, gt)
+        rec = dec.decode(mu, p126, oh)
+        smp = dec.decode(np.stack([sample_z(50 + j, bundle.latent_size) for j in range(n_samples)]),
+                         np.repeat(p126, n_samples, 0), np.repeat(oh, n_samples, 0))
+        from cape_addon.core.body import forward_kinematics, skin
+
+        T = forward_kinematics(body.joints, body.parents, rot)
+        outfit_name = bundle.outfits[int(oh.argmax())]
+        for name, d, col in [("ground truth", gt[0], (0.75, 0.55, 0.45)), ("reconstruction", rec[0], (0.35, 0.5, 0.75))] + \
+                [(f"sample z{j + 1}", smp[j], (0.4, 0.65, 0.45)) for j in range(n_samples)]:
+            meshes.append(skin(body.vertices + d, body.weights, T)[0])
+            labels.append(f"{name} · {outfit_name}")
+            colors.append(col)
+    with tempfile.TemporaryDirectory() as tmp:
+        npz = os.path.join(tmp, "m.npz")
+        np.savez(npz, faces=body.faces, vertices=np.stack(meshes), labels=np.array(labels), colors=np.array(colors))
+        cols = 2 + n_samples
+        subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "render_meshes.py"), npz, out_png,
+                        "--rows", str(len(meshes) // cols), "--size", f"{cols * 450}x{(len(meshes) // cols) * 700}"],
+                       check=True, capture_output=True)
+
+
+def write_doc(report: dict, doc_path: str, pictures: list[str]) -> None:
+    c, p, m, r = report["cape"], report["pca"], report.get("coma"), report["rigid"]
+    lines = [BEGIN, "", f"`make eval` on `{report['data']}` (test split, {report['test_frames']} frames), bundle "
+             f"`{report['bundle']}`. Per-vertex Euclidean error in millimetres over all vertices of every test frame.", "",
+             "| method | mean ± sd | median |", "|---|---|---|",
+             f"| PCA (latent {report.get('latent_size', '')}) | {p['ae_mean_mm']:.2f} ± {p['ae_sd_mm']:.2f} | {p['ae_median_mm']:.2f} |"]
+    if m:
+        lines.append(f"| CoMA-style autoencoder (unconditioned) | {m['ae_mean_mm']:.2f} ± {m['ae_sd_mm']:.2f} | {m['ae_median_mm']:.2f} |")
+    lines += [f"| **CAPE** | **{c['ae_mean_mm']:.2f} ± {c['ae_sd_mm']:.2f}** | **{c['ae_median_mm']:.2f}** |", "",
+              "Pose dependence (supplementary S3.2): one frame per test sequence encoded, every frame of the sequence "
+              f"decoded from its own pose ({report['posedep_sequences']} sequences):", "",
+              "| method | mean per-vertex error (mm) |", "|---|---|",
+              f"| rigid: that frame's displacements reused on every frame | {r['posedep_mean_mm']:.2f} |",
+              f"| **CAPE**: decoded with each frame's pose | **{c['posedep_mean_mm']:.2f}** |", "",
+              f"Samples (random z, {report['samples']['n_samples']} per pose): {100 * report['samples']['inside_fraction']:.2f} % of "
+              f"garment vertices pushed more than {report['samples']['inside_threshold_mm']:.0f} mm inside the body; spread across "
+              f"samples {report['samples']['spread_mm']:.2f} mm (mean per-vertex standard deviation).", ""]
+    for pic in pictures:
+        lines += [f"![evaluation]({os.path.relpath(pic, os.path.dirname(doc_path))})", ""]
+    lines += [f"*Rows: test frames; columns: ground truth, reconstruction, two samples; posed with the body's skinning.*", "", END]
+    block = "\n".join(lines)
+    text = open(doc_path).read() if os.path.isfile(doc_path) else "# Evaluation\n\n" + BEGIN + "\n" + END + "\n"
+    if BEGIN in text and END in text:
+        a, b = text.index(BEGIN), text.index(END) + len(END)
+        text = text[:a] + block + text[b:]
+    else:
+        text += "\n" + block + "\n"
+    with open(doc_path, "w") as fh:
+        fh.write(text)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="evaluate a bundle on a dataset's test split")
+    ap.add_argument("--bundle", default=os.path.join(ROOT, "models", "cape-anny-default"))
+    ap.add_argument("--data", default=os.path.join(ROOT, "data", "synthetic"))
+    ap.add_argument("--coma", default=os.path.join(ROOT, "runs", "coma", "best.pt"))
+    ap.add_argument("--out", default=os.path.join(ROOT, "eval"))
+    ap.add_argument("--doc", default=os.path.join(ROOT, "docs", "evaluation.md"))
+    ap.add_argument("--frames", type=int, default=0, help="evaluate only the first N test frames")
+    ap.add_argument("--no-pictures", action="store_true")
+    a = ap.parse_args(argv)
+    rep = evaluate(a.bundle, a.data, a.coma, n_frames=a.frames, log=lambda s: print(s, end="\r", flush=True))
+    rep["latent_size"] = load_bundle(a.bundle).latent_size
+    os.makedirs(a.out, exist_ok=True)
+    with open(os.path.join(a.out, "report.json"), "w") as fh:
+        json.dump(rep, fh, indent=2, sort_keys=True)
+    pics = []
+    if not a.no_pictures:
+        pic = os.path.join(os.path.dirname(a.doc), "images", "evaluation.png")
+        render_pictures(a.bundle, a.data, pic)
+        pics.append(pic)
+    if a.doc:
+        write_doc(rep, a.doc, pics)
+    print()
+    print(json.dumps(rep, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,437 @@
+"""The CAPE dataset reader, on synthetic data written in CAPE's layouts (no CAPE or SMPL data)."""
+import json
+import os
+import pickle
+import subprocess
+import sys
+import types
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from cape_addon.core.body import SMPL_JOINT_NAMES, SMPL_PARENTS, Body, topology_hash
+from capenet.data import cape_reader as cr
+from capenet.data.layout import OUTFITS, Sequence, read_dataset, write_dataset
+from tests import fixtures_cape as fx
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def raw(tmp_path_factory):
+    """A raw release, a fake SMPL model and an OBJ with the faces (all synthetic)."""
+    root = tmp_path_factory.mktemp("cape_raw")
+    data = root / "release"
+    truth = fx.write_raw_release(str(data))
+    model = fx.fake_smpl_model(truth["verts"], truth["faces"])
+    np.savez(root / "SMPL_FAKE.npz", **model)
+    fx.write_obj(str(root / "template.obj"), truth["verts"], truth["faces"])
+    return {"root": root, "data": str(data), "truth": truth, "model": str(root / "SMPL_FAKE.npz"),
+            "model_dict": model, "faces": str(root / "template.obj")}
+
+
+@pytest.fixture(scope="module")
+def converted(raw, tmp_path_factory):
+    out = tmp_path_factory.mktemp("cape_out") / "data"
+    meta = cr.convert(raw["data"], str(out), faces=raw["faces"], smpl_model=raw["model"],
+                      test_sequences=["00096/longlong_hips", "tilt_twist_left"])
+    return str(out), meta
+
+
+def _copy_release(raw, tmp_path):
+    import shutil
+
+    dst = tmp_path / "release"
+    shutil.copytree(raw["data"], dst)
+    return dst
+
+
+def _cli(args, capsys):
+    rc = cr.main([str(a) for a in args] + ["--quiet"])
+    err = capsys.readouterr().err.strip()
+    return rc, err
+
+
+# ----------------------------------------------------------------------------- conversion
+def test_raw_conversion_values(raw, converted):
+    out, meta = converted
+    truth = raw["truth"]
+    V = len(truth["verts"])
+    assert meta["source"] == "cape" and meta["vertex_count"] == V and meta["outfits"] == list(OUTFITS)
+    assert meta["fps"] == 30.0 and meta["subjects"] == ["00032", "00096"]
+    assert sorted(meta["sequences"]) == sorted(truth["seqs"])
+    for phase in ("train", "test"):
+        d = read_dataset(out, phase)
+        names = meta["phases"][phase]["sequences"]
+        assert d.disp.shape == (len(d), V, 3) and d.rot.shape == (len(d), 216)
+        assert d.disp.dtype == np.float32 and d.seq.dtype == np.int32
+        for k, name in enumerate(names):
+            t = truth["seqs"][name]
+            rows = np.flatnonzero(d.seq == k)
+            assert len(rows) == len(t["frames"]) - 4  # first and last 2 frames dropped
+            assert np.array_equal(rows, np.arange(rows[0], rows[0] + len(rows)))
+            keep = slice(2, -2)
+            minimal = truth["minimal"][t["subject"]]
+            np.testing.assert_allclose(d.disp[rows], t["v_cano"][keep] - minimal, atol=1e-6)
+            np.testing.assert_allclose(d.pose[rows], t["pose"][keep], atol=1e-6)
+            ref_rot = Rotation.from_rotvec(t["pose"][keep].reshape(-1, 3)).as_matrix().reshape(-1, 216)
+            np.testing.assert_allclose(d.rot[rows], ref_rot, atol=1e-6)  # row-major 3×3 per joint
+            onehot = np.zeros(4)
+            onehot[OUTFITS.index(name.split("/")[1].split("_")[0])] = 1
+            assert (d.clo_label[rows] == onehot).all()
+            info = meta["phases"][phase]["info"][k]
+            assert info["first_frame"] == t["frames"][2] and info["last_frame"] == t["frames"][-3]
+            assert info["subject"] == t["subject"]
+    mins = np.load(os.path.join(out, "minimal_bodies.npz"))
+    np.testing.assert_allclose(mins["00096"], truth["minimal"]["00096"], atol=1e-6)
+
+
+def test_split_is_by_sequence(raw, converted):
+    out, meta = converted
+    tr, te = meta["phases"]["train"]["sequences"], meta["phases"]["test"]["sequences"]
+    assert set(te) == {"00096/longlong_hips", "00032/shortlong_tilt_twist_left"}
+    assert not set(tr) & set(te) and sorted(tr + te) == sorted(raw["truth"]["seqs"])
+    names = sorted(raw["truth"]["seqs"])
+    # seeded split: deterministic, disjoint, independent of listing order
+    a = cr.split_sequences(names, test_fraction=0.4, seed=3)
+    b = cr.split_sequences(names[::-1], test_fraction=0.4, seed=3)
+    assert set(a[1]) == set(b[1]) and len(a[1]) == 2 and not set(a[0]) & set(a[1])
+    assert sorted(a[0] + a[1]) == names
+    seeds = {tuple(sorted(cr.split_sequences(names, test_fraction=0.4, seed=s)[1])) for s in range(8)}
+    assert len(seeds) > 1
+    tr2, te2, _ = cr.split_sequences(names, test_subjects=["00096"])
+    assert set(te2) == {n for n in names if n.startswith("00096/")}
+    tr3, te3, _ = cr.split_sequences(names, test_sequences=["*hips"])
+    assert set(te3) == {"00032/shortshort_hips", "00096/longlong_hips"}
+    with pytest.raises(cr.CapeDataError, match="matches no sequence"):
+        cr.split_sequences(names, test_sequences=["nosuchmotion"])
+    with pytest.raises(cr.CapeDataError, match="no training sequence"):
+        cr.split_sequences(names, test_subjects=["00032", "00096"])
+
+
+def test_seeded_split_conversion(raw, tmp_path):
+    meta = cr.convert(raw["data"], str(tmp_path / "o"), faces=raw["faces"], smpl_model=raw["model"],
+                      test_fraction=0.3, seed=5, subjects=["00032"])
+    tr, te = meta["phases"]["train"]["sequences"], meta["phases"]["test"]["sequences"]
+    assert len(te) == 1 and len(tr) == 2 and all(n.startswith("00032/") for n in tr + te)
+    assert meta["split"] == {"method": "seeded", "seed": 5, "test_fraction": 0.3}
+
+
+def test_body_asset(raw, converted):
+    out, meta = converted
+    truth = raw["truth"]
+    body = Body.load(os.path.join(out, meta["body"]))
+    assert body.topology_hash == meta["topology_hash"] == topology_hash(truth["faces"])
+    assert np.array_equal(body.faces, truth["faces"])
+    mean_min = np.mean([truth["minimal"][s] for s in ("00032", "00096")], 0)
+    np.testing.assert_allclose(body.vertices, mean_min, atol=1e-6)
+    np.testing.assert_allclose(body.joints, raw["model_dict"]["J_regressor"] @ mean_min, atol=1e-5)
+    np.testing.assert_allclose(body.weights, raw["model_dict"]["weights"], atol=1e-6)
+    assert body.joint_names == SMPL_JOINT_NAMES and tuple(body.parents) == SMPL_PARENTS
+    assert np.allclose(body.smpl_to_body, np.eye(3))
+    # rot in the body frame is what the body's own conversion gives
+    d = read_dataset(out, "train")
+    np.testing.assert_allclose(body.smpl_pose_to_rotmats(d.pose[:3]).reshape(3, 216), d.rot[:3], atol=1e-6)
+
+
+def test_streamed_and_in_memory_sequences_write_the_same_files(tmp_path):
+    from capenet.data.layout import source_from_sequence
+
+    rng = np.random.default_rng(0)
+    V = 7
+    seqs = []
+    for k, T in enumerate((3, 5)):
+        pose = rng.normal(size=(T, 72))
+        seqs.append(Sequence(f"s{k}", pose, fx.rodrigues_flat(pose).reshape(T, 24, 3, 3), rng.normal(size=(T, V, 3)), k + 1,
+                             {"motion": f"m{k}"}))
+    phases = {"train": seqs, "test": seqs[:1]}
+    m1 = write_dataset(str(tmp_path / "a"), phases, {"source": "x"})
+    m2 = write_dataset(str(tmp_path / "b"), {p: [source_from_sequence(s) for s in v] for p, v in phases.items()},
+                       {"source": "x"}, V)
+    assert m1 == m2
+    for name in sorted(os.listdir(tmp_path / "a")):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
+
+
+def test_reuse_and_atomic_output(raw, tmp_path, capsys):
+    out = tmp_path / "o"
+    args = ["--data", raw["data"], "--out", out, "--faces", raw["faces"], "--smpl-model", raw["model"]]
+    assert _cli(args, capsys)[0] == 0
+    stamp = os.stat(out / "train_disp.npy").st_mtime_ns
+    assert _cli(args, capsys)[0] == 0  # unchanged inputs: skipped
+    assert os.stat(out / "train_disp.npy").st_mtime_ns == stamp
+    meta_before = (out / "meta.json").read_text()
+    # a failing conversion leaves the previous dataset as it was, and no partial folder
+    rc, err = _cli(args + ["--subjects", "00032", "--test-sequences", "nosuch"], capsys)
+    assert rc == 2 and "nosuch" in err
+    data2 = _copy_release(raw, tmp_path)
+    bad = sorted((data2 / "sequences" / "00096" / "longlong_hips").iterdir())[5]
+    with np.load(bad) as z:
+        d = dict(z)
+    d["v_cano"][3, 1] = np.nan
+    np.savez(bad, **d)
+    rc, err = _cli(["--data", data2] + args[2:], capsys)
+    assert rc == 2 and str(bad) in err
+    assert (out / "meta.json").read_text() == meta_before
+    assert not (out / ".cape_reader.partial").exists()
+
+
+# ----------------------------------------------------------------------------- bad inputs
+def test_missing_folders(raw, tmp_path, capsys):
+    rc, err = _cli(["--data", tmp_path / "nope", "--out", tmp_path / "o", "--smpl-model", raw["model"]], capsys)
+    assert rc == 2 and "no such folder" in err and "\n" not in err
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(cr.CapeDataError, match="missing folder sequences/"):
+        cr.convert(str(tmp_path / "empty"), str(tmp_path / "o"), layout="raw", smpl_model=raw["model"])
+    rc, err = _cli(["--data", tmp_path / "empty", "--out", tmp_path / "o", "--smpl-model", raw["model"]], capsys)
+    assert rc == 2 and "no CAPE data" in err
+    (tmp_path / "empty" / "sequences" / "00032" / "longlong_x").mkdir(parents=True)
+    rc, err = _cli(["--data", tmp_path / "empty", "--out", tmp_path / "o", "--smpl-model", raw["model"]], capsys)
+    assert rc == 2 and "no sequences found" in err
+    data = _copy_release(raw, tmp_path)
+    os.remove(data / "minimal_body_shape" / "00096" / "00096_minimal.npy")
+    rc, err = _cli(["--data", data, "--out", tmp_path / "o", "--smpl-model", raw["model"], "--faces", raw["faces"]], capsys)
+    assert rc == 2 and "00096_minimal.npy" in err and "missing minimal body" in err
+    rc, err = _cli(["--data", raw["data"], "--out", tmp_path / "o", "--smpl-model", raw["model"], "--subjects", "99999"], capsys)
+    assert rc == 2 and "99999" in err
+    rc, err = _cli(["--data", raw["data"], "--out", tmp_path / "o"], capsys)
+    assert rc == 2 and "SMPL model is required" in err
+
+
+def test_vertex_count_mismatch(raw, tmp_path, capsys):
+    data = _copy_release(raw, tmp_path)
+    f = sorted((data / "sequences" / "00032" / "shortshort_hips").iterdir())[4]
+    with np.load(f) as z:
+        d = dict(z)
+    d["v_cano"] = d["v_cano"][:-1]
+    np.savez(f, **d)
+    rc, err = _cli(["--data", data, "--out", tmp_path / "o", "--smpl-model", raw["model"], "--faces", raw["faces"]], capsys)
+    assert rc == 2 and str(f) in err and "vertex count mismatch" in err
+    # a faces mesh or SMPL model of another vertex count
+    small_v, small_f = fx.capsule(6, 8)
+    fx.write_obj(str(tmp_path / "small.obj"), small_v, small_f)
+    rc, err = _cli(["--data", raw["data"], "--out", tmp_path / "o", "--smpl-model", raw["model"], "--faces", tmp_path / "small.obj"], capsys)
+    assert rc == 2 and "small.obj" in err and "vertex count mismatch" in err
+    np.savez(tmp_path / "small_model.npz", **fx.fake_smpl_model(small_v, small_f))
+    rc, err = _cli(["--data", raw["data"], "--out", tmp_path / "o", "--smpl-model", tmp_path / "small_model.npz"], capsys)
+    assert rc == 2 and "small_model.npz" in err and "vertex count mismatch" in err
+
+
+def test_nan_and_missing_key(raw, tmp_path, capsys):
+    data = _copy_release(raw, tmp_path)
+    f = sorted((data / "sequences" / "00096" / "longshort_ballerina_spin").iterdir())[3]
+    with np.load(f) as z:
+        d = dict(z)
+    d["pose"][5] = np.inf
+    np.savez(f, **d)
+    rc, err = _cli(["--data", data, "--out", tmp_path / "o", "--smpl-model", raw["model"]], capsys)
+    assert rc == 2 and str(f) in err and "pose contains NaN or infinity" in err
+    d["pose"][5] = 0.0
+    del d["v_cano"]
+    np.savez(f, **d)
+    rc, err = _cli(["--data", data, "--out", tmp_path / "o", "--smpl-model", raw["model"]], capsys)
+    assert rc == 2 and str(f) in err and "missing key v_cano" in err
+    m = data / "minimal_body_shape" / "00032" / "00032_minimal.npy"
+    a = np.load(m)
+    a[0, 0] = np.nan
+    np.save(m, a)
+    with pytest.raises(cr.CapeDataError, match="00032_minimal.npy contains NaN"):
+        cr.convert(str(data), str(tmp_path / "o"), smpl_model=raw["model"])
+
+
+def test_unknown_outfit_and_mapping(raw, tmp_path, capsys):
+    data = _copy_release(raw, tmp_path)
+    src = data / "sequences" / "00032" / "shortshort_hips"
+    dst = data / "sequences" / "00032" / "blazerlong_volleyball"
+    os.rename(src, dst)
+    rc, err = _cli(["--data", data, "--out", tmp_path / "o", "--smpl-model", raw["model"]], capsys)
+    assert rc == 2 and "unknown outfit 'blazerlong'" in err and "--outfit-map blazerlong=" in err
+    meta = cr.convert(str(data), str(tmp_path / "o"), smpl_model=raw["model"], outfit_map="blazerlong=longlong",
+                      test_sequences=["hips"])
+    k = meta["phases"]["train"]["sequences"].index("00032/blazerlong_volleyball")
+    d = read_dataset(str(tmp_path / "o"), "train")
+    assert (d.clo_label[d.seq == k] == [0, 0, 0, 1]).all()
+    assert meta["phases"]["train"]["info"][k]["outfit_folder"] == "blazerlong"
+    meta = cr.convert(str(data), str(tmp_path / "o2"), smpl_model=raw["model"], outfit_map={"blazerlong": "skip"})
+    assert "00032/blazerlong_volleyball" not in meta["sequences"]
+    assert {"sequence": "00032/blazerlong_volleyball", "reason": "outfit blazerlong mapped to skip"} in meta["skipped"]
+    with pytest.raises(cr.CapeDataError, match="not one of"):
+        cr.parse_outfit_map("blazerlong=tuxedo")
+    with pytest.raises(cr.CapeDataError, match="cannot read the outfit"):
+        cr.outfit_of("squat")
+
+
+# ----------------------------------------------------------------------------- files of the user
+def test_mesh_readers(tmp_path):
+    V, F = fx.capsule(5, 7)
+    fx.write_obj(str(tmp_path / "t.obj"), V, F)
+    fx.write_obj(str(tmp_path / "q.obj"), V, F, quads=True)
+    fx.write_ply(str(tmp_path / "b.ply"), V, F, binary=True)
+    fx.write_ply(str(tmp_path / "a.ply"), V, F, binary=False)
+    np.save(tmp_path / "f.npy", F.astype(np.int32))
+    for name in ("t.obj", "q.obj", "b.ply", "a.ply"):
+        v, f = cr.read_mesh(str(tmp_path / name))
+        np.testing.assert_allclose(v, V, atol=1e-6)
+        assert np.array_equal(f, F), name
+    assert np.array_equal(cr.load_faces(str(tmp_path / "f.npy"), len(V)), F)
+    assert (tmp_path / "q.obj").read_text().count("\nf ") < len(F)  # really had quads
+    np.save(tmp_path / "bad.npy", F + 1)
+    with pytest.raises(cr.CapeDataError, match="outside the"):
+        cr.load_faces(str(tmp_path / "bad.npy"), int(F.max()) + 1)
+
+
+def test_smpl_model_npz_and_errors(raw, tmp_path):
+    m = cr.load_smpl_model(raw["model"])
+    assert tuple(m.parents) == SMPL_PARENTS and m.weights.shape == (len(raw["truth"]["verts"]), 24)
+    d = dict(raw["model_dict"])
+    del d["J_regressor"]
+    np.savez(tmp_path / "m.npz", **d)
+    with pytest.raises(cr.CapeDataError, match="missing key J_regressor"):
+        cr.load_smpl_model(str(tmp_path / "m.npz"))
+    d = dict(raw["model_dict"], weights=np.ones((len(raw["truth"]["verts"]), 52)) / 52)
+    np.savez(tmp_path / "m.npz", **d)
+    with pytest.raises(cr.CapeDataError, match="24-joint SMPL"):
+        cr.load_smpl_model(str(tmp_path / "m.npz"))
+
+
+def _fake_chumpy():
+    """A stand-in ``chumpy.ch.Ch`` that pickles as chumpy does (state dict with ``x``)."""
+    ch = types.ModuleType("chumpy.ch")
+
+    class Ch:
+        def __init__(self, x):
+            self.x = np.asarray(x, np.float64)
+            self._dirty_vars = set()
+
+        def __getstate__(self):
+            return dict(self.__dict__)
+
+    class Select(Ch):  # a chumpy expression: no plain x
+        def __init__(self):
+            self.a = 1
+
+    Ch.__module__ = Select.__module__ = "chumpy.ch"
+    Ch.__qualname__, Select.__qualname__ = "Ch", "Select"
+    ch.Ch, ch.Select = Ch, Select
+    return ch
+
+
+def test_smpl_model_pickle_without_chumpy(raw, tmp_path):
+    import scipy.sparse as sp
+
+    ch = _fake_chumpy()
+    root = types.ModuleType("chumpy")
+    sys.modules["chumpy"], sys.modules["chumpy.ch"] = root, ch
+    try:
+        d = dict(raw["model_dict"])
+        model = {"v_template": ch.Ch(d["v_template"]), "weights": ch.Ch(d["weights"]),
+                 "J_regressor": sp.csc_matrix(d["J_regressor"]), "kintree_table": d["kintree_table"], "f": d["f"],
+                 "bs_style": "lbs"}
+        with open(tmp_path / "m.pkl", "wb") as fh:
+            pickle.dump(model, fh, protocol=2)
+        model["v_template"] = ch.Select()
+        with open(tmp_path / "expr.pkl", "wb") as fh:
+            pickle.dump(model, fh, protocol=2)
+    finally:
+        del sys.modules["chumpy"], sys.modules["chumpy.ch"]
+    m = cr.load_smpl_model(str(tmp_path / "m.pkl"))
+    np.testing.assert_allclose(m.J_regressor, d["J_regressor"])
+    np.testing.assert_allclose(m.v_template, d["v_template"])
+    with pytest.raises(cr.CapeDataError, match="needs chumpy"):
+        cr.load_smpl_model(str(tmp_path / "expr.pkl"))
+
+
+class _Evil:
+    def __reduce__(self):
+        return (os.system, ("echo pwned > /dev/null",))
+
+
+def test_pickle_with_foreign_objects_is_refused(tmp_path):
+    with open(tmp_path / "evil.pkl", "wb") as fh:
+        pickle.dump({"weights": _Evil()}, fh)
+    with pytest.raises(cr.CapeDataError, match="does not hold; not loading it"):
+        cr.load_smpl_model(str(tmp_path / "evil.pkl"))
+
+
+# ----------------------------------------------------------------------------- packed input
+@pytest.fixture(scope="module")
+def packed(tmp_path_factory, raw):
+    root = tmp_path_factory.mktemp("cape_packed")
+    V = len(raw["truth"]["verts"])
+    truth = fx.write_packed(str(root / "packed"), V)
+    return str(root / "packed"), truth
+
+
+def test_packed_conversion(raw, packed, tmp_path):
+    data, truth = packed
+    meta = cr.convert(data, str(tmp_path / "o"), smpl_model=raw["model"], faces=raw["faces"])
+    assert meta["cape_layout"] == "packed" and meta["sequence_ids"] == {"train": "pseudo", "test": "pseudo"}
+    for phase in ("train", "test"):
+        d = read_dataset(str(tmp_path / "o"), phase)
+        t = truth[phase]
+        np.testing.assert_array_equal(d.disp, t["disp"])
+        np.testing.assert_allclose(d.pose, t["pose"], atol=1e-6)
+        np.testing.assert_allclose(d.rot, t["rot"], atol=1e-5)
+        np.testing.assert_array_equal(d.clo_label, t["clo_label"])
+        # pseudo-sequences recovered from the pose jumps
+        got = [tuple(np.flatnonzero(d.seq == k)[[0, -1]] + [0, 1]) for k in range(len(meta["phases"][phase]["sequences"]))]
+        assert got == [tuple(b) for b in t["bounds"]]
+    body = Body.load(str(tmp_path / "o" / "body.npz"))
+    np.testing.assert_allclose(body.vertices, raw["model_dict"]["v_template"], atol=1e-6)  # template: smpl
+    assert body.topology_hash == meta["topology_hash"]
+
+
+def test_packed_sidecar_and_errors(raw, tmp_path, capsys):
+    V = len(raw["truth"]["verts"])
+    data = tmp_path / "p"
+    truth = fx.write_packed(str(data), V, sidecar=True, seq_lengths={"train": [6, 6], "test": [5]})
+    rc, _ = _cli(["--data", data, "--out", tmp_path / "o", "--packed", "--smpl-model", raw["model"]], capsys)
+    assert rc == 0
+    meta = json.loads((tmp_path / "o" / "meta.json").read_text())
+    assert meta["phases"]["train"]["sequences"] == ["train/seq0100", "train/seq0101"]
+    rot = truth["test"]["rot"].copy()
+    rot[2, 9 * 16] += 0.5  # L_Shoulder, a conditioning joint
+    np.save(data / "test_rot.npy", rot)
+    rc, err = _cli(["--data", data, "--out", tmp_path / "o", "--packed", "--smpl-model", raw["model"]], capsys)
+    assert rc == 2 and "test_rot.npy" in err and "L_Shoulder" in err
+    np.save(data / "test_rot.npy", truth["test"]["rot"])
+    disp = truth["test"]["disp"].copy()
+    disp[3, 0, 0] = np.nan
+    np.save(data / "test_disp.npy", disp)
+    rc, err = _cli(["--data", data, "--out", tmp_path / "o", "--packed", "--smpl-model", raw["model"]], capsys)
+    assert rc == 2 and "test_disp.npy" in err and "row 3" in err
+    np.save(data / "test_disp.npy", disp[:, :-1])
+    rc, err = _cli(["--data", data, "--out", tmp_path / "o", "--packed", "--smpl-model", raw["model"]], capsys)
+    assert rc == 2 and "vertex count mismatch" in err
+    os.remove(data / "test_clo_label.npy")
+    rc, err = _cli(["--data", data, "--out", tmp_path / "o", "--packed", "--smpl-model", raw["model"]], capsys)
+    assert rc == 2 and "missing test_clo_label.npy" in err
+    rc, err = _cli(["--data", data, "--out", data, "--packed", "--smpl-model", raw["model"]], capsys)
+    assert rc == 2 and "must not be the data folder" in err
+    rc, err = _cli(["--data", data, "--out", tmp_path / "o", "--packed", "--smpl-model", raw["model"], "--subjects", "00032"], capsys)
+    assert rc == 2 and "only for the raw release" in err
+
+
+def test_pseudo_sequence_ids():
+    rng = np.random.default_rng(0)
+    a = rng.normal(scale=0.5, size=72) + np.arange(20)[:, None] * 0.01
+    b = rng.normal(scale=0.5, size=72) + np.arange(7)[:, None] * 0.01
+    ids = cr.pseudo_sequence_ids(np.concatenate([a, b, a[:5]]))
+    assert ids.tolist() == [0] * 20 + [1] * 7 + [2] * 5
+    lab = np.zeros((32, 4))
+    lab[:10, 0] = lab[10:, 1] = 1
+    assert np.unique(cr.pseudo_sequence_ids(np.concatenate([a, b, a[:5]]), lab)).size == 4
+
+
+def test_module_cli_runs(raw, tmp_path):
+    """`python -m capenet.data.cape_reader` end to end: exit 0, then a one-line error, exit 2."""
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    cmd = [sys.executable, "-m", "capenet.data.cape_reader", "--data", raw["data"], "--out", str(tmp_path / "o"),
+           "--smpl-model", raw["model"], "--faces", raw["faces"], "--test-subjects", "00096", "--quiet"]
+    r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "train frames" in r.stdout
+    r = subprocess.run(cmd[:4] + [str(tmp_path / "missing")] + cmd[5:], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no such folder" in r.stderr

@@ -1,0 +1,144 @@
+"""Training smoke test on a tiny dataset: a few epochs run, the loss falls, checkpoints resume,
+the curve is plotted, and the checkpoint exports to a bundle the add-on loads."""
+import json
+import os
+
+import numpy as np
+import pytest
+
+from cape_addon.core.body import Body
+from cape_addon.core.bundle import load_bundle
+from capenet.data.layout import Sequence, write_dataset
+
+TINY = """
+[network]
+nz = 6
+enc_channels = [[8], [8, 8], [8, 16], [16, 16]]
+enc_out = 4
+dec_fc = 4
+dec_channels = [16, 8, 8, 8]
+disc_channels = [4, 4, 8, 8]
+[optim]
+optimizer = "adam"
+lr = 3e-3
+warmup_epochs = 0
+warmup_step = 0.0
+weight_decay = 0.0
+epochs = 3
+batch_size = 8
+seed = 1
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory, body):
+    from capenet.mesh import decimate_qem
+
+    keep, faces = decimate_qem(body.vertices, body.faces, 600)
+    W = body.weights[keep]
+    small = Body(vertices=body.vertices[keep], faces=faces, joints=body.joints, parents=body.parents,
+                 joint_names=body.joint_names, weights=W / W.sum(1, keepdims=True), smpl_to_body=body.smpl_to_body)
+    rng = np.random.default_rng(0)
+    V = small.vertices
+
+    def seq(k, T=24):
+        pose = rng.normal(scale=0.2, size=(T, 72))
+        rot = small.smpl_pose_to_rotmats(pose)
+        outfit = k % 4
+        amp = 0.01 + 0.002 * outfit
+        # smooth, pose- and outfit-dependent displacement fields
+        disp = np.stack([amp * np.sin(4 * V[:, [2, 0, 1]] + pose[t, 3 * 18:3 * 18 + 3].sum()) for t in range(T)])
+        return Sequence(f"s{k}", pose, rot, disp.astype(np.float32), outfit)
+
+    out = tmp_path_factory.mktemp("tiny_data")
+    write_dataset(str(out), {"train": [seq(k) for k in range(8)], "test": [seq(k) for k in range(8, 10)]},
+                  {"source": "test", "vertex_count": len(V), "topology_hash": small.topology_hash,
+                   "outfits": ["shortlong", "shortshort", "longshort", "longlong"], "fps": 30})
+    small.save(out / "body.npz")
+    cfg = out / "tiny.toml"
+    cfg.write_text(TINY)
+    return out, cfg
+
+
+def run_train(data, cfg, run, *extra):
+    from capenet.train import main
+
+    return main(["--config", str(cfg), "--data", str(data), "--run", str(run), "--log-every", "2", "--ckpt-every", "5", *extra])
+
+
+def test_train_resume_plot_export(tiny_data, tmp_path):
+    data, cfg = tiny_data
+    run = tmp_path / "run"
+    run_train(data, cfg, run, "--epochs", "2")
+    assert (run / "last.pt").is_file() and (run / "best.pt").is_file() and (run / "loss.png").is_file()
+    rows = [json.loads(l) for l in open(run / "metrics.jsonl")]
+    train = [r for r in rows if r["kind"] == "train"]
+    val = [r for r in rows if r["kind"] == "val"]
+    assert len(val) == 2 and train[-1]["recon"] < train[0]["recon"]
+    with pytest.raises(SystemExit, match="pass --resume"):
+        run_train(data, cfg, run)
+    run_train(data, cfg, run, "--resume")  # to the config's 3 epochs
+    val = [json.loads(l) for l in open(run / "metrics.jsonl") if '"val"' in l]
+    assert [v["epoch"] for v in val] == [1, 2, 3]
+    # stop mid-epoch and resume to the same place
+    run2 = tmp_path / "run2"
+    run_train(data, cfg, run2, "--max-steps", "7")
+    import torch
+
+    st = torch.load(run2 / "last.pt", weights_only=False)
+    assert st["progress"]["global_step"] == 7 and st["progress"]["step"] == 7
+    run_train(data, cfg, run2, "--resume", "--epochs", "1")
+    st = torch.load(run2 / "last.pt", weights_only=False)
+    assert st["progress"]["epoch"] == 1 and st["progress"]["global_step"] == 24
+    # export the checkpoint; the add-on's loader accepts it
+    from capenet.export import main as export_main
+
+    out = tmp_path / "bundle"
+    export_main(["--checkpoint", str(run / "best.pt"), "--body", str(data / "body.npz"), "--out", str(out), "--name", "tiny"])
+    b = load_bundle(out)
+    assert b.trained and b.vertex_count == 600 and b.latent_size == 6
+    assert b.manifest["provenance"]["training"]["epochs_done"] >= 1
+    assert b.manifest["provenance"]["data"]["train_frames"] == 8 * 24
+
+
+def test_one_command_trains_on_a_cape_release(tmp_path):
+    """`make train DATA=<CAPE release> SMPL_MODEL=...`: the release is converted with the user's
+    SMPL model (here a synthetic stand-in in CAPE's layout) and an SMPL-topology model trains."""
+    import tests.fixtures_cape as fx
+    from capenet.train import main
+
+    truth = fx.write_raw_release(str(tmp_path / "release"))
+    np.savez(tmp_path / "SMPL_FAKE.npz", **fx.fake_smpl_model(truth["verts"], truth["faces"]))
+    fx.write_obj(str(tmp_path / "template.obj"), truth["verts"], truth["faces"])
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY.replace("epochs = 3", "epochs = 1").replace("batch_size = 8", "batch_size = 4"))
+    main(["--config", str(cfg), "--data", str(tmp_path / "release"), "--run", str(tmp_path / "run"),
+          "--smpl-model", str(tmp_path / "SMPL_FAKE.npz"), "--faces", str(tmp_path / "template.obj"),
+          "--cape-out", str(tmp_path / "converted")])
+    assert (tmp_path / "run" / "best.pt").is_file()
+    body = Body.load(tmp_path / "converted" / "release" / "body.npz")
+    assert body.n_vertices == len(truth["verts"]) and np.allclose(body.smpl_to_body, np.eye(3))
+
+
+def test_not_a_dataset_gives_a_clear_message(tmp_path):
+    from capenet.train import main
+
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SystemExit, match="not a packed dataset; if it is a CAPE release, also give --smpl-model"):
+        main(["--data", str(tmp_path / "empty"), "--run", str(tmp_path / "r")])
+    with pytest.raises(SystemExit, match="no such folder"):
+        main(["--data", str(tmp_path / "nope"), "--run", str(tmp_path / "r")])
+
+
+def test_coma_baseline_trains_without_conditions(tiny_data, tmp_path):
+    from capenet.checkpoint import load_checkpoint
+    from capenet.mesh import build_hierarchy
+    from capenet.nn.model import MeshAutoencoder
+
+    data, cfg = tiny_data
+    run_train(data, cfg, tmp_path / "coma", "--model", "coma", "--epochs", "2")
+    rows = [json.loads(l) for l in open(tmp_path / "coma" / "metrics.jsonl")]
+    assert "gan_g" not in rows[0] and rows[-1]["kind"] == "val"
+    body = Body.load(data / "body.npz")
+    model, _ = load_checkpoint(str(tmp_path / "coma" / "best.pt"), build_hierarchy(body.vertices, body.faces))
+    assert isinstance(model, MeshAutoencoder) and model.decoder.cond is None
