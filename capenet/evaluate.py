@@ -206,7 +206,7 @@ def write_doc(report: dict, doc_path: str, pictures: list[str]) -> None:
               f"samples {report['samples']['spread_mm']:.2f} mm (mean per-vertex standard deviation).", ""]
     for pic in pictures:
         lines += [f"![evaluation]({os.path.relpath(pic, os.path.dirname(doc_path))})", ""]
-    lines += [f"*Rows: test frames; columns: ground truth, reconstruction, two samples; posed with the body's skinning.*", "", END]
+    lines += ["*Rows: test frames; columns: ground truth, reconstruction, two samples; posed with the body's skinning.*", "", END]
     block = "\n".join(lines)
     text = open(doc_path).read() if os.path.isfile(doc_path) else "# Evaluation\n\n" + BEGIN + "\n" + END + "\n"
     if BEGIN in text and END in text:

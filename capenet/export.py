@@ -14,7 +14,6 @@ import sys
 import tempfile
 import warnings
 
-import numpy as np
 import torch
 from torch import nn
 

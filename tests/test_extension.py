@@ -1,12 +1,10 @@
 """The Blender extension, tested the way it is used: build the zip with Blender's extension CLI,
 install and enable it in a fresh user repository (headless bpy, user resources in a temp dir),
 then drive it through its operators in subprocesses (tests/bl/*.py)."""
-import json
 import os
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -12,7 +12,6 @@ leave about a factor 2 - 3 of margin.
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 import numpy as np

@@ -1,7 +1,6 @@
 """Training smoke test on a tiny dataset: a few epochs run, the loss falls, checkpoints resume,
 the curve is plotted, and the checkpoint exports to a bundle the add-on loads."""
 import json
-import os
 
 import numpy as np
 import pytest

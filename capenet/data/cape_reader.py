@@ -83,8 +83,8 @@ import pickle
 import re
 import shutil
 import sys
-from dataclasses import dataclass, field
-from typing import Callable, Iterable, Iterator, Mapping, Sequence as Seq
+from dataclasses import dataclass
+from typing import Callable, Iterable, Mapping, Sequence as Seq
 
 import numpy as np
 
@@ -92,7 +92,7 @@ from cape_addon.core.body import (
     CONDITION_JOINTS, SMPL_JOINT_NAMES, SMPL_PARENTS, Body, smpl_pose_to_rotmats, topology_hash,
 )
 
-from .layout import OUTFITS, PHASES, Sequence, SequenceSource, write_dataset
+from .layout import OUTFITS, PHASES, SequenceSource, write_dataset
 
 __all__ = [
     "CapeDataError", "RawSequence", "SmplModel", "SequenceSource", "DEFAULT_FPS", "DROP_FRAMES",

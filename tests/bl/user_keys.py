@@ -1,6 +1,5 @@
 """A mesh with its own shape keys and their animation: dress, bake, clear leave them exactly."""
 import bpy
-import numpy as np
 
 import _bl
 

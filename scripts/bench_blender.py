@@ -1,0 +1,181 @@
+"""Blender-side benchmarks (run by ``capenet.bench`` in a bpy subprocess; prints one JSON line).
+
+    python scripts/bench_blender.py live|bake|cloth [--frames N] [--threads T]
+
+live:  median time from ``scene.frame_set`` to the updated preview shape key on the default
+       body (100 frame changes, live preview on).
+bake:  a bake of N frames of the demo motion to shape keys plus an Alembic export, wall time
+       split into pose extraction, decoding, shape-key writing and export; peak memory.
+cloth: Blender's own cloth simulation of a T-shirt cut from the same body, colliding with the
+       body, over the same motion: seconds per frame.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from cape_cli import addon_module, ensure_addon, op  # noqa: E402
+
+
+def demo_scene(bpy, frames: int):
+    for o in list(bpy.data.objects):
+        bpy.data.objects.remove(o)
+    scn = bpy.context.scene
+    scn.render.fps = 24
+    op(bpy.ops.cape.add_body)
+    obj = bpy.context.view_layer.objects.active
+    arm = obj.parent
+    motion, animate = addon_module(bpy, "core.motion"), addon_module(bpy, "blender.animate")
+    runtime, state = addon_module(bpy, "core.runtime"), addon_module(bpy, "blender.state")
+    bundle = state.bundle_for(obj)
+    poses, transl = motion.demo_motion(frames, fps=24)
+    C = runtime.bundle_to_zup(bundle) @ bundle.body.smpl_to_body
+    animate.keyframe_smpl_motion(arm, poses, transl, C, {n: n for n in bundle.body.joint_names}, frame_start=1)
+    scn.frame_start, scn.frame_end = 1, frames
+    scn.frame_set(1)
+    return obj, arm, bundle
+
+
+def bench_live(bpy, n: int = 100) -> dict:
+    obj, arm, bundle = demo_scene(bpy, 120)
+    op(bpy.ops.cape.dress)
+    scn = bpy.context.scene
+    kb = obj.data.shape_keys.key_blocks["CAPE_preview"]
+    dress = addon_module(bpy, "blender.dress")
+    handler_t = []
+    orig = dress.refresh_preview
+
+    def timed(o, depsgraph=None):
+        t = time.perf_counter()
+        orig(o, depsgraph)
+        handler_t.append(time.perf_counter() - t)
+
+    dress.refresh_preview = timed
+    times = []
+    co = np.empty(len(kb.data) * 3, np.float32)
+    for i in range(n + 5):
+        f = 2 + (i * 7) % 110
+        kb.data.foreach_get("co", co)
+        before = co.copy()
+        t = time.perf_counter()
+        scn.frame_set(f)
+        kb.data.foreach_get("co", co)  # the updated key is readable here
+        dt = time.perf_counter() - t
+        assert not np.array_equal(before, co), "preview did not change"
+        if i >= 5:
+            times.append(dt)
+    dress.refresh_preview = orig
+    return {"live_update_ms": 1000 * statistics.median(times), "live_update_p90_ms": 1000 * float(np.percentile(times, 90)),
+            "live_handler_ms": 1000 * statistics.median(handler_t[5:]), "frame_changes": n, "bundle": bundle.name}
+
+
+def bench_bake(bpy, frames: int) -> dict:
+    obj, arm, bundle = demo_scene(bpy, frames)
+    dress = addon_module(bpy, "blender.dress")
+    t0 = time.perf_counter()
+    job = dress.BakeJob(bpy.context, obj, 1, frames)
+    timings = job.run()
+    t_bake = time.perf_counter() - t0
+    path = os.path.join(tempfile.mkdtemp(), "bench.abc")
+    t1 = time.perf_counter()
+    dress.export_alembic(bpy.context, obj, path)
+    t_abc = time.perf_counter() - t1
+    total = t_bake + t_abc
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {f"bake{frames}_s": total, "bake_pose_s": timings["pose"], "bake_decode_s": timings["decode"],
+            "bake_write_s": timings["write"], "bake_export_s": t_abc,
+            "bake_other_s": total - sum(timings.values()) - t_abc, f"bake{frames}_peak_mb": peak_mb,
+            "bake_decode_fraction": timings["decode"] / total, "abc_mb": os.path.getsize(path) / 1e6,
+            "bundle": bundle.name}
+
+
+def bench_cloth(bpy, frames: int) -> dict:
+    """A T-shirt cut from the body (torso and upper arms, pushed out 1.5 cm), Cotton-like
+    settings, the body as collider, simulated over the demo motion."""
+    obj, arm, bundle = demo_scene(bpy, frames)
+    body = bundle.body
+    V, Fc = body.vertices, body.faces
+    W = body.weights
+    J = {n: i for i, n in enumerate(body.joint_names)}
+    torso = W[:, [J[n] for n in ("Pelvis", "Spine1", "Spine2", "Spine3", "L_Collar", "R_Collar", "L_Shoulder", "R_Shoulder")]].sum(1)
+    keep_v = (torso > 0.5) & (V[:, 2] > 0.80) & (V[:, 2] < 1.42)
+    faces = Fc[keep_v[Fc].all(1)]
+    idx = np.unique(faces)
+    remap = -np.ones(len(V), int)
+    remap[idx] = np.arange(len(idx))
+    n = np.zeros_like(V)
+    fn = np.cross(V[Fc[:, 1]] - V[Fc[:, 0]], V[Fc[:, 2]] - V[Fc[:, 0]])
+    for k in range(3):
+        np.add.at(n, Fc[:, k], fn)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    sv = V[idx] + 0.015 * n[idx]
+    me = bpy.data.meshes.new("shirt")
+    me.from_pydata(sv.tolist(), [], remap[faces].tolist())
+    shirt = bpy.data.objects.new("Shirt", me)
+    bpy.context.scene.collection.objects.link(shirt)
+    shirt.parent = arm
+    for name in body.joint_names:
+        shirt.vertex_groups.new(name=name)
+    pin = shirt.vertex_groups.new(name="pin")
+    top = sv[:, 2] > 1.38  # the collar is pinned to the body
+    pin.add([int(i) for i in np.flatnonzero(top)], 1.0, "REPLACE")
+    for j, name in enumerate(body.joint_names):
+        w = W[idx, j]
+        vg = shirt.vertex_groups[name]
+        for i in np.flatnonzero(w > 1e-4):
+            vg.add([int(i)], float(w[i]), "REPLACE")
+    m = shirt.modifiers.new("Armature", "ARMATURE")
+    m.object = arm
+    cl = shirt.modifiers.new("Cloth", "CLOTH")
+    s = cl.settings
+    s.quality = 5
+    s.mass = 0.3
+    s.tension_stiffness = s.compression_stiffness = 15
+    s.shear_stiffness = 15
+    s.bending_stiffness = 0.5
+    s.vertex_group_mass = "pin"
+    cl.collision_settings.use_self_collision = False
+    cl.point_cache.frame_start, cl.point_cache.frame_end = 1, frames
+    coll = obj.modifiers.new("Collision", "COLLISION")
+    del coll
+    scn = bpy.context.scene
+    times = []
+    for f in range(1, frames + 1):
+        t = time.perf_counter()
+        scn.frame_set(f)
+        dg = bpy.context.evaluated_depsgraph_get()
+        shirt.evaluated_get(dg)
+        times.append(time.perf_counter() - t)
+    return {"cloth_s_per_frame": statistics.median(times[1:]), "cloth_vertices": int(len(sv)), "cloth_frames": frames,
+            "cloth_quality": 5}
+
+
+def main():
+    argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+    ap = argparse.ArgumentParser()
+    ap.add_argument("what", choices=["live", "bake", "cloth"])
+    ap.add_argument("--frames", type=int, default=250)
+    a = ap.parse_args(argv)
+    import bpy
+
+    ensure_addon()
+    if a.what == "live":
+        r = bench_live(bpy)
+    elif a.what == "bake":
+        r = bench_bake(bpy, a.frames)
+    else:
+        r = bench_cloth(bpy, a.frames)
+    print("BENCH " + json.dumps(r), flush=True)
+
+
+if __name__ == "__main__":
+    main()
