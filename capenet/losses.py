@@ -10,10 +10,23 @@ import torch.nn.functional as F
 
 @dataclass
 class LossWeights:
+    """Weights of the generator's losses. ``unit`` is the length unit the reconstruction and
+    edge losses are measured in ("m" or "mm"): the paper gives the weights but not the unit,
+    and with mean L1 in metres (~0.003) the KL term (8e-4 × tens of nats) outweighs the
+    reconstruction so much that the posterior collapses (measured: KL 0.007 nats after an
+    epoch); in millimetres the same weights leave z carrying the garment's style."""
+
     recon: float = 1.0
     edge: float = 1.0
     kl: float = 8e-4
     gan: float = 0.1
+    unit: str = "m"
+
+    @property
+    def length_scale(self) -> float:
+        if self.unit not in ("m", "mm"):
+            raise ValueError(f"loss unit must be 'm' or 'mm', got {self.unit!r}")
+        return 1000.0 if self.unit == "mm" else 1.0
 
 
 def mesh_edges(faces: np.ndarray) -> np.ndarray:

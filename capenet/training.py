@@ -11,11 +11,12 @@ def generator_losses(gen, disc, x, pose, outfit, edges, w: LossWeights):
     """Losses of the generator on a batch; ``gen(x, pose, outfit) -> (recon, mu, logvar)``.
     Returns (total, dict of floats, reconstruction)."""
     recon, mu, logvar = gen(x, pose, outfit)
-    l_rec = recon_l1(recon, x)
-    l_edge = edge_loss(recon, x, edges)
+    k = w.length_scale
+    l_rec = k * recon_l1(recon, x)
+    l_edge = k * edge_loss(recon, x, edges)
     l_kl = kl_divergence(mu, logvar)
     total = w.recon * l_rec + w.edge * l_edge + w.kl * l_kl
-    parts = {"recon": l_rec.item(), "edge": l_edge.item(), "kl": l_kl.item()}
+    parts = {"recon": l_rec.item() / k, "edge": l_edge.item() / k, "kl": l_kl.item()}  # metres, for logs
     if disc is not None and w.gan > 0:
         l_g = gan_loss(disc(recon, pose, outfit), real=True)
         total = total + w.gan * l_g
