@@ -28,6 +28,7 @@ import numpy as np
 
 from cape_addon.core.body import CONDITION_JOINTS, Body
 from cape_addon.core.bundle import load_bundle
+from cape_addon.core.geometry import vertex_normals
 from cape_addon.core.runtime import Decoder, encode, sample_z
 
 from .data.layout import read_dataset
@@ -44,14 +45,6 @@ def _pose126(rot: np.ndarray) -> np.ndarray:
 def _stats(err_mm: np.ndarray) -> dict:
     e = err_mm.ravel()
     return {"ae_mean_mm": float(e.mean()), "ae_sd_mm": float(e.std()), "ae_median_mm": float(np.median(e))}
-
-
-def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    n = np.zeros_like(V)
-    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    for k in range(3):
-        np.add.at(n, F[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
 class PCA:
@@ -119,7 +112,8 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
             report[k] = _stats(np.concatenate(v) * 1000)
     # pose dependence: one frame's code decoded with every frame's pose, vs that frame reused
     seqs = np.asarray(test.seq[:N])
-    pd_cape, pd_rigid = [], []
+    pd = {"cape": [], "cape_anchored": [], "rigid": []}
+    pd_cloth = {k: [] for k in pd}
     for sid in np.unique(seqs):
         rows = idx[seqs == sid]
         if len(rows) < 3:
@@ -129,11 +123,20 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
         mu, _ = encode(bundle, g0, threads=threads)
         rec = dec.decode(mu, pose[rows], outfit[rows])
         gt = np.asarray(test.disp[rows[0]:rows[-1] + 1], np.float32)
-        pd_cape.append(np.linalg.norm(rec - gt, axis=-1).mean(1))
-        pd_rigid.append(np.linalg.norm(g0 - gt, axis=-1).mean(1))
-    report["cape"]["posedep_mean_mm"] = float(np.concatenate(pd_cape).mean() * 1000)
-    report["rigid"] = {"posedep_mean_mm": float(np.concatenate(pd_rigid).mean() * 1000)}
-    report["posedep_sequences"] = len(pd_cape)
+        # anchored: the encoded frame's true garment plus CAPE's pose-dependent change
+        anchored = g0 + (rec - rec[rows == k0])
+        cloth = np.abs(gt).max(axis=(0, 2)) > 1e-4
+        for key, pred in (("cape", rec), ("cape_anchored", anchored), ("rigid", np.broadcast_to(g0, gt.shape))):
+            e = np.linalg.norm(pred - gt, axis=-1)
+            pd[key].append(e.mean(1))
+            pd_cloth[key].append(e[:, cloth].mean(1))
+    mm = lambda v: float(np.concatenate(v).mean() * 1000)  # noqa: E731
+    report["cape"]["posedep_mean_mm"] = mm(pd["cape"])
+    report["cape"]["posedep_garment_mm"] = mm(pd_cloth["cape"])
+    report["cape"]["posedep_anchored_mean_mm"] = mm(pd["cape_anchored"])
+    report["cape"]["posedep_anchored_garment_mm"] = mm(pd_cloth["cape_anchored"])
+    report["rigid"] = {"posedep_mean_mm": mm(pd["rigid"]), "posedep_garment_mm": mm(pd_cloth["rigid"])}
+    report["posedep_sequences"] = len(pd["cape"])
     # samples: validity and diversity
     normals = vertex_normals(body.vertices, body.faces)
     garment = np.abs(np.asarray(test.disp[: min(N, 200)])).max(axis=(0, 2)) > 1e-4  # vertices any garment covers
@@ -196,11 +199,15 @@ def write_doc(report: dict, doc_path: str, pictures: list[str]) -> None:
     if m:
         lines.append(f"| CoMA-style autoencoder (unconditioned) | {m['ae_mean_mm']:.2f} ± {m['ae_sd_mm']:.2f} | {m['ae_median_mm']:.2f} |")
     lines += [f"| **CAPE** | **{c['ae_mean_mm']:.2f} ± {c['ae_sd_mm']:.2f}** | **{c['ae_median_mm']:.2f}** |", "",
-              "Pose dependence (supplementary S3.2): one frame per test sequence encoded, every frame of the sequence "
-              f"decoded from its own pose ({report['posedep_sequences']} sequences):", "",
-              "| method | mean per-vertex error (mm) |", "|---|---|",
-              f"| rigid: that frame's displacements reused on every frame | {r['posedep_mean_mm']:.2f} |",
-              f"| **CAPE**: decoded with each frame's pose | **{c['posedep_mean_mm']:.2f}** |", "",
+              "Pose dependence (supplementary S3.2): one frame per test sequence (the middle one) encoded, every frame "
+              f"of the sequence decoded from that code and its own pose ({report['posedep_sequences']} sequences). "
+              "*Anchored* adds CAPE's predicted pose-dependent change (decoded frame minus decoded encoded frame) to the "
+              "encoded frame's true displacements, the way an existing garment is re-posed.", "",
+              "| method | all vertices (mm) | garment vertices (mm) |", "|---|---|---|",
+              f"| rigid: that frame's displacements reused on every frame | {r['posedep_mean_mm']:.2f} | {r['posedep_garment_mm']:.2f} |",
+              f"| CAPE: decoded with each frame's pose | {c['posedep_mean_mm']:.2f} | {c['posedep_garment_mm']:.2f} |",
+              f"| CAPE anchored: that frame + CAPE's pose-dependent change | {c['posedep_anchored_mean_mm']:.2f} | "
+              f"{c['posedep_anchored_garment_mm']:.2f} |", "",
               f"Samples (random z, {report['samples']['n_samples']} per pose): {100 * report['samples']['inside_fraction']:.2f} % of "
               f"garment vertices pushed more than {report['samples']['inside_threshold_mm']:.0f} mm inside the body; spread across "
               f"samples {report['samples']['spread_mm']:.2f} mm (mean per-vertex standard deviation).", ""]

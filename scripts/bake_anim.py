@@ -14,6 +14,10 @@ Options:
     --frames A-B        frame range (default: the scene's)
     --alembic PATH      write the dressed object over the range to Alembic
     --save PATH         save the .blend (bake and settings included)
+    --refit             fit the bundle's body to the mesh again (a mesh of another topology is
+                        fitted once automatically; the fit is stored on the mesh)
+    --pose-file PATH    key an SMPL-style pose sequence (.npz: poses, trans, mocap_framerate)
+                        on the mesh's armature first (the bake range becomes its frames)
 
 Prints progress; exits non-zero with a one-line reason on any error. Uses the installed
 extension when it is enabled, else the add-on from this checkout.
@@ -41,6 +45,8 @@ def parse(argv):
     ap.add_argument("--frames")
     ap.add_argument("--alembic")
     ap.add_argument("--save")
+    ap.add_argument("--refit", action="store_true")
+    ap.add_argument("--pose-file")
     ap.add_argument("--demo-frames", type=int, default=120, help=argparse.SUPPRESS)
     return ap.parse_args(argv)
 
@@ -49,7 +55,6 @@ def build_demo(bpy, n_frames: int, bundle_dir: str | None):
     """An empty scene with the default body walking, raising its arms and squatting."""
     motion = addon_module(bpy, "core.motion")
     animate = addon_module(bpy, "blender.animate")
-    runtime = addon_module(bpy, "core.runtime")
     state = addon_module(bpy, "blender.state")
     for o in list(bpy.data.objects):
         bpy.data.objects.remove(o)
@@ -60,11 +65,7 @@ def build_demo(bpy, n_frames: int, bundle_dir: str | None):
     arm = obj.parent
     bundle = state.bundle_for(obj)
     poses, transl = motion.demo_motion(n_frames, fps=24)
-    C = runtime.bundle_to_zup(bundle) @ bundle.body.smpl_to_body
-    bone_map = {it.joint: it.bone for it in obj.cape.bone_map}
-    bone_map.update({n: n for n in bundle.body.joint_names})
-    animate.keyframe_smpl_motion(arm, poses, transl, C, bone_map, frame_start=1,
-                                 scale=1.0 / (scn.unit_settings.scale_length or 1.0))
+    animate.apply_motion(arm, bundle, poses, transl, {n: n for n in bundle.body.joint_names}, frame_start=1)
     scn.frame_start, scn.frame_end = 1, n_frames
     scn.frame_set(1)
     return obj
@@ -133,6 +134,20 @@ def main(argv) -> int:
         s.seed = a.seed
     if a.strength is not None:
         s.strength = a.strength
+    fitting = addon_module(bpy, "blender.fitting")
+    bundle = addon_module(bpy, "blender.state").bundle_for(obj, networks=False)
+    if a.refit or (not fitting.same_topology(obj, bundle) and fitting.stored_fit(obj, bundle) is None):
+        print(f"bake_anim: fitting the bundle's body to {obj.name} ({len(obj.data.vertices)} vertices)", flush=True)
+        op(bpy.ops.cape.fit)
+    if a.pose_file:
+        arm = obj.find_armature() or next((m.object for m in obj.modifiers if m.type == "ARMATURE" and m.object), None)
+        if arm is None:
+            raise Fail(f"{obj.name} has no armature to key the pose file on")
+        view_layer.objects.active = arm
+        scn = bpy.context.scene
+        op(bpy.ops.cape.import_pose, filepath=os.path.abspath(a.pose_file), frame_start=scn.frame_start)
+        scn.frame_end = int(arm.animation_data.action.frame_range[1])  # the keyed motion's last frame
+        view_layer.objects.active = obj
     start, end = parse_frames(a.frames, bpy.context.scene)
     print(f"bake_anim: baking {obj.name} frames {start}-{end}, outfit {s.outfit}, seed {s.seed}", flush=True)
     op(bpy.ops.cape.bake, frame_start=start, frame_end=end)

@@ -35,11 +35,9 @@ def demo_scene(bpy, frames: int):
     obj = bpy.context.view_layer.objects.active
     arm = obj.parent
     motion, animate = addon_module(bpy, "core.motion"), addon_module(bpy, "blender.animate")
-    runtime, state = addon_module(bpy, "core.runtime"), addon_module(bpy, "blender.state")
-    bundle = state.bundle_for(obj)
+    bundle = addon_module(bpy, "blender.state").bundle_for(obj)
     poses, transl = motion.demo_motion(frames, fps=24)
-    C = runtime.bundle_to_zup(bundle) @ bundle.body.smpl_to_body
-    animate.keyframe_smpl_motion(arm, poses, transl, C, {n: n for n in bundle.body.joint_names}, frame_start=1)
+    animate.apply_motion(arm, bundle, poses, transl, {n: n for n in bundle.body.joint_names}, frame_start=1)
     scn.frame_start, scn.frame_end = 1, frames
     scn.frame_set(1)
     return obj, arm, bundle

@@ -125,3 +125,17 @@ def test_bone_maps_detected_for_smpl_style_names(style):
 def test_blender_style_side_suffixes():
     m = auto_bone_map(["pelvis", "hip.L", "hip.R", "Knee_L", "knee_R", "spine1"], ["Pelvis", "L_Hip", "R_Hip", "L_Knee", "R_Knee", "Spine1"])
     assert m == {"Pelvis": "pelvis", "L_Hip": "hip.L", "R_Hip": "hip.R", "L_Knee": "Knee_L", "R_Knee": "knee_R", "Spine1": "spine1"}
+
+
+def test_mpfb_rigs_are_recognised():
+    from cape_addon.core.body import CONDITION_JOINT_NAMES
+    from cape_addon.core.bonemap import MPFB_BONES
+
+    joints = required_joints(list(CONDITION_JOINT_NAMES))
+    rig = ["root", "pelvis.L", "pelvis.R", "spine05", "spine04", "spine03", "spine02", "spine01", "neck01", "neck02",
+           "head", "upperleg01.L", "upperleg02.L", "lowerleg01.L", "upperleg01.R", "upperleg02.R", "lowerleg01.R",
+           "clavicle.L", "shoulder01.L", "upperarm01.L", "upperarm02.L", "lowerarm01.L", "clavicle.R", "shoulder01.R",
+           "upperarm01.R", "upperarm02.R", "lowerarm01.R"]
+    m = auto_bone_map(rig, joints)
+    assert m == {j: MPFB_BONES[j] for j in joints}
+    assert m["R_Elbow"] == "lowerarm01.R" and m["Spine3"] == "spine01"

@@ -113,3 +113,37 @@ def test_bake_anim_script_errors_exit_nonzero_with_one_line(blender_env, args, f
     assert p.returncode != 0
     lines = [l for l in p.stderr.strip().splitlines() if l.startswith("bake_anim: error:")]
     assert len(lines) == 1 and fragment in lines[0], p.stderr[-2000:]
+
+
+@pytest.fixture(scope="session")
+def standins(tmp_path_factory, body):
+    """Stand-in targets made without any licensed asset, and an AMASS-style pose file."""
+    import json
+
+    import numpy as np
+
+    pytest.importorskip("anny")
+    from capenet.body.anny_body import build_default_body
+    from capenet.body.standins import remesh, smpl_fbx_names, smplx_names
+    from cape_addon.core.motion import demo_motion
+
+    tmp = tmp_path_factory.mktemp("standins")
+    remesh(body, 6890).save(tmp / "standin_smpl.npz")
+    remesh(build_default_body({"height": 0.75, "weight": 0.8}), 6890).save(tmp / "standin_smplx.npz")
+    (tmp / "standins.json").write_text(json.dumps({"smpl": smpl_fbx_names(body.joint_names),
+                                                    "smplx": smplx_names(body.joint_names)}))
+    poses, transl = demo_motion(40, fps=30)
+    np.savez(tmp / "motion.npz", poses=np.concatenate([poses, np.zeros((40, 84))], 1), trans=transl + [0, 0.9, 0],
+             mocap_framerate=np.array(30.0), betas=np.zeros(16))
+    return tmp
+
+
+def test_other_topologies_through_the_fit_and_pose_files(blender_env, standins):
+    p = scenario("other_topology.py", blender_env, standins)
+    assert "OTHER TOPOLOGY OK" in p.stdout, p.stdout[-3000:]
+    # the batch script fits a mesh of another topology by itself and drives it with a pose file
+    abc = standins / "standin.abc"
+    p = run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), "--blend", str(standins / "standins.blend"),
+                "--object", "smplx stand-in", "--refit", "--pose-file", str(standins / "motion.npz"), "--frames", "1-8",
+                "--alembic", str(abc)], blender_env)
+    assert "fitting the bundle's body to smplx stand-in" in p.stdout and abc.is_file()

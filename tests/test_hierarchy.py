@@ -22,7 +22,7 @@ import scipy.sparse.linalg as spla
 
 from capenet.mesh import (MeshHierarchy, barycentric_upsampling, build_hierarchy,
                           cached_hierarchy, decimate_qem, hierarchy_cache_key)
-from capenet.mesh.hierarchy import closest_point_barycentric
+from cape_addon.core.geometry import closest_point_barycentric
 
 REPO = Path(__file__).resolve().parents[1]
 

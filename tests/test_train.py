@@ -98,6 +98,17 @@ def test_train_resume_plot_export(tiny_data, tmp_path):
     assert b.trained and b.vertex_count == 600 and b.latent_size == 6
     assert b.manifest["provenance"]["training"]["epochs_done"] >= 1
     assert b.manifest["provenance"]["data"]["train_frames"] == 8 * 24
+    # make eval's machinery on the tiny set (the CoMA baseline is optional)
+    from capenet.evaluate import evaluate, write_doc
+
+    rep = evaluate(str(out), str(data), coma_ckpt=None, log=lambda s: None)
+    for key in ("ae_mean_mm", "ae_sd_mm", "ae_median_mm", "posedep_mean_mm", "posedep_anchored_mean_mm"):
+        assert np.isfinite(rep["cape"][key]), key
+    assert rep["pca"]["ae_mean_mm"] > 0 and rep["rigid"]["posedep_mean_mm"] > 0 and rep["test_frames"] == 48
+    assert 0 <= rep["samples"]["inside_fraction"] <= 1
+    doc = tmp_path / "evaluation.md"
+    write_doc(dict(rep, latent_size=6), str(doc), [])
+    assert "| **CAPE** |" in doc.read_text()
 
 
 def test_one_command_trains_on_a_cape_release(tmp_path):

@@ -1,51 +1,103 @@
-"""Keyframing SMPL-style pose sequences onto an armature whose hierarchy follows SMPL's."""
+"""Keyframing SMPL-style pose sequences onto an armature (any bone hierarchy, any rest pose)."""
 from __future__ import annotations
 
 import numpy as np
 from mathutils import Matrix
 
-from ..core.body import SMPL_JOINT_NAMES
-from ..core.pose import basis_rotation_for_local, orthonormalize
+from ..core.body import SMPL_JOINT_NAMES, SMPL_PARENTS
+from ..core.fit import CHAIN_CHILD
+from ..core.pose import orthonormalize, rest_offsets, similarity_fit
 from ..core.rotations import axis_angle_to_matrix, change_of_frame, matrix_to_quaternion
 
 
-def keyframe_smpl_motion(arm, poses: np.ndarray, transl: np.ndarray | None, smpl_to_arm: np.ndarray,
-                         bone_map: dict[str, str], frame_start: int = 1, scale: float = 1.0) -> int:
-    """Key every mapped bone's rotation (and the pelvis location) for each frame.
+def rig_frame(arm, bone_map: dict[str, str], body_joints: dict[str, np.ndarray]):
+    """How an armature sits against a body: (scale s, rotation R) with body ≈ s R armature + t,
+    from the rest heads of the mapped bones (armature space) and the body's joints."""
+    names = [j for j in bone_map if j in body_joints and bone_map[j] in arm.data.bones]
+    src = np.stack([np.array(arm.data.bones[bone_map[j]].head_local) for j in names])
+    dst = np.stack([body_joints[j] for j in names])
+    s, R, _ = similarity_fit(src, dst)
+    return s, R
+
+
+def keyframe_smpl_motion(arm, poses: np.ndarray, transl: np.ndarray | None, bone_map: dict[str, str],
+                         body_joints: dict[str, np.ndarray], smpl_to_body: np.ndarray, frame_start: int = 1,
+                         relative_translation: bool = False) -> int:
+    """Key the mapped bones (rotations; the Pelvis bone's location) for each frame of an SMPL
+    pose sequence, so that the rig takes the poses SMPL would.
+
+    The armature may have other bones between the mapped ones (they stay at rest) and another
+    rest pose than the body's T-pose: each mapped bone's rest is compared with the body's bone
+    (smallest rotation between them) and the pose is applied relative to the T-pose.
 
     Args:
-        arm: armature object whose bone hierarchy matches SMPL's for the mapped joints.
-        poses: (F, 72) SMPL axis-angle, radians.
+        poses: (F, 72) SMPL axis-angle, radians (SMPL frame).
         transl: optional (F, 3) root translation, metres, SMPL frame.
-        smpl_to_arm: (3, 3) rotation taking SMPL-frame vectors to armature space axes.
-        bone_map: SMPL joint → bone name (joints not in it are skipped).
-        scale: armature units per metre (for the translation).
+        bone_map: SMPL joint → bone name.
+        body_joints: the reference body's rest joints (body frame, metres), e.g. the bundle's.
+        smpl_to_body: (3, 3) SMPL frame → body frame.
+        relative_translation: apply ``transl - transl[0]`` (the motion starts where the rig stands).
     Returns:
         the last keyed frame.
     """
     poses = np.asarray(poses, dtype=np.float64)
     F = len(poses)
-    R = change_of_frame(axis_angle_to_matrix(poses.reshape(F, 24, 3)), smpl_to_arm)  # (F, 24, 3, 3)
-    pelvis = bone_map.get("Pelvis")
-    for j, name in enumerate(SMPL_JOINT_NAMES):
-        bname = bone_map.get(name)
-        if not bname or bname not in arm.pose.bones:
+    s, R = rig_frame(arm, bone_map, body_joints)  # body ≈ s R arm
+    C = R.T @ np.asarray(smpl_to_body)  # SMPL frame → armature axes
+    L = change_of_frame(axis_angle_to_matrix(poses.reshape(F, 24, 3)), C)  # (F, 24, 3, 3) armature axes
+    G = np.empty_like(L)  # rotations from the T-pose, SMPL hierarchy
+    for j in range(24):
+        p = SMPL_PARENTS[j]
+        G[:, j] = L[:, j] if p < 0 else G[:, p] @ L[:, j]
+    rig = {j: R @ np.array(arm.data.bones[b].head_local) * s for j, b in bone_map.items() if b in arm.data.bones}
+    for j, b in bone_map.items():  # a chain child that is not mapped: the bone's own tail
+        c = CHAIN_CHILD.get(j)
+        if c and c not in rig and b in arm.data.bones:
+            rig[c] = R @ np.array(arm.data.bones[b].tail_local) * s
+    offs = {j: R.T @ O @ R for j, O in rest_offsets(body_joints, rig, CHAIN_CHILD).items()}  # armature axes
+    by_bone = {b: j for j, b in bone_map.items()}
+    rest = {pb.name: orthonormalize(np.array(arm.data.bones[pb.name].matrix_local)) for pb in arm.pose.bones}
+    order = [pb for pb in arm.pose.bones]  # parents come before children
+    Q: dict[str, np.ndarray] = {}
+    basis: dict[str, np.ndarray] = {}
+    for pb in order:
+        name, parent = pb.name, (pb.parent.name if pb.parent else None)
+        Rb = rest[name]
+        j = by_bone.get(name)
+        if j is None:  # unmapped: keeps its rest relative to the parent
+            Q[name] = np.broadcast_to(Rb, (F, 3, 3)) if parent is None else Q[parent] @ rest[parent].T @ Rb
             continue
-        pb = arm.pose.bones[bname]
-        rest = np.array(arm.data.bones[bname].matrix_local)[:3, :3]
-        q = matrix_to_quaternion(basis_rotation_for_local(R[:, j], rest))  # (F, 4) w, x, y, z
+        D = G[:, SMPL_JOINT_NAMES.index(j)]
+        if j in offs:
+            D = D @ offs[j].T  # the bone's rotation from its own rest: G O^-1
+        Q[name] = D @ Rb
+        # posed = posed_parent · rest_parent⁻¹ · rest · basis  (rotation parts)
+        ref = Rb if parent is None else Q[parent] @ rest[parent].T @ Rb
+        basis[name] = np.swapaxes(ref, -1, -2) @ Q[name]
+    for name, B in basis.items():
+        pb = arm.pose.bones[name]
+        q = matrix_to_quaternion(B)
         pb.rotation_mode = "QUATERNION"
         prev = None
         for k in range(F):
             qk = q[k] if prev is None or np.dot(prev, q[k]) >= 0 else -q[k]  # no flips between keys
             prev = qk
             pb.rotation_quaternion = qk.tolist()
-            pb.keyframe_insert("rotation_quaternion", frame=frame_start + k, group=bname)
+            pb.keyframe_insert("rotation_quaternion", frame=frame_start + k, group=name)
+    pelvis = bone_map.get("Pelvis")
     if transl is not None and pelvis in arm.pose.bones:
+        t = np.asarray(transl, dtype=np.float64)
+        if relative_translation:
+            t = t - t[:1]
+        t_arm = (t @ C.T) / s  # armature axes and units
         pb = arm.pose.bones[pelvis]
-        rest = orthonormalize(np.array(arm.data.bones[pelvis].matrix_local))
-        t = (np.asarray(transl, dtype=np.float64) @ np.asarray(smpl_to_arm).T) * scale  # armature axes
-        loc = t @ rest  # the bone's own axes (rest^T t)
+        Rp = rest[pelvis]
+        if pb.parent is not None:
+            par = pb.parent.name
+            # location is in the bone's rest frame, under its parent's pose
+            loc = np.einsum("fij,fj->fi", np.swapaxes(Q[par] @ rest[par].T @ Rp, -1, -2), t_arm)
+        else:
+            loc = t_arm @ Rp
         for k in range(F):
             pb.location = loc[k].tolist()
             pb.keyframe_insert("location", frame=frame_start + k, group=pelvis)
@@ -55,3 +107,11 @@ def keyframe_smpl_motion(arm, poses: np.ndarray, transl: np.ndarray | None, smpl
 def rest_pose(arm) -> None:
     for pb in arm.pose.bones:
         pb.matrix_basis = Matrix.Identity(4)
+
+
+def apply_motion(arm, bundle, poses, transl, bone_map: dict[str, str], frame_start: int = 1,
+                 relative_translation: bool = False) -> int:
+    """:func:`keyframe_smpl_motion` against the bundle's body (its joints and SMPL frame)."""
+    body = bundle.body
+    joints = {n: body.joints[i] for i, n in enumerate(body.joint_names)}
+    return keyframe_smpl_motion(arm, poses, transl, bone_map, joints, body.smpl_to_body, frame_start, relative_translation)

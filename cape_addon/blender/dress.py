@@ -11,7 +11,7 @@ import numpy as np
 
 from ..core.bonemap import auto_bone_map, required_joints
 from ..core.bundle import BundleError, RuntimeMissing
-from ..core.dressing import Dresser, DressError, frame_range, rest_pose_features
+from ..core.dressing import Dresser, DressError, check_bone_map, frame_range, rest_pose_features
 from ..core.runtime import bundle_to_zup, encode, outfit_one_hot, sample_z
 from . import scene, state
 
@@ -77,11 +77,15 @@ def settings_signature(obj, bundle) -> str:
 
 
 # ------------------------------------------------------------------ the dresser
-def make_dresser(obj) -> tuple[Dresser, object]:
+def make_dresser(obj, allow_fit: bool = False) -> tuple[Dresser, object]:
     """Check everything needed to dress ``obj`` and build its :class:`Dresser`.
 
-    Raises a USER_ERRORS exception with the reason, having changed nothing. An empty bone map
-    is detected from bone names and stored only once dressing is possible."""
+    A mesh of another topology than the bundle's body is dressed through its stored fit; with
+    ``allow_fit`` a missing fit is made now (and stored). Raises a USER_ERRORS exception with
+    the reason, having changed nothing. An empty bone map is detected from bone names and
+    stored only once dressing is possible."""
+    from . import fitting
+
     arm = scene.armature_of(obj)
     bundle = state.bundle_for(obj)
     joints = required_joints(bundle.condition_joints)
@@ -89,8 +93,18 @@ def make_dresser(obj) -> tuple[Dresser, object]:
     detected = not obj.cape.bone_map
     if detected:
         mapping = auto_bone_map([b.name for b in arm.data.bones], joints)
-    d = Dresser(bundle, scene.rest_coords(obj), scene.triangles(obj.data), mapping,
-                scene.bone_rest(arm), scene.arm_to_mesh(obj, arm), threads=state.threads())
+    fit = None
+    if not fitting.same_topology(obj, bundle):
+        fit = fitting.stored_fit(obj, bundle)
+        if fit is None:
+            if not allow_fit:
+                raise DressError(f"{obj.name} has another topology than the bundle's body ({len(obj.data.vertices)} vs "
+                                 f"{bundle.vertex_count} vertices): fit it first (CAPE ▸ Model ▸ Fit to Mesh)")
+            check_bone_map(mapping, {b.name for b in arm.data.bones}, bundle.condition_joints)
+            fit = fitting.fit_mesh(obj, bundle, mapping)
+    tails = {b.name: np.array(b.tail_local) for b in arm.data.bones}
+    d = Dresser(bundle, scene.rest_coords(obj), scene.triangles(obj.data), mapping, scene.bone_rest(arm),
+                scene.arm_to_mesh(obj, arm), threads=state.threads(), fit=fit, bone_tails=tails)
     if detected:
         set_bone_map(obj.cape, mapping, joints)
     return d, arm
@@ -124,10 +138,11 @@ def has_preview(obj) -> bool:
     return keys is not None and scene.PREVIEW_KEY in keys.key_blocks
 
 
-def dress(obj, depsgraph=None) -> Dresser:
+def dress(obj, depsgraph=None, allow_fit: bool = False) -> Dresser:
     """Write the preview shape key for the current pose (creating Basis and key if needed).
-    Validates first: on error nothing is changed."""
-    d, arm = make_dresser(obj)
+    Validates first: on error nothing is changed (``allow_fit``: fit a mesh of another topology
+    first if it has no fit yet)."""
+    d, arm = make_dresser(obj, allow_fit=allow_fit)
     coords = decode_frames(obj, d, current_pose(d, arm, depsgraph))
     if len(obj.cape.z) != d.bundle.latent_size:
         set_z(obj, sample_z(obj.cape.seed, d.bundle.latent_size))
@@ -275,7 +290,7 @@ class BakeJob:
                 self.timings["pose"] += time.perf_counter() - t0
                 if self.i == len(self.frames):
                     self.phase, self.i = "decode", 0
-                    self.coords = np.empty((len(self.frames), self.dresser.bundle.vertex_count, 3), np.float32)
+                    self.coords = np.empty((len(self.frames), len(self.dresser.rest_vertices), 3), np.float32)
             elif self.phase == "decode":
                 B = self.dresser.decoder.max_batch
                 while self.i < len(self.frames):  # at least one batch per step
@@ -329,9 +344,12 @@ def bake(context, obj, start: int, end: int, report=None) -> dict:
 # ------------------------------------------------------------------ clear / encode
 def clear(obj) -> None:
     """Remove every shape key, keyframe and setting-driven effect the extension made."""
+    from . import fitting
+
     s = obj.cape
     set_live(obj, False)
     scene.remove_keys(obj, s, scene.our_keys(obj))
+    fitting.clear_fit(obj)
     s.baked, s.baked_start, s.baked_end, s.baked_settings, s.status = False, 0, -1, "", ""
 
 
@@ -386,14 +404,32 @@ def _bone_tail(j, joints, parents, names):
 def add_body(context, bundle):
     """Create the bundle's body: an armature (one bone per joint, rest = the body's T-pose) and
     the skinned mesh parented to it with an Armature modifier. Returns (mesh_obj, arm_obj)."""
-    body = bundle.body
+    obj, arm = create_rigged_body(context, bundle.body, list(bundle.body.joint_names), "CAPE Body",
+                                  bundle_to_zup(bundle))
+    joints = required_joints(bundle.condition_joints)
+    set_bone_map(obj.cape, {j: j for j in joints}, joints)
+    set_z(obj, sample_z(obj.cape.seed, bundle.latent_size))
+    return obj, arm
+
+
+def create_rigged_body(context, body, bone_names: list[str], name: str, to_blender=None):
+    """A skinned body as Blender objects: an armature with one bone per joint (named
+    ``bone_names``, T-pose rest from the body's joints) and the mesh, parented to it, with one
+    vertex group per bone and an Armature modifier; at the 3D cursor, in scene units.
+
+    Args:
+        body: a :class:`cape_addon.core.body.Body`.
+        to_blender: (3, 3) rotation from the body's frame to Blender's (default identity).
+    Returns:
+        (mesh object, armature object).
+    """
     unit = context.scene.unit_settings.scale_length or 1.0
-    C = bundle_to_zup(bundle) / unit  # bundle frame, metres → Blender frame, scene units
+    C = (np.eye(3) if to_blender is None else np.asarray(to_blender)) / unit  # body metres → scene units
     V = body.vertices @ C.T
     J = body.joints @ C.T
     coll = context.collection or context.scene.collection
-    arm_data = bpy.data.armatures.new("CAPE Armature")
-    arm = bpy.data.objects.new("CAPE Armature", arm_data)
+    arm_data = bpy.data.armatures.new(f"{name} Armature")
+    arm = bpy.data.objects.new(f"{name} Armature", arm_data)
     arm.location = context.scene.cursor.location
     coll.objects.link(arm)
     view_layer = context.view_layer
@@ -403,8 +439,8 @@ def add_body(context, bundle):
     arm.select_set(True)
     bpy.ops.object.mode_set(mode="EDIT")
     ebs = []
-    for j, name in enumerate(body.joint_names):
-        eb = arm_data.edit_bones.new(name)
+    for j, bname in enumerate(bone_names):
+        eb = arm_data.edit_bones.new(bname)
         eb.head = J[j]
         eb.tail = _bone_tail(j, J, body.parents, body.joint_names)
         ebs.append(eb)
@@ -412,24 +448,21 @@ def add_body(context, bundle):
         if p >= 0:
             ebs[j].parent = ebs[p]
     bpy.ops.object.mode_set(mode="OBJECT")
-    me = bpy.data.meshes.new("CAPE Body")
-    me.from_pydata(V.tolist(), [], body.faces.tolist())
+    me = bpy.data.meshes.new(name)
+    me.from_pydata(V.tolist(), [], np.asarray(body.faces).tolist())
     me.polygons.foreach_set("use_smooth", np.ones(len(me.polygons), bool))
     me.update()
-    obj = bpy.data.objects.new("CAPE Body", me)
+    obj = bpy.data.objects.new(name, me)
     coll.objects.link(obj)
     obj.parent = arm
     W = body.weights
-    for j, name in enumerate(body.joint_names):
-        vg = obj.vertex_groups.new(name=name)
-        idx = np.flatnonzero(W[:, j] > 1e-6)
-        for i in idx:
+    for j, bname in enumerate(bone_names):
+        vg = obj.vertex_groups.new(name=bname)
+        for i in np.flatnonzero(W[:, j] > 1e-6):
             vg.add([int(i)], float(W[i, j]), "REPLACE")
     mod = obj.modifiers.new("Armature", "ARMATURE")
     mod.object = arm
     mod.use_vertex_groups = True
-    set_bone_map(obj.cape, {j: j for j in required_joints(bundle.condition_joints)}, required_joints(bundle.condition_joints))
-    set_z(obj, sample_z(obj.cape.seed, bundle.latent_size))
     arm.select_set(False)
     obj.select_set(True)
     view_layer.objects.active = obj

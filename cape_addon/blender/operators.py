@@ -4,7 +4,7 @@ from __future__ import annotations
 import random
 
 import bpy
-from bpy.props import IntProperty, StringProperty
+from bpy.props import BoolProperty, IntProperty, StringProperty
 
 from . import dress, scene, state
 
@@ -73,18 +73,124 @@ class CAPE_OT_dress(bpy.types.Operator):
     bl_label = "Dress"
     bl_options = {"REGISTER", "UNDO"}
 
+    fit: BoolProperty(name="Fit First", default=False,
+                      description="If the mesh has another topology than the bundle's body and no fit yet, fit it first")
+
+    @classmethod
+    def poll(cls, context):
+        return _mesh(context) is not None and context.mode == "OBJECT"
+
+    def invoke(self, context, event):
+        from . import fitting
+
+        obj = _mesh(context)
+        try:
+            bundle = state.bundle_for(obj)
+            needs_fit = not fitting.same_topology(obj, bundle) and fitting.stored_fit(obj, bundle) is None
+        except dress.USER_ERRORS as exc:
+            return _report_error(self, exc)
+        if needs_fit:  # offer the fit
+            self.fit = True
+            return context.window_manager.invoke_confirm(
+                self, event, title="Fit the bundle's body to this mesh?",
+                message=f"{obj.name} has another topology than the bundle's body; CAPE fits its body to it once "
+                        "(stored on the mesh), then dresses through that correspondence.", confirm_text="Fit and Dress")
+        return self.execute(context)
+
+    def execute(self, context):
+        obj = _mesh(context)
+        try:
+            d = dress.dress(obj, allow_fit=self.fit)
+        except dress.USER_ERRORS as exc:
+            return _report_error(self, exc)
+        note = "" if d.bundle.trained else " (placeholder bundle: untrained network)"
+        if d.fit is not None:
+            note += f"; through the fit ({d.fit.info['invalid']} of {d.fit.info['vertices']} vertices left bare)"
+        self.report({"INFO"}, f"Dressed {obj.name} with {d.bundle.name}{note}")
+        return {"FINISHED"}
+
+
+class CAPE_OT_fit(bpy.types.Operator):
+    """Fit the bundle's body to this mesh (another topology) in its rest pose, once; dressing then goes through it"""
+    bl_idname = "cape.fit"
+    bl_label = "Fit to Mesh"
+    bl_options = {"REGISTER", "UNDO"}
+
     @classmethod
     def poll(cls, context):
         return _mesh(context) is not None and context.mode == "OBJECT"
 
     def execute(self, context):
+        from . import fitting
+
         obj = _mesh(context)
         try:
-            d = dress.dress(obj)
+            bundle = state.bundle_for(obj)
+            if fitting.same_topology(obj, bundle):
+                raise dress.DressError(f"{obj.name} already has the bundle body's topology: no fit needed")
+            arm = scene.armature_of(obj)
+            mapping = dress.bone_map_dict(obj.cape) or dress.auto_bone_map(
+                [b.name for b in arm.data.bones], dress.required_joints(bundle.condition_joints))
+            dress.check_bone_map(mapping, {b.name for b in arm.data.bones}, bundle.condition_joints)
+            fit = fitting.fit_mesh(obj, bundle, mapping)
+            if not obj.cape.bone_map:
+                dress.set_bone_map(obj.cape, mapping, dress.required_joints(bundle.condition_joints))
         except dress.USER_ERRORS as exc:
             return _report_error(self, exc)
-        note = "" if d.bundle.trained else " (placeholder bundle: untrained network)"
-        self.report({"INFO"}, f"Dressed {obj.name} with {d.bundle.name}{note}")
+        i = fit.info
+        self.report({"INFO"}, f"Fitted {obj.name}: {i['vertices'] - i['invalid']} of {i['vertices']} vertices dressed; "
+                              f"{i['invalid']} left bare ({i['no_clothing_region']} hands/head/feet, {i['too_far']} too far, "
+                              f"{i['normals_disagree']} normals disagree)")
+        dress.refresh_preview(obj)
+        return {"FINISHED"}
+
+
+class CAPE_OT_import_pose(bpy.types.Operator):
+    """Key an SMPL-style pose sequence (.npz: poses, trans, mocap_framerate, as AMASS stores them) on the armature"""
+    bl_idname = "cape.import_pose"
+    bl_label = "Import Pose File"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filepath: StringProperty(subtype="FILE_PATH", default="")
+    filter_glob: StringProperty(default="*.npz", options={"HIDDEN"})
+    frame_start: IntProperty(name="Start Frame", default=-(2**31), description="First frame (default: the scene's start)")
+    translation: BoolProperty(name="Translation", default=True, description="Key the root translation (relative to the first frame)")
+
+    @classmethod
+    def poll(cls, context):
+        obj = context.object
+        return obj is not None and obj.type in ("ARMATURE", "MESH") and context.mode in ("OBJECT", "POSE")
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        from ..core.body import SMPL_JOINT_NAMES
+        from ..core.posefile import PoseFileError, read_pose_file, resample
+        from . import animate
+
+        obj = context.object
+        try:
+            arm = obj if obj.type == "ARMATURE" else scene.armature_of(obj)
+            seq = read_pose_file(bpy.path.abspath(self.filepath))
+            scn = context.scene
+            fps = scn.render.fps / (scn.render.fps_base or 1.0)
+            seq = resample(seq, fps)
+            mapping = dress.auto_bone_map([b.name for b in arm.data.bones], list(SMPL_JOINT_NAMES))
+            if obj.type == "MESH":
+                mapping.update(dress.bone_map_dict(obj.cape))
+            missing = [j for j in ("Pelvis", "L_Hip", "R_Hip", "Spine1", "L_Shoulder", "R_Shoulder") if j not in mapping]
+            if missing:
+                raise dress.DressError(f"{arm.name}: no bones found for {', '.join(missing)} (SMPL, SMPL-X or MakeHuman names)")
+            bundle = state.bundle_for(obj if obj.type == "MESH" else None, networks=False)
+        except (PoseFileError,) + dress.USER_ERRORS as exc:
+            return _report_error(self, exc)
+        start = self.frame_start if self.frame_start != -(2**31) else context.scene.frame_start
+        last = animate.apply_motion(arm, bundle, seq.poses, seq.trans if self.translation else None, mapping,
+                                    frame_start=start, relative_translation=True)
+        self.report({"INFO"}, f"Keyed {len(seq.poses)} frames ({start}–{last}) on {arm.name} from {self.filepath} "
+                              f"({len(mapping)} SMPL joints mapped, resampled to {fps:g} fps)")
         return {"FINISHED"}
 
 
@@ -274,5 +380,5 @@ class CAPE_OT_export_alembic(bpy.types.Operator):
         return {"FINISHED"}
 
 
-classes = (CAPE_OT_add_body, CAPE_OT_detect_bones, CAPE_OT_dress, CAPE_OT_resample, CAPE_OT_bake,
+classes = (CAPE_OT_add_body, CAPE_OT_detect_bones, CAPE_OT_dress, CAPE_OT_fit, CAPE_OT_import_pose, CAPE_OT_resample, CAPE_OT_bake,
            CAPE_OT_encode, CAPE_OT_clear, CAPE_OT_export_alembic)

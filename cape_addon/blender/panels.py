@@ -55,6 +55,17 @@ class CAPE_PT_model(_Base, bpy.types.Panel):
             col.label(text=f"{b.vertex_count} vertices, z {b.latent_size}, {len(b.outfits)} outfits")
             if not b.trained:
                 col.label(text="Untrained placeholder network", icon="ERROR")
+            from . import fitting
+
+            if not fitting.same_topology(obj, b):
+                fit = fitting.stored_fit(obj, b)
+                row = col.row()
+                if fit is None:
+                    row.label(text="Other topology than the bundle's body", icon="INFO")
+                else:
+                    i = fit.info
+                    row.label(text=f"Fitted: {i['vertices'] - i['invalid']}/{i['vertices']} vertices dressed", icon="CHECKMARK")
+                col.operator("cape.fit", icon="MOD_SHRINKWRAP", text="Fit to Mesh" if fit is None else "Refit to Mesh")
         except dress.USER_ERRORS as exc:
             col.label(text=str(exc), icon="ERROR")
         col.prop(obj.cape, "bundle_path")
@@ -69,7 +80,9 @@ class CAPE_PT_bone_map(_Base, bpy.types.Panel):
     def draw(self, context):
         obj = _target(context)
         layout = self.layout
-        layout.operator("cape.detect_bones", icon="BONE_DATA")
+        row = layout.row(align=True)
+        row.operator("cape.detect_bones", icon="BONE_DATA")
+        row.operator("cape.import_pose", icon="ARMATURE_DATA", text="Import Pose File")
         try:
             arm = scene.armature_of(obj)
         except dress.USER_ERRORS:

@@ -86,6 +86,9 @@ class CAPE_ObjectSettings(bpy.types.PropertyGroup):
     alembic_path: StringProperty(name="File", subtype="FILE_PATH", default="//cape_dressed.abc",
                                  description="Alembic file to write")
     status: StringProperty(default="", description="Last problem seen by the live preview")
+    fit_info: StringProperty(default="", description="The stored fit to the bundle body (JSON), for meshes of another topology")
+    pose_file: StringProperty(name="Pose File", subtype="FILE_PATH", default="",
+                              description="SMPL-style pose sequence (.npz with poses, trans, mocap_framerate)")
 
 
 classes = (CAPE_BoneMapItem, CAPE_ZValue, CAPE_ObjectSettings)

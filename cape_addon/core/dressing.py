@@ -13,7 +13,7 @@ import numpy as np
 from .body import topology_hash
 from .bonemap import required_joints
 from .bundle import Bundle
-from .pose import bone_deltas, orthonormalize, similarity_fit, smpl_local_rotations
+from .pose import bone_deltas, orthonormalize, rest_offsets, similarity_fit, smpl_local_rotations
 from .runtime import Decoder
 
 #: Longest bake (frames) accepted in one go: 5,000 frames of the default body's offsets are
@@ -62,26 +62,49 @@ class Dresser:
         arm_to_mesh: (4, 4) armature object space → mesh object space
             (``mesh.matrix_world⁻¹ @ armature.matrix_world``).
         threads: onnxruntime threads (0 = default).
+        fit: a :class:`cape_addon.core.fit.Fit` for a mesh of another topology than the
+            bundle's body (None: the mesh must have the body's topology).
+        bone_tails: bone name → (3,) rest tail (armature space), to tell a rig's rest pose
+            from the bundle's T-pose where a joint's chain child is not mapped.
     """
 
-    def __init__(self, bundle: Bundle, rest_vertices, triangles, bone_map, bone_rest, arm_to_mesh, threads: int = 0):
+    def __init__(self, bundle: Bundle, rest_vertices, triangles, bone_map, bone_rest, arm_to_mesh, threads: int = 0,
+                 fit=None, bone_tails: dict | None = None):
         rest_vertices = np.asarray(rest_vertices, dtype=np.float64)
-        check_topology(bundle, len(rest_vertices), triangles)
         if not np.isfinite(rest_vertices).all():
             raise DressError("mesh rest coordinates contain NaN or infinity")
+        if fit is None:
+            check_topology(bundle, len(rest_vertices), triangles)
+        elif len(fit.tri) != len(rest_vertices) or fit.topology_hash != bundle.manifest["topology_hash"]:
+            raise DressError("the stored fit belongs to another mesh or bundle: fit the mesh again (CAPE ▸ Model ▸ Fit)")
         check_bone_map(bone_map, set(bone_rest), bundle.condition_joints)
         self.bundle = bundle
+        self.fit = fit
         self.rest_vertices = rest_vertices
         self.joints = required_joints(bundle.condition_joints)
         self.bone_map = {j: bone_map[j] for j in self.joints}
         self.bone_rest = np.stack([np.asarray(bone_rest[self.bone_map[j]], dtype=np.float64) for j in self.joints])
-        # mesh coordinates → bundle body: body ≈ s · R · mesh + t
-        s, R, _ = similarity_fit(rest_vertices, bundle.body.vertices)
-        if not np.isfinite(s) or s <= 0:
-            raise DressError("cannot relate the mesh to the bundle body (degenerate rest shape)")
+        if fit is None:  # mesh coordinates → bundle body: body ≈ s · R · mesh + t
+            s, R, _ = similarity_fit(rest_vertices, bundle.body.vertices)
+            if not np.isfinite(s) or s <= 0:
+                raise DressError("cannot relate the mesh to the bundle body (degenerate rest shape)")
+        else:  # the fit's similarity takes the body onto the mesh: mesh ≈ s' R' body + t'
+            s, R = 1.0 / fit.info["scale"], np.asarray(fit.info["rotation"]).T
         self.scale, self.mesh_to_bundle = s, R
         A = orthonormalize(np.asarray(arm_to_mesh, dtype=np.float64)[:3, :3])
         self.arm_to_bundle = R @ A
+        # a rig whose rest pose is not the bundle's T-pose (an A-pose MakeHuman rig, say)
+        body = bundle.body
+        heads = {j: self.arm_to_bundle @ self.bone_rest[k][:3, 3] for k, j in enumerate(self.joints)}
+        rig = dict(heads)
+        from .fit import CHAIN_CHILD
+
+        chain = {j: c for j, c in CHAIN_CHILD.items() if j in heads}
+        for j, c in chain.items():
+            if c not in rig and bone_tails is not None and bone_map.get(j) in bone_tails:
+                rig[c] = self.arm_to_bundle @ np.asarray(bone_tails[bone_map[j]], dtype=np.float64)
+        bj = {n: body.joints[i] for i, n in enumerate(body.joint_names)}
+        self.rest_offsets = rest_offsets(bj, rig, chain)
         self.decoder = Decoder(bundle, threads=threads)
 
     def pose_features(self, posed: np.ndarray) -> np.ndarray:
@@ -92,16 +115,20 @@ class Dresser:
             raise DressError("armature pose contains NaN or infinity")
         deltas = bone_deltas(self.bone_rest[None], posed)  # (B, J, 3, 3)
         by_joint = {j: deltas[:, k] for k, j in enumerate(self.joints)}
-        R = smpl_local_rotations(by_joint, self.bundle.condition_joints, self.arm_to_bundle)
+        R = smpl_local_rotations(by_joint, self.bundle.condition_joints, self.arm_to_bundle, self.rest_offsets)
         return R.reshape(R.shape[0], -1).astype(np.float32)
 
     def offsets(self, z, outfit_one_hot, features, strength: float = 1.0, progress=None) -> np.ndarray:
         """Decode and bring into mesh coordinates: (B, V, 3) float32, mesh data units."""
         d = self.decoder.decode(z, features, outfit_one_hot, progress=progress)  # bundle frame, metres
+        if self.fit is not None:
+            return strength * self.fit.transfer(d, self.bundle.body.faces)
         return (strength / self.scale) * (d @ self.mesh_to_bundle.astype(np.float32))
 
     def to_bundle(self, offsets_mesh: np.ndarray) -> np.ndarray:
         """Mesh-space displacements (B, V, 3) → bundle frame, metres (for the encoder)."""
+        if self.fit is not None:
+            raise DressError("encoding needs a mesh of the bundle's own topology (this one is dressed through a fit)")
         return self.scale * (np.asarray(offsets_mesh, np.float64) @ self.mesh_to_bundle.T)
 
 

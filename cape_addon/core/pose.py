@@ -32,7 +32,8 @@ def bone_deltas(rest: np.ndarray, posed: np.ndarray) -> np.ndarray:
     return Rp @ np.swapaxes(Rr, -1, -2)
 
 
-def smpl_local_rotations(deltas: dict[str, np.ndarray], joints: list[str], frame: np.ndarray) -> np.ndarray:
+def smpl_local_rotations(deltas: dict[str, np.ndarray], joints: list[str], frame: np.ndarray,
+                         rest_offsets: dict[str, np.ndarray] | None = None) -> np.ndarray:
     """Local rotations of SMPL joints, in the bundle frame.
 
     Args:
@@ -41,20 +42,49 @@ def smpl_local_rotations(deltas: dict[str, np.ndarray], joints: list[str], frame
             that a missing ``Pelvis`` counts as unrotated.
         joints: the joints wanted, e.g. the bundle's ``condition_joints``.
         frame: (3, 3) rotation taking armature-axis vectors to bundle-frame vectors.
+        rest_offsets: optional joint → (3, 3) rotation (bundle frame) taking the bundle body's
+            T-pose bone to the armature's rest bone, for rigs whose rest is not a T-pose (an
+            A-pose MakeHuman rig): each bone's rotation from the T-pose is ``Δ_j O_j``.
     Returns:
-        (B, len(joints), 3, 3) local rotations ``F Δ_p^T Δ_j F^T``.
+        (B, len(joints), 3, 3) local rotations ``(Δ_p O_p)^T (Δ_j O_j)`` with Δ in the bundle
+        frame (``F Δ_p^T Δ_j F^T`` without offsets).
     """
     F = np.asarray(frame, dtype=np.float64)
-    any_delta = next(iter(deltas.values()))
-    eye = np.broadcast_to(np.eye(3), any_delta.shape)
+    O = rest_offsets or {}
+
+    def global_(name):
+        D = F @ deltas[name] @ F.T
+        return D @ O[name] if name in O else D
+
     out = []
     for name in joints:
         p = SMPL_PARENTS[SMPL_JOINT_NAMES.index(name)]
         parent = SMPL_JOINT_NAMES[p] if p >= 0 else None
-        Dj = deltas[name]
-        Dp = deltas.get(parent, eye) if parent == "Pelvis" or parent is None else deltas[parent]
-        out.append(F @ (np.swapaxes(Dp, -1, -2) @ Dj) @ F.T)
+        Gj = global_(name)
+        if parent is None or (parent == "Pelvis" and parent not in deltas):
+            Gp = np.broadcast_to(O.get(parent, np.eye(3)), Gj.shape)
+        else:
+            Gp = global_(parent)
+        out.append(np.swapaxes(Gp, -1, -2) @ Gj)
     return np.stack(out, axis=1)
+
+
+def rest_offsets(bundle_joints: dict[str, np.ndarray], rig_joints: dict[str, np.ndarray], chain: dict[str, str],
+                 tol_deg: float = 2.0) -> dict[str, np.ndarray]:
+    """Per joint, the smallest rotation taking the bundle body's rest bone (joint → chain child)
+    to the rig's rest bone, both in the bundle frame; joints within ``tol_deg`` are left out
+    (a rig in the bundle's T-pose gets no offsets at all)."""
+    from .rotations import rotation_between
+
+    out = {}
+    for j, c in chain.items():
+        if j in bundle_joints and c in bundle_joints and j in rig_joints and c in rig_joints:
+            a = bundle_joints[c] - bundle_joints[j]
+            b = rig_joints[c] - rig_joints[j]
+            cosang = np.dot(a, b) / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-12)
+            if np.degrees(np.arccos(np.clip(cosang, -1, 1))) > tol_deg:
+                out[j] = rotation_between(a, b)
+    return out
 
 
 def similarity_fit(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:

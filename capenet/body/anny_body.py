@@ -17,26 +17,28 @@ import sys
 
 import numpy as np
 
+from cape_addon.core.bonemap import MPFB_BONES
 from cape_addon.core.body import SMPL_JOINT_NAMES, SMPL_PARENTS, SMPL_TO_ZUP, Body, forward_kinematics, skin
 from cape_addon.core.rotations import rotation_between
 
 #: SMPL joint → anny bones whose skinning weights it takes (left side; ``.R`` mirrors ``.L``).
-#: The first bone listed (or the mean of a ``*`` pattern) gives the joint position.
+#: The first bone (anny's rig is MakeHuman's, ``MPFB_BONES``) gives the joint position, unless
+#: ``JOINT_POSITION_BONES`` says otherwise.
 JOINT_BONES: dict[str, list[str]] = {
-    "Pelvis": ["root", "pelvis.L", "pelvis.R", "spine05"],
-    "L_Hip": ["upperleg01.L", "upperleg02.L"],
-    "L_Knee": ["lowerleg01.L", "lowerleg02.L"],
-    "L_Ankle": ["foot.L"],
+    "Pelvis": [MPFB_BONES["Pelvis"], "pelvis.L", "pelvis.R", "spine05"],
+    "L_Hip": [MPFB_BONES["L_Hip"], "upperleg02.L"],
+    "L_Knee": [MPFB_BONES["L_Knee"], "lowerleg02.L"],
+    "L_Ankle": [MPFB_BONES["L_Ankle"]],
     "L_Foot": ["toe*.L"],
-    "Spine1": ["spine04"],
-    "Spine2": ["spine03", "spine02"],
-    "Spine3": ["spine01"],
-    "Neck": ["neck01", "neck02", "neck03"],
-    "Head": ["head", "eye.L", "eye.R"],
-    "L_Collar": ["clavicle.L", "shoulder01.L"],
-    "L_Shoulder": ["upperarm01.L", "upperarm02.L"],
-    "L_Elbow": ["lowerarm01.L", "lowerarm02.L"],
-    "L_Wrist": ["wrist.L", "metacarpal*.L"],
+    "Spine1": [MPFB_BONES["Spine1"]],
+    "Spine2": [MPFB_BONES["Spine2"], "spine02"],
+    "Spine3": [MPFB_BONES["Spine3"]],
+    "Neck": [MPFB_BONES["Neck"], "neck02", "neck03"],
+    "Head": [MPFB_BONES["Head"], "eye.L", "eye.R"],
+    "L_Collar": [MPFB_BONES["L_Collar"], "shoulder01.L"],
+    "L_Shoulder": [MPFB_BONES["L_Shoulder"], "upperarm02.L"],
+    "L_Elbow": [MPFB_BONES["L_Elbow"], "lowerarm02.L"],
+    "L_Wrist": [MPFB_BONES["L_Wrist"], "metacarpal*.L"],
     "L_Hand": ["finger*.L"],
 }
 #: Where each joint sits: a bone head, or the mean of several bone heads.
@@ -86,14 +88,16 @@ def bone_to_joint_map(labels: list[str]) -> np.ndarray:
     return owner
 
 
-def load_anny_default():
-    """Anny's default body: (vertices (V,3) m, faces (F,3), heads (B,3) m, parents, labels, weights (V,B))."""
+def load_anny(phenotype: dict | None = None):
+    """An anny body (default topology and rig; default phenotype unless ``phenotype`` sets some of
+    gender, age, muscle, weight, height, proportions in 0..1): (vertices (V,3) m, faces (F,3),
+    heads (B,3) m, parents, labels, weights (V,B))."""
     import anny  # imported here: only the asset builder needs it
     import torch
 
-    model = anny.Anny()  # default phenotype, default (bundled) topology and rig
+    model = anny.Anny()  # default (bundled) topology and rig
     with torch.no_grad():
-        out = model()
+        out = model(phenotype_kwargs=dict(phenotype)) if phenotype else model()
     V = out["rest_vertices"][0].double().numpy()
     heads = out["rest_bone_heads"][0].double().numpy()
     faces = model.faces.numpy().astype(np.int64)
@@ -138,9 +142,9 @@ def t_pose_rotations(heads: np.ndarray, parents: np.ndarray, labels: list[str]) 
     return R
 
 
-def build_default_body() -> Body:
-    """The open default body, deterministic; see the module docstring."""
-    V, faces, heads, parents, labels, W = load_anny_default()
+def build_default_body(phenotype: dict | None = None) -> Body:
+    """The open default body (or another anny phenotype), deterministic; see the module docstring."""
+    V, faces, heads, parents, labels, W = load_anny(phenotype)
     # 1. exact left/right symmetry (anny is symmetric to ~1e-5 m; make it exact)
     mirror = vertex_mirror_map(V)
     M = np.array([-1.0, 1.0, 1.0])

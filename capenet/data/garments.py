@@ -87,6 +87,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from cape_addon.core.body import CONDITION_JOINTS, Body, SMPL_JOINT_NAMES, forward_kinematics
+from cape_addon.core.geometry import closest_point_barycentric, vertex_normals
 from cape_addon.core.rotations import matrix_to_quaternion
 
 from .layout import OUTFITS
@@ -98,63 +99,6 @@ GARMENT_VERSION = 2
 
 
 # ============================================================================ geometry helpers
-def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (V, 3) of (B?, V, 3) vertices."""
-    V = np.asarray(V, dtype=np.float64)
-    fn = np.cross(V[..., F[:, 1], :] - V[..., F[:, 0], :], V[..., F[:, 2], :] - V[..., F[:, 0], :])
-    n = np.zeros_like(V)
-    for k in range(3):
-        if V.ndim == 2:
-            np.add.at(n, F[:, k], fn)
-        else:
-            for b in range(V.shape[0]):
-                np.add.at(n[b], F[:, k], fn[b])
-    return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-
-
-def closest_point_on_triangles(p, a, b, c):
-    """Closest points on triangles (a, b, c) to points p (all (..., 3)); returns (q, bary (..., 3))."""
-    ab, ac, ap = b - a, c - a, p - a
-    d1 = np.einsum("...i,...i", ab, ap)
-    d2 = np.einsum("...i,...i", ac, ap)
-    bp = p - b
-    d3 = np.einsum("...i,...i", ab, bp)
-    d4 = np.einsum("...i,...i", ac, bp)
-    cp = p - c
-    d5 = np.einsum("...i,...i", ab, cp)
-    d6 = np.einsum("...i,...i", ac, cp)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-    denom = np.where(np.abs(va + vb + vc) < 1e-30, 1e-30, va + vb + vc)
-    v = vb / denom
-    w = vc / denom
-    bary = np.stack([1 - v - w, v, w], -1)  # interior
-    eps = 1e-30
-
-    def setb(mask, b0, b1, b2):
-        bary[mask] = np.stack([b0[mask], b1[mask], b2[mask]], -1)
-
-    z = np.zeros_like(d1)
-    o = np.ones_like(d1)
-    # edge regions
-    m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)  # AC
-    w_ac = d2 / np.where(np.abs(d2 - d6) < eps, eps, d2 - d6)
-    setb(m, 1 - w_ac, z, w_ac)
-    m = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)  # BC
-    w_bc = (d4 - d3) / np.where(np.abs((d4 - d3) + (d5 - d6)) < eps, eps, (d4 - d3) + (d5 - d6))
-    setb(m, z, 1 - w_bc, w_bc)
-    m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)  # AB
-    v_ab = d1 / np.where(np.abs(d1 - d3) < eps, eps, d1 - d3)
-    setb(m, 1 - v_ab, v_ab, z)
-    # vertex regions (take precedence)
-    setb((d6 >= 0) & (d5 <= d6), z, z, o)  # C
-    setb((d3 >= 0) & (d4 <= d3), z, o, z)  # B
-    setb((d1 <= 0) & (d2 <= 0), o, z, z)  # A
-    q = bary[..., :1] * a + bary[..., 1:2] * b + bary[..., 2:] * c
-    return q, bary
-
-
 class SurfaceDistance:
     """Signed distance to a closed triangle mesh (positive outside), via the closest point on
     the k triangles with the nearest centroids; the sign comes from the vertex normals
@@ -174,7 +118,8 @@ class SurfaceDistance:
         _, idx = self.tree.query(P, k=self.k)
         tri = self.F[idx]  # (n, k, 3)
         a, b, c = (self.V[tri[..., i]] for i in range(3))
-        q, bary = closest_point_on_triangles(P[:, None, :], a, b, c)
+        bary = closest_point_barycentric(P[:, None, :], a, b, c)
+        q = bary[..., :1] * a + bary[..., 1:2] * b + bary[..., 2:] * c
         d = np.linalg.norm(P[:, None, :] - q, axis=-1)
         best = d.argmin(1)
         r = np.arange(len(P))

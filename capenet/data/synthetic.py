@@ -52,7 +52,9 @@ DEFAULT_BODY = os.path.join(ROOT, "models", "bodies", "anny_default.npz")
 GENERATOR_VERSION = f"synthetic-1/garments-{G.GARMENT_VERSION}"
 FPS = 30
 DROP = 2  # frames dropped at each end of a sequence, as CAPE does
-DEFAULTS = {"train": 240, "test": 40, "frames": 54}
+# many short training clips (many garment styles) and full-length test sequences (the
+# pose-dependence evaluation decodes whole sequences): 800 × (20 − 4) + 40 × (54 − 4) frames
+DEFAULTS = {"train": 800, "test": 40, "frames": 20, "test_frames": 54}
 
 
 class DataSource:
@@ -137,20 +139,23 @@ def trim(seq: Sequence, drop: int = DROP) -> Sequence:
 
 def build_dataset(out_dir: str, body_path: str = DEFAULT_BODY, seed: int = 0, n_train: int = DEFAULTS["train"],
                   n_test: int = DEFAULTS["test"], frames_per_seq: int = DEFAULTS["frames"], drop: int = DROP,
-                  swing: float = 0.0, progress=print) -> dict:
+                  swing: float = 0.0, progress=print, test_frames_per_seq: int | None = None) -> dict:
     """Generate and write a packed synthetic dataset; returns the meta written.
 
-    ``frames_per_seq`` frames are generated per sequence and ``drop`` dropped at each end, so
-    a phase holds ``n × (frames_per_seq − 2·drop)`` frames."""
-    if frames_per_seq - 2 * drop < 1:
-        raise ValueError(f"frames_per_seq={frames_per_seq} leaves no frame after dropping {drop} at each end")
+    ``frames_per_seq`` (train) and ``test_frames_per_seq`` (test; default the same) frames are
+    generated per sequence and ``drop`` dropped at each end, so a phase holds
+    ``n × (frames − 2·drop)`` frames."""
+    test_frames_per_seq = test_frames_per_seq or frames_per_seq
+    for f in (frames_per_seq, test_frames_per_seq):
+        if f - 2 * drop < 1:
+            raise ValueError(f"{f} frames per sequence leave no frame after dropping {drop} at each end")
     t0 = time.time()
     body = Body.load(body_path)
     src = SyntheticSource(body, seed, swing=swing)
     phases = {}
-    for split, n in (("train", n_train), ("test", n_test)):
+    for split, n, frames in (("train", n_train, frames_per_seq), ("test", n_test, test_frames_per_seq)):
         seqs = []
-        for i, s in enumerate(src.sequences(split, n, frames_per_seq)):
+        for i, s in enumerate(src.sequences(split, n, frames)):
             seqs.append(trim(s, drop))
             if progress and ((i + 1) % 20 == 0 or i + 1 == n):
                 progress(f"  {split}: {i + 1}/{n} sequences ({time.time() - t0:.1f} s)")
@@ -162,6 +167,7 @@ def build_dataset(out_dir: str, body_path: str = DEFAULT_BODY, seed: int = 0, n_
               for p, s in phases.items()}
     meta = dict(src.meta(), vertex_count=body.n_vertices, topology_hash=body.topology_hash,
                 outfits=list(OUTFITS), fps=FPS, body="body.npz", frames_per_sequence=frames_per_seq,
+                test_frames_per_sequence=test_frames_per_seq,
                 dropped_frames_per_end=drop, counts=counts)
     if progress:
         progress(f"  writing {out_dir} ...")
@@ -188,7 +194,7 @@ def rigid_baseline_error(disp: np.ndarray, mid: int | None = None) -> dict:
             "rigid_all_vertices_m": float(err.sum(1).mean() / disp.shape[1])}
 
 
-def pose_dependence(src: "SyntheticSource", n_sequences: int = DEFAULTS["test"], frames: int = DEFAULTS["frames"],
+def pose_dependence(src: "SyntheticSource", n_sequences: int = DEFAULTS["test"], frames: int = DEFAULTS["test_frames"],
                     split: str = "test", drop: int = DROP) -> dict:
     """:func:`rigid_baseline_error` over the first ``n_sequences`` sequences of a split (trimmed
     as the dataset is); per outfit and overall (means over sequences)."""
@@ -258,7 +264,7 @@ def style_pca_residual(model: G.GarmentModel, n_fit: int = 100, n_test: int = 25
 
 
 def stats(body_path: str = DEFAULT_BODY, seed: int = 0, n_sequences: int = DEFAULTS["test"],
-          frames: int = DEFAULTS["frames"], data: str | None = None, pca: bool = True, out=print) -> dict:
+          frames: int = DEFAULTS["test_frames"], data: str | None = None, pca: bool = True, out=print) -> dict:
     """Print and return the generator's two targets: pose dependence (rigid baseline on the test
     split, from ``data`` when given, else generated) and style compactness (18-component PCA)."""
     t0 = time.time()
@@ -378,7 +384,8 @@ def main(argv=None) -> int:
     ap.add_argument("--body", default=DEFAULT_BODY)
     ap.add_argument("--train-sequences", type=int, default=DEFAULTS["train"])
     ap.add_argument("--test-sequences", type=int, default=DEFAULTS["test"])
-    ap.add_argument("--frames", type=int, default=DEFAULTS["frames"], help="frames generated per sequence (2 dropped at each end)")
+    ap.add_argument("--frames", type=int, default=DEFAULTS["frames"], help="frames generated per training sequence (2 dropped at each end)")
+    ap.add_argument("--test-frames", type=int, default=DEFAULTS["test_frames"], help="frames generated per test sequence")
     ap.add_argument("--swing", type=float, default=0.0,
                     help="cloth lag behind bone velocity, seconds (default 0: displacements depend on the pose only)")
     ap.add_argument("--grid", help="render a grid of generated frames to this PNG")
@@ -398,12 +405,12 @@ def main(argv=None) -> int:
         print(f"wrote {a.grid}")
     if a.out:
         print(f"building synthetic dataset in {a.out}: {a.train_sequences} train / {a.test_sequences} test "
-              f"sequences × {a.frames} frames (seed {a.seed})")
+              f"sequences × {a.frames} / {a.test_frames} frames (seed {a.seed})")
         meta = build_dataset(a.out, a.body, a.seed, a.train_sequences, a.test_sequences, a.frames,
-                             swing=a.swing)
+                             swing=a.swing, test_frames_per_seq=a.test_frames)
         print(json.dumps(meta["counts"]))
     if a.stats:
-        stats(a.body, a.seed, a.test_sequences, a.frames, data=a.data)
+        stats(a.body, a.seed, a.test_sequences, a.test_frames, data=a.data)
     return 0
 
 

@@ -34,6 +34,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from cape_addon.core.geometry import closest_point_barycentric
+
 __all__ = [
     "decimate_qem",
     "barycentric_upsampling",
@@ -377,61 +379,6 @@ def decimate_qem(vertices, faces, target_vertices) -> tuple[np.ndarray, np.ndarr
 # --------------------------------------------------------------------------
 # Up-sampling
 # --------------------------------------------------------------------------
-
-
-def closest_point_barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray,
-                              c: np.ndarray) -> np.ndarray:
-    """Barycentric weights of the closest point of triangle (a, b, c) to p.
-
-    Region-based projection (vertex, edge and face regions of the triangle),
-    so points in a vertex region get exactly one weight 1.
-
-    Args:
-        p, a, b, c: (..., 3) float64 points, metres.
-
-    Returns:
-        (..., 3) float64 non-negative weights summing to 1.
-    """
-    ab, ac, ap = b - a, c - a, p - a
-    bp, cp = p - b, p - c
-    d1 = np.einsum("...i,...i->...", ab, ap)
-    d2 = np.einsum("...i,...i->...", ac, ap)
-    d3 = np.einsum("...i,...i->...", ab, bp)
-    d4 = np.einsum("...i,...i->...", ac, bp)
-    d5 = np.einsum("...i,...i->...", ab, cp)
-    d6 = np.einsum("...i,...i->...", ac, cp)
-    vc = d1 * d4 - d3 * d2
-    vb = d5 * d2 - d1 * d6
-    va = d3 * d6 - d5 * d4
-
-    shape = d1.shape
-    w = np.empty(shape + (3,), dtype=np.float64)
-    done = np.zeros(shape, dtype=bool)
-
-    def assign(mask, u, v, t):
-        m = mask & ~done
-        w[m, 0] = u[m] if isinstance(u, np.ndarray) else u
-        w[m, 1] = v[m] if isinstance(v, np.ndarray) else v
-        w[m, 2] = t[m] if isinstance(t, np.ndarray) else t
-        done[m] = True
-
-    with np.errstate(divide="ignore", invalid="ignore"):
-        assign((d1 <= 0) & (d2 <= 0), 1.0, 0.0, 0.0)
-        assign((d3 >= 0) & (d4 <= d3), 0.0, 1.0, 0.0)
-        s = d1 / (d1 - d3)
-        assign((vc <= 0) & (d1 >= 0) & (d3 <= 0), 1.0 - s, s, 0.0)
-        assign((d6 >= 0) & (d5 <= d6), 0.0, 0.0, 1.0)
-        s = d2 / (d2 - d6)
-        assign((vb <= 0) & (d2 >= 0) & (d6 <= 0), 1.0 - s, 0.0, s)
-        s = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        assign((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0), 0.0, 1.0 - s, s)
-        den = 1.0 / (va + vb + vc)
-        sv, sw = vb * den, vc * den
-        assign(np.ones(shape, dtype=bool), 1.0 - sv - sw, sv, sw)
-    w = np.nan_to_num(w, nan=1.0 / 3.0, posinf=1.0 / 3.0, neginf=1.0 / 3.0)
-    np.clip(w, 0.0, None, out=w)
-    w /= w.sum(axis=-1, keepdims=True)
-    return w
 
 
 def _candidate_sqdist(P, tri_pts, cand):

@@ -56,16 +56,10 @@ def add_body_with_motion(n_frames: int = 24, start: int = 1, name: str | None = 
 
 
 def key_motion(obj, arm, n_frames=24, start=1):
-    motion = addon("core.motion")
-    animate = addon("blender.animate")
-    runtime = addon("core.runtime")
-    state = addon("blender.state")
-    bundle = state.bundle_for(obj, networks=False)
-    poses, transl = motion.demo_motion(n_frames, fps=24)
-    C = runtime.bundle_to_zup(bundle) @ bundle.body.smpl_to_body
+    bundle = addon("blender.state").bundle_for(obj, networks=False)
+    poses, transl = addon("core.motion").demo_motion(n_frames, fps=24)
     bone_map = {it.joint: it.bone for it in obj.cape.bone_map}
-    unit = bpy.context.scene.unit_settings.scale_length or 1.0
-    animate.keyframe_smpl_motion(arm, poses, transl, C, bone_map, frame_start=start, scale=1.0 / unit)
+    addon("blender.animate").apply_motion(arm, bundle, poses, transl, bone_map, frame_start=start)
     return poses
 
 

@@ -1,0 +1,198 @@
+"""Dressing a mesh of another topology: a one-off fit of the bundle's body to the target in the
+rest pose, then per frame the bundle's displacements carried over (numpy only).
+
+Fit (:func:`fit_correspondence`):
+
+1. a similarity (scale, rotation, translation) taking the bundle's joints onto the target
+   skeleton's joints (so target meshes in other units or up axes work);
+2. per bone, an affine map about the joint: the rotation that lays the bundle bone along the
+   target bone, a stretch along the bone by the length ratio and a scale across it by the
+   girth ratio (mean distance of the bone's skin to the bone axis, target over bundle); the
+   bundle body is deformed by blending these maps with its skinning weights, so arm length,
+   height and girth follow the target;
+3. every target vertex gets its closest point on that aligned body (triangle + barycentric
+   weights) and the blended linear map there: the local frame change (rotation and scale) that
+   carries a displacement decoded on the bundle's own body onto the target.
+
+Vertices without a good correspondence get zero displacement: farther than ``max_distance``
+from the aligned body, normals more than ``max_normal_angle`` apart, or where the bundle body
+never wears clothing (hands, head, feet).
+
+Per frame (:meth:`Fit.transfer`): ``d_target = M · Σ_k w_k d_bundle[tri_k]`` on valid vertices.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .body import SMPL_JOINT_NAMES, SMPL_PARENTS, Body
+from .geometry import closest_points_on_mesh, vertex_normals
+from .pose import similarity_fit
+from .rotations import rotation_between
+
+#: joints whose skin the bundle never dresses (a target vertex landing there gets no clothing)
+NO_CLOTHING = ("Head", "L_Hand", "R_Hand", "L_Foot", "R_Foot", "L_Wrist", "R_Wrist")
+#: the child that defines each joint's bone direction (the chain a limb or the spine follows)
+CHAIN_CHILD = {
+    "Pelvis": "Spine1", "L_Hip": "L_Knee", "R_Hip": "R_Knee", "Spine1": "Spine2", "L_Knee": "L_Ankle",
+    "R_Knee": "R_Ankle", "Spine2": "Spine3", "L_Ankle": "L_Foot", "R_Ankle": "R_Foot", "Spine3": "Neck",
+    "Neck": "Head", "L_Collar": "L_Shoulder", "R_Collar": "R_Shoulder", "L_Shoulder": "L_Elbow",
+    "R_Shoulder": "R_Elbow", "L_Elbow": "L_Wrist", "R_Elbow": "R_Wrist", "L_Wrist": "L_Hand", "R_Wrist": "R_Hand",
+}
+
+
+class FitError(ValueError):
+    """The target cannot be fitted; the message says why."""
+
+
+@dataclass
+class Fit:
+    """Correspondence of a target mesh (Vt vertices) to a bundle body (V vertices)."""
+
+    tri: np.ndarray  # (Vt,) int64 triangle of the bundle body
+    bary: np.ndarray  # (Vt, 3) float32 barycentric weights
+    M: np.ndarray  # (Vt, 3, 3) float32 bundle-frame displacement -> target mesh displacement
+    valid: np.ndarray  # (Vt,) bool
+    topology_hash: str  # of the bundle body the fit refers to
+    info: dict = field(default_factory=dict)
+
+    def transfer(self, offsets: np.ndarray, faces: np.ndarray) -> np.ndarray:
+        """(B, V, 3) bundle displacements (metres, bundle frame) → (B, Vt, 3) target mesh units."""
+        tv = np.asarray(faces)[self.tri]  # (Vt, 3)
+        d = np.einsum("vk,bvkd->bvd", self.bary, np.asarray(offsets)[:, tv])
+        out = np.einsum("vij,bvj->bvi", self.M, d)
+        out[:, ~self.valid] = 0.0
+        return out.astype(np.float32)
+
+    def arrays(self) -> dict:
+        return {"tri": self.tri.astype(np.int32), "bary": self.bary.astype(np.float32),
+                "M": self.M.astype(np.float32).reshape(-1, 9), "valid": self.valid}
+
+    @classmethod
+    def from_arrays(cls, d: dict, topology_hash: str, info: dict | None = None) -> "Fit":
+        return cls(np.asarray(d["tri"], np.int64), np.asarray(d["bary"], np.float32),
+                   np.asarray(d["M"], np.float32).reshape(-1, 3, 3), np.asarray(d["valid"], bool), topology_hash, info or {})
+
+
+def _bone_frames(joints: dict[str, np.ndarray], names):
+    out = {}
+    for j in names:
+        c = CHAIN_CHILD.get(j)
+        if c in joints and j in joints:
+            out[j] = joints[c] - joints[j]
+    return out
+
+
+def align_body(body: Body, target_joints: dict[str, np.ndarray], target_vertices: np.ndarray | None = None,
+               target_weights: np.ndarray | None = None, target_joint_order: list[str] | None = None):
+    """Deform the bundle body onto the target skeleton.
+
+    Args:
+        target_joints: SMPL joint name → (3,) rest position in target mesh coordinates; the
+            more of the 24 the better (at least the 14 conditioning joints and Pelvis).
+        target_vertices, target_weights: optional target mesh (Vt, 3) and its skinning weights
+            (Vt, Jt) over ``target_joint_order`` (SMPL names) to measure girth per bone.
+    Returns:
+        (aligned vertices (V, 3) in target coordinates, per-vertex linear maps (V, 3, 3) that take
+        bundle-frame vectors to target vectors, the global similarity (s, R, t)).
+    """
+    names = [n for n in SMPL_JOINT_NAMES if n in target_joints]
+    if len(names) < 8:
+        raise FitError(f"only {len(names)} joints of the target are mapped; the fit needs the skeleton (at least the 15 of the bone map)")
+    jidx = [SMPL_JOINT_NAMES.index(n) for n in names]
+    src = body.joints[jidx]
+    dst = np.stack([np.asarray(target_joints[n], np.float64) for n in names])
+    s, R, t = similarity_fit(src, dst)
+    if not np.isfinite(s) or s <= 0:
+        raise FitError("the target skeleton is degenerate (joints coincide)")
+    J0 = {n: s * R @ body.joints[SMPL_JOINT_NAMES.index(n)] + t for n in SMPL_JOINT_NAMES}
+    V0 = body.vertices @ (s * R).T + t
+    Jt = {n: np.asarray(target_joints[n], np.float64) for n in names}
+    b0, bt = _bone_frames(J0, SMPL_JOINT_NAMES), _bone_frames(Jt, names)
+    # girth ratios per bone from the skin each bone dominates
+    girth = {}
+    if target_vertices is not None and target_weights is not None and target_joint_order is not None:
+        Wt = np.asarray(target_weights)
+        for j in b0:
+            if j not in bt or j not in target_joint_order:
+                continue
+            mb = body.weights[:, SMPL_JOINT_NAMES.index(j)] > 0.6
+            mt = Wt[:, target_joint_order.index(j)] > 0.6
+            if mb.sum() < 10 or mt.sum() < 10:
+                continue
+
+            def radius(P, a, d):
+                d = d / np.linalg.norm(d)
+                r = (P - a) - np.outer((P - a) @ d, d)
+                return np.linalg.norm(r, axis=1).mean()
+            rb = radius(V0[mb], J0[j], b0[j])
+            rt = radius(np.asarray(target_vertices)[mt], Jt[j], bt[j])
+            if rb > 1e-6:
+                girth[j] = float(np.clip(rt / rb, 0.5, 2.0))
+    maps = np.tile(np.eye(4), (24, 1, 1))
+    lin = np.tile(np.eye(3), (24, 1, 1))
+    for k, n in enumerate(SMPL_JOINT_NAMES):
+        # a joint without its own bone (leaves) or unmapped: follow the parent
+        src_bone = n if (n in b0 and n in bt) else None
+        p = k
+        while src_bone is None and SMPL_PARENTS[p] >= 0:
+            p = SMPL_PARENTS[p]
+            cand = SMPL_JOINT_NAMES[p]
+            src_bone = cand if (cand in b0 and cand in bt) else None
+        if src_bone is None:
+            continue
+        d0, dt = b0[src_bone], bt[src_bone]
+        Rb = rotation_between(d0, dt)
+        ratio = np.linalg.norm(dt) / max(np.linalg.norm(d0), 1e-9)
+        g = girth.get(src_bone, ratio ** 0.5)
+        u = d0 / np.linalg.norm(d0)
+        S = g * np.eye(3) + (ratio - g) * np.outer(u, u)  # stretch along the bone, girth across
+        A = Rb @ S
+        a0 = J0[n]
+        at = Jt.get(n, A @ (J0[n] - J0[src_bone]) + Jt[src_bone])
+        maps[k, :3, :3] = A
+        maps[k, :3, 3] = at - A @ a0
+        lin[k] = A
+    W = body.weights
+    Vals = np.einsum("vj,jik,vk->vi", W, maps[:, :3, :3], V0) + W @ maps[:, :3, 3]
+    Mv = np.einsum("vj,jik->vik", W, lin) @ (s * R)
+    return Vals, Mv, (s, R, t)
+
+
+def fit_correspondence(body: Body, topology_hash: str, target_vertices: np.ndarray, target_faces: np.ndarray,
+                       target_joints: dict[str, np.ndarray], target_weights: np.ndarray | None = None,
+                       target_joint_order: list[str] | None = None, max_distance: float = 0.03,
+                       max_normal_angle: float = 60.0) -> Fit:
+    """Fit the bundle body to a target mesh in the rest pose; see the module docstring.
+
+    Args:
+        target_vertices: (Vt, 3) rest coordinates (mesh units); target_faces: (Ft, 3) triangles.
+        target_joints: SMPL joint name → (3,) rest joint position, mesh units.
+        max_distance: in metres of the bundle body (scaled into target units).
+    """
+    P = np.asarray(target_vertices, np.float64)
+    if P.ndim != 2 or P.shape[1] != 3 or not np.isfinite(P).all():
+        raise FitError("target vertices must be finite (Vt, 3)")
+    Va, Mv, (s, R, _) = align_body(body, target_joints, P, target_weights, target_joint_order)
+    tri, bary, dist = closest_points_on_mesh(P, Va, body.faces)
+    tv = body.faces[tri]
+    M = np.einsum("vk,vkij->vij", bary, Mv[tv])
+    # validity: distance, normals, clothing-free regions
+    Nt = vertex_normals(P, np.asarray(target_faces))
+    Na = vertex_normals(Va, body.faces)
+    n_at = np.einsum("vk,vkd->vd", bary, Na[tv])
+    n_at /= np.maximum(np.linalg.norm(n_at, axis=1, keepdims=True), 1e-12)
+    cos = (Nt * n_at).sum(1)
+    far = dist > max_distance * s
+    bent = cos < np.cos(np.radians(max_normal_angle))
+    nc = [SMPL_JOINT_NAMES.index(n) for n in NO_CLOTHING]
+    w_nc = np.einsum("vk,vk->v", bary, body.weights[tv][:, :, nc].sum(-1))
+    bare = w_nc > 0.5
+    valid = ~(far | bent | bare)
+    info = {"vertices": int(len(P)), "invalid": int((~valid).sum()), "too_far": int(far.sum()),
+            "normals_disagree": int((bent & ~far).sum()), "no_clothing_region": int((bare & ~far & ~bent).sum()),
+            "max_distance": float(max_distance * s), "max_normal_angle": float(max_normal_angle),
+            "mean_distance": float(dist[valid].mean()) if valid.any() else float("nan"), "scale": float(s),
+            "rotation": np.asarray(R).tolist()}
+    return Fit(tri, bary.astype(np.float32), M.astype(np.float32), valid, topology_hash, info)

@@ -1,0 +1,138 @@
+"""Mesh geometry in numpy only (no scipy: Blender ships numpy, not scipy): normals, closest
+points on triangles and on a mesh."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (V, 3) of (B?, V, 3) vertices."""
+    V = np.asarray(V, dtype=np.float64)
+    fn = np.cross(V[..., F[:, 1], :] - V[..., F[:, 0], :], V[..., F[:, 2], :] - V[..., F[:, 0], :])
+    n = np.zeros_like(V)
+    for k in range(3):
+        if V.ndim == 2:
+            np.add.at(n, F[:, k], fn)
+        else:
+            for b in range(V.shape[0]):
+                np.add.at(n[b], F[:, k], fn[b])
+    return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+
+
+def closest_point_barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray,
+                              c: np.ndarray) -> np.ndarray:
+    """Barycentric weights of the closest point of triangle (a, b, c) to p.
+
+    Region-based projection (vertex, edge and face regions of the triangle),
+    so points in a vertex region get exactly one weight 1.
+
+    Args:
+        p, a, b, c: (..., 3) float64 points, metres.
+
+    Returns:
+        (..., 3) float64 non-negative weights summing to 1.
+    """
+    ab, ac, ap = b - a, c - a, p - a
+    bp, cp = p - b, p - c
+    d1 = np.einsum("...i,...i->...", ab, ap)
+    d2 = np.einsum("...i,...i->...", ac, ap)
+    d3 = np.einsum("...i,...i->...", ab, bp)
+    d4 = np.einsum("...i,...i->...", ac, bp)
+    d5 = np.einsum("...i,...i->...", ab, cp)
+    d6 = np.einsum("...i,...i->...", ac, cp)
+    vc = d1 * d4 - d3 * d2
+    vb = d5 * d2 - d1 * d6
+    va = d3 * d6 - d5 * d4
+
+    shape = d1.shape
+    w = np.empty(shape + (3,), dtype=np.float64)
+    done = np.zeros(shape, dtype=bool)
+
+    def assign(mask, u, v, t):
+        m = mask & ~done
+        w[m, 0] = u[m] if isinstance(u, np.ndarray) else u
+        w[m, 1] = v[m] if isinstance(v, np.ndarray) else v
+        w[m, 2] = t[m] if isinstance(t, np.ndarray) else t
+        done[m] = True
+
+    with np.errstate(divide="ignore", invalid="ignore"):
+        assign((d1 <= 0) & (d2 <= 0), 1.0, 0.0, 0.0)
+        assign((d3 >= 0) & (d4 <= d3), 0.0, 1.0, 0.0)
+        s = d1 / (d1 - d3)
+        assign((vc <= 0) & (d1 >= 0) & (d3 <= 0), 1.0 - s, s, 0.0)
+        assign((d6 >= 0) & (d5 <= d6), 0.0, 0.0, 1.0)
+        s = d2 / (d2 - d6)
+        assign((vb <= 0) & (d2 >= 0) & (d6 <= 0), 1.0 - s, 0.0, s)
+        s = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        assign((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0), 0.0, 1.0 - s, s)
+        den = 1.0 / (va + vb + vc)
+        sv, sw = vb * den, vc * den
+        assign(np.ones(shape, dtype=bool), 1.0 - sv - sw, sv, sw)
+    w = np.nan_to_num(w, nan=1.0 / 3.0, posinf=1.0 / 3.0, neginf=1.0 / 3.0)
+    np.clip(w, 0.0, None, out=w)
+    w /= w.sum(axis=-1, keepdims=True)
+    return w
+
+
+def knn(query: np.ndarray, points: np.ndarray, k: int, chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+    """The k nearest ``points`` (N, 3) of each ``query`` (Q, 3), brute force in chunks.
+
+    Returns:
+        (idx (Q, k) int64, squared distances (Q, k)), nearest first.
+    """
+    query = np.asarray(query, dtype=np.float64)
+    points = np.asarray(points, dtype=np.float64)
+    k = min(k, len(points))
+    idx = np.empty((len(query), k), np.int64)
+    d2 = np.empty((len(query), k))
+    pn = (points * points).sum(1)
+    for s in range(0, len(query), chunk):
+        q = query[s:s + chunk]
+        D = (q * q).sum(1)[:, None] - 2.0 * q @ points.T + pn[None]
+        part = np.argpartition(D, k - 1, axis=1)[:, :k]
+        dp = np.take_along_axis(D, part, 1)
+        order = np.argsort(dp, axis=1, kind="stable")
+        idx[s:s + chunk] = np.take_along_axis(part, order, 1)
+        d2[s:s + chunk] = np.maximum(np.take_along_axis(dp, order, 1), 0.0)
+    return idx, d2
+
+
+def vertex_faces(F: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(V, M) triangles around each vertex, padded with -1."""
+    F = np.asarray(F)
+    tri = np.repeat(np.arange(len(F)), 3)
+    v = F.ravel()
+    order = np.argsort(v, kind="stable")
+    v, tri = v[order], tri[order]
+    counts = np.bincount(v, minlength=n_vertices)
+    M = int(counts.max()) if len(counts) else 0
+    out = np.full((n_vertices, M), -1, np.int64)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(len(v)) - start[v]
+    out[v, slot] = tri
+    return out
+
+
+def closest_points_on_mesh(P: np.ndarray, V: np.ndarray, F: np.ndarray, k_vertices: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closest point of each point of ``P`` on the triangle mesh (V, F), among the triangles
+    around its ``k_vertices`` nearest mesh vertices (exact unless the mesh is very uneven).
+
+    Returns:
+        tri (Q,) int64 triangle index, bary (Q, 3) barycentric weights, dist (Q,) distance.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    nn, _ = knn(P, V, k_vertices)
+    vf = vertex_faces(F, len(V))
+    cand = vf[nn].reshape(len(P), -1)  # (Q, k*M), -1 padded
+    cand_safe = np.where(cand < 0, 0, cand)
+    T = V[F[cand_safe]]  # (Q, C, 3, 3)
+    Pk = np.broadcast_to(P[:, None, :], T.shape[:2] + (3,))
+    w = closest_point_barycentric(Pk, T[:, :, 0], T[:, :, 1], T[:, :, 2])
+    q = np.einsum("qcj,qcjd->qcd", w, T)
+    d2 = ((Pk - q) ** 2).sum(-1)
+    d2[cand < 0] = np.inf
+    j = np.argmin(d2, axis=1)
+    r = np.arange(len(P))
+    return cand[r, j], w[r, j], np.sqrt(d2[r, j])

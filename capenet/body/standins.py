@@ -1,0 +1,61 @@
+"""Stand-in target bodies for dressing tests, made without any licensed asset: the open body
+(or another anny phenotype) remeshed to another topology with its skin weights transferred.
+A real user brings SMPL, SMPL-X or MakeHuman meshes; these have the same kind of difference
+from the bundle's body (other vertices, other triangles, other proportions).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from cape_addon.core.body import Body
+from cape_addon.core.geometry import closest_points_on_mesh
+
+from ..mesh import decimate_qem
+
+
+def remesh(body: Body, n_vertices: int, relax: int = 2) -> Body:
+    """``body`` with about ``n_vertices`` new vertices on its surface.
+
+    Quadric decimation to ``n_vertices``, then ``relax`` rounds of moving every vertex to the
+    centroid of its neighbours and back onto the original surface, so no vertex sits where an
+    original one did; skinning weights are interpolated from the original triangles.
+    """
+    keep, faces = decimate_qem(body.vertices, body.faces, n_vertices)
+    V = body.vertices[keep].copy()
+    n = len(V)
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.unique(np.sort(e, 1), axis=0)
+    deg = np.bincount(e.ravel(), minlength=n).astype(float)
+    for _ in range(relax):
+        acc = np.zeros_like(V)
+        np.add.at(acc, e[:, 0], V[e[:, 1]])
+        np.add.at(acc, e[:, 1], V[e[:, 0]])
+        V = 0.5 * V + 0.5 * acc / deg[:, None]
+        tri, bary, _ = closest_points_on_mesh(V, body.vertices, body.faces)
+        V = np.einsum("vk,vkd->vd", bary, body.vertices[body.faces[tri]])
+    tri, bary, _ = closest_points_on_mesh(V, body.vertices, body.faces)
+    W = np.einsum("vk,vkj->vj", bary, body.weights[body.faces[tri]])
+    W /= W.sum(1, keepdims=True)
+    out = Body(vertices=V, faces=faces.astype(np.int64), joints=body.joints.copy(), parents=body.parents.copy(),
+               joint_names=body.joint_names, weights=W, smpl_to_body=body.smpl_to_body.copy())
+    out.validate("remeshed body")
+    return out
+
+
+def smpl_fbx_names(joint_names) -> list[str]:
+    """Bone names as SMPL's FBX rigs spell them (``m_avg_L_Hip``)."""
+    return [f"m_avg_{n}" for n in joint_names]
+
+
+SMPLX_NAMES = {
+    "Pelvis": "pelvis", "Spine1": "spine1", "Spine2": "spine2", "Spine3": "spine3", "Neck": "neck", "Head": "head",
+    "L_Hip": "left_hip", "R_Hip": "right_hip", "L_Knee": "left_knee", "R_Knee": "right_knee",
+    "L_Ankle": "left_ankle", "R_Ankle": "right_ankle", "L_Foot": "left_foot", "R_Foot": "right_foot",
+    "L_Collar": "left_collar", "R_Collar": "right_collar", "L_Shoulder": "left_shoulder", "R_Shoulder": "right_shoulder",
+    "L_Elbow": "left_elbow", "R_Elbow": "right_elbow", "L_Wrist": "left_wrist", "R_Wrist": "right_wrist",
+    "L_Hand": "left_index1", "R_Hand": "right_index1",
+}
+
+
+def smplx_names(joint_names) -> list[str]:
+    return [SMPLX_NAMES[n] for n in joint_names]
