@@ -20,7 +20,7 @@ HOURS ?= 0
 SMPL_MODEL ?=
 FACES ?=
 
-.PHONY: venv test demo body bundle-untrained extension data train train-baseline eval bundle clean
+.PHONY: venv test demo body bundle-untrained extension data train train-baseline eval bundle bench clean
 
 $(STAMP): requirements.txt
 	@test -x $(PY) || $(PY_SYS) -m venv $(VENV)
@@ -72,6 +72,10 @@ bundle: $(STAMP)
 # Evaluate the shipped bundle on the test split: eval/report.json, docs/evaluation.md.
 eval: $(STAMP)
 	$(PY) -m capenet.evaluate --bundle $(BUNDLE) --data $(DATA) --coma runs/coma/best.pt
+
+# Speed of the default bundle: decoder, live preview, bake, against the cloth simulation.
+bench: $(STAMP)
+	$(PY) -m capenet.bench --bundle $(BUNDLE)
 
 clean:
 	rm -rf out dist build .pytest_cache

@@ -15,15 +15,8 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from cape_addon.core.body import SMPL_JOINT_NAMES, Body  # noqa: E402
+from cape_addon.core.body import Body, smpl_pose  # noqa: E402
 
-
-def smpl_pose(**joints) -> np.ndarray:
-    p = np.zeros(72)
-    for name, aa in joints.items():
-        i = SMPL_JOINT_NAMES.index(name)
-        p[3 * i:3 * i + 3] = aa
-    return p
 
 
 POSES = {

@@ -16,17 +16,6 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from cape_cli import Fail, addon_module, ensure_addon, op, run_main  # noqa: E402
 
 
-def evaluated(bpy, obj) -> np.ndarray:
-    dg = bpy.context.evaluated_depsgraph_get()
-    ev = obj.evaluated_get(dg)
-    me = ev.to_mesh()
-    co = np.empty(len(me.vertices) * 3, np.float32)
-    me.vertices.foreach_get("co", co)
-    M = np.array(ev.matrix_world)
-    ev.to_mesh_clear()
-    return co.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
-
-
 def main(argv) -> int:
     ap = argparse.ArgumentParser(prog="render_demo.py")
     ap.add_argument("--blend", required=True)
@@ -45,6 +34,7 @@ def main(argv) -> int:
     obj = bpy.data.objects.get(a.object)
     if obj is None:
         raise Fail(f"no object {a.object!r} in {a.blend}")
+    evaluated = addon_module(bpy, "blender.scene").evaluated_world
     frames = [int(f) for f in a.frames.split(",")]
     outfits = a.outfits.split(",")
     scn = bpy.context.scene
@@ -56,7 +46,7 @@ def main(argv) -> int:
         for kb in keys.key_blocks[1:]:
             kb.mute = True
         scn.frame_set(f)
-        rows["undressed"].append(evaluated(bpy, obj))
+        rows["undressed"].append(evaluated(obj))
     for kb in keys.key_blocks[1:]:
         kb.mute = False
     for outfit in outfits:  # each outfit through the live preview, same seed
@@ -64,7 +54,7 @@ def main(argv) -> int:
         op(bpy.ops.cape.dress)
         for f in frames:
             scn.frame_set(f)
-            rows[outfit].append(evaluated(bpy, obj))
+            rows[outfit].append(evaluated(obj))
         obj.cape.live = False
     seed = obj.cape.seed
     bundle = addon_module(bpy, "blender.state").bundle_for(obj)

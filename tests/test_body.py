@@ -3,20 +3,13 @@ import numpy as np
 import pytest
 
 from cape_addon.core.body import (
-    CONDITION_JOINT_NAMES, SMPL_JOINT_NAMES, SMPL_PARENTS, Body, mirror_smpl_pose, pose_features,
+    CONDITION_JOINT_NAMES, SMPL_JOINT_NAMES, SMPL_PARENTS, Body, mirror_smpl_pose, pose_features, smpl_pose,
     smpl_pose_to_rotmats,
 )
 from cape_addon.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 J = {n: i for i, n in enumerate(SMPL_JOINT_NAMES)}
 
-
-def smpl_pose(**joints):
-    """72-d SMPL pose from joint name → axis-angle (SMPL frame)."""
-    p = np.zeros(72)
-    for name, aa in joints.items():
-        p[3 * J[name]:3 * J[name] + 3] = aa
-    return p
 
 
 POSES = {

@@ -4,7 +4,7 @@ import os
 import numpy as np
 import pytest
 
-from cape_addon.core.body import SMPL_JOINT_NAMES, forward_kinematics, skin
+from cape_addon.core.body import SMPL_JOINT_NAMES, forward_kinematics, skin, smpl_pose
 from cape_addon.core.rotations import axis_angle_to_matrix
 from capenet.data import garments as G
 from capenet.data import motions as M
@@ -14,12 +14,6 @@ from capenet.data.synthetic import (SyntheticSource, build_dataset, pose_depende
 
 J = {n: i for i, n in enumerate(SMPL_JOINT_NAMES)}
 
-
-def smpl_pose(**joints):
-    p = np.zeros(72)
-    for name, aa in joints.items():
-        p[3 * J[name]:3 * J[name] + 3] = aa
-    return p
 
 
 ARMS_DOWN = dict(L_Shoulder=[0, 0, -1.2], R_Shoulder=[0, 0, 1.2])

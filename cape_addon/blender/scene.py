@@ -55,6 +55,22 @@ def rest_coords(obj) -> np.ndarray:
     return vertex_coords(obj.data)
 
 
+def evaluated_world(obj, depsgraph=None) -> np.ndarray:
+    """(V, 3) float64 world coordinates of the evaluated mesh (shape keys, modifiers)."""
+    import bpy
+
+    dg = depsgraph or bpy.context.evaluated_depsgraph_get()
+    ev = obj.evaluated_get(dg)
+    me = ev.to_mesh()
+    try:
+        co = np.empty(len(me.vertices) * 3, np.float32)
+        me.vertices.foreach_get("co", co)
+        M = np.array(ev.matrix_world)
+    finally:
+        ev.to_mesh_clear()
+    return co.reshape(-1, 3).astype(np.float64) @ M[:3, :3].T + M[:3, 3]
+
+
 def bone_rest(arm) -> dict[str, np.ndarray]:
     return {b.name: np.array(b.matrix_local, dtype=np.float64) for b in arm.data.bones}
 

@@ -242,6 +242,16 @@ def pose_features(rotmats: np.ndarray, joints: tuple[int, ...] = CONDITION_JOINT
     return R.reshape(R.shape[0], -1).astype(np.float32)
 
 
+def smpl_pose(**joints) -> np.ndarray:
+    """A 72-d SMPL pose from joint name → axis-angle (SMPL frame, radians); others at rest.
+    ``smpl_pose(L_Knee=[1.5, 0, 0])`` folds the left shin backwards."""
+    p = np.zeros(72)
+    for name, aa in joints.items():
+        i = SMPL_JOINT_NAMES.index(name)
+        p[3 * i:3 * i + 3] = aa
+    return p
+
+
 def mirror_smpl_pose(pose: np.ndarray) -> np.ndarray:
     """Left/right mirror image of SMPL axis-angle poses (mirror plane x = 0 of the SMPL frame).
 

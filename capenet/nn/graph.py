@@ -9,8 +9,8 @@ row of B·C floats. Every operator is a fixed-size gather, no sparse tensors:
 * up-sampling is a 3-neighbour barycentric gather; down-sampling selects rows.
 
 Training runs them as ``embedding_bag`` (gather, weight and sum fused in one kernel, about 25×
-faster on CPU than separate ops); :func:`export_mode` switches to plain Gather/Mul/ReduceSum,
-which export to ONNX as such. Both compute the same sums (tested).
+faster on CPU than separate ops); :func:`export_mode` switches to Gather and a batched MatMul
+over the slots, which export to ONNX as such. Both compute the same sums (tested).
 """
 from __future__ import annotations
 
@@ -46,8 +46,10 @@ class MeshGraph(nn.Module):
         """out[v] = Σ_k w[v, k] · x[idx[v, k]]. x: (Vin, B, C), idx/w: (Vout, K) → (Vout, B, C)."""
         Vin, B, C = x.shape
         if self.export:
+            # Gather, then the weighted sum over the K slots as one batched product
+            # (V, 1, K) @ (V, K, B·C): onnxruntime runs this about 2× faster than Mul + ReduceSum
             g = x.reshape(Vin, B * C).index_select(0, idx.reshape(-1)).reshape(idx.shape[0], idx.shape[1], B * C)
-            return (g * w.to(x.dtype)[..., None]).sum(1).reshape(idx.shape[0], B, C)
+            return torch.matmul(w.to(x.dtype)[:, None, :], g).reshape(idx.shape[0], B, C)
         out = F.embedding_bag(idx, x.reshape(Vin, B * C), mode="sum", per_sample_weights=w.to(x.dtype))
         return out.reshape(idx.shape[0], B, C)
 
@@ -76,6 +78,20 @@ def export_mode(module: nn.Module):
     finally:
         for g, o in zip(graphs, old):
             g.export = o
+
+
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """A per-vertex linear layer on (..., C_in) as one 2-D product: exports as a Gemm with the
+    bias fused (a 3-D MatMul + Add otherwise)."""
+    y = F.linear(x.reshape(-1, x.shape[-1]), weight, bias)
+    return y.reshape(x.shape[:-1] + (weight.shape[0],))
+
+
+class VertexLinear(nn.Linear):
+    """``nn.Linear`` applied through :func:`linear` (same parameters and state-dict keys)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return linear(x, self.weight, self.bias)
 
 
 def group_count(channels: int, max_groups: int = 32) -> int:
@@ -145,7 +161,7 @@ class ChebConv(nn.Module):
         super().__init__()
         self.graph, self.level, self.K = graph, level, K
         self.c_in, self.c_out = c_in, c_out
-        self.lin = nn.Linear(K * c_in, c_out, bias=bias)
+        self.lin = VertexLinear(K * c_in, c_out, bias=bias)
         self.input_side = c_in <= c_out
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -159,7 +175,7 @@ class ChebConv(nn.Module):
             return self.lin(torch.cat(terms, dim=-1))
         # output side: y_k = x W_k for every k, then Σ_k T_k(L̃) y_k by Clenshaw
         W = self.lin.weight.reshape(self.c_out, self.K, self.c_in).transpose(0, 1).reshape(self.K * self.c_out, self.c_in)
-        ys = F.linear(x, W).split(self.c_out, dim=-1)
+        ys = linear(x, W).split(self.c_out, dim=-1)
         b1 = ys[-1]
         b2 = None
         for k in range(self.K - 2, 0, -1):

@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
-from .graph import ChebConv, GroupNorm, MeshGraph
+from .graph import ChebConv, GroupNorm, MeshGraph, VertexLinear, linear
 
 
 @dataclass
@@ -104,10 +104,10 @@ class CResBlock(nn.Module):
         self.c_in = c_in
         c = c_in + cond_dim
         mid = c_out // 2
-        self.norm1, self.lin1 = GroupNorm(c), nn.Linear(c, mid)
+        self.norm1, self.lin1 = GroupNorm(c), VertexLinear(c, mid)
         self.norm2, self.conv = GroupNorm(mid), ChebConv(graph, level, mid, mid, K)
-        self.norm3, self.lin2 = GroupNorm(mid), nn.Linear(mid, c_out)
-        self.skip = nn.Linear(c, c_out)
+        self.norm3, self.lin2 = GroupNorm(mid), VertexLinear(mid, c_out)
+        self.skip = VertexLinear(c, c_out)
         self.relu = nn.ReLU()
 
     def _tail(self, y):
@@ -121,9 +121,9 @@ class CResBlock(nn.Module):
             return self._tail(self.lin1(self.relu(self.norm1(x)))) + self.skip(x)
         i = self.c_in
         xn, cn = self.norm1(x, cond)
-        y = torch.nn.functional.linear(self.relu(xn), self.lin1.weight[:, :i])
-        y = y + (torch.nn.functional.linear(self.relu(cn), self.lin1.weight[:, i:], self.lin1.bias))[None]
-        skip = torch.nn.functional.linear(x, self.skip.weight[:, :i])
+        y = linear(self.relu(xn), self.lin1.weight[:, :i])
+        y = y + torch.nn.functional.linear(self.relu(cn), self.lin1.weight[:, i:], self.lin1.bias)[None]
+        skip = linear(x, self.skip.weight[:, :i])
         skip = skip + torch.nn.functional.linear(cond, self.skip.weight[:, i:], self.skip.bias)[None]
         return self._tail(y) + skip
 
@@ -150,7 +150,7 @@ class Encoder(nn.Module):
         self.blocks = nn.ModuleList(blocks)
         self.levels = [lvl for lvl, ws in enumerate(cfg.enc_channels) for _ in ws]
         self.out_level = len(cfg.enc_channels) - 1
-        self.conv1x1 = nn.Linear(c, cfg.enc_out)
+        self.conv1x1 = VertexLinear(c, cfg.enc_out)
         n = graph.sizes[self.out_level] * cfg.enc_out
         self.fc_mu = nn.Linear(n, cfg.nz)
         self.fc_logvar = nn.Linear(n, cfg.nz)
@@ -181,7 +181,7 @@ class Decoder(nn.Module):
         self.cond = ConditionModule(cfg) if conditioned else None
         self.top = len(cfg.dec_channels) - 1  # coarsest level used (3)
         self.fc = nn.Linear(cfg.nz + cond_dim, graph.sizes[self.top] * cfg.dec_fc)
-        self.conv1x1 = nn.Linear(cfg.dec_fc, cfg.dec_channels[0])
+        self.conv1x1 = VertexLinear(cfg.dec_fc, cfg.dec_channels[0])
         blocks, c = [], cfg.dec_channels[0]
         for i, w in enumerate(cfg.dec_channels):
             level = self.top - i

@@ -83,15 +83,7 @@ def offsets(obj, name: str) -> np.ndarray:
 
 
 def evaluated_world(obj) -> np.ndarray:
-    dg = bpy.context.evaluated_depsgraph_get()
-    ev = obj.evaluated_get(dg)
-    me = ev.to_mesh()
-    co = np.empty(len(me.vertices) * 3, np.float32)
-    me.vertices.foreach_get("co", co)
-    M = np.array(ev.matrix_world)
-    ev.to_mesh_clear()
-    co = co.reshape(-1, 3).astype(np.float64)
-    return co @ M[:3, :3].T + M[:3, 3]
+    return addon("blender.scene").evaluated_world(obj)
 
 
 def _h(a) -> str:
