@@ -98,8 +98,15 @@ def make_dresser(obj, allow_fit: bool = False) -> tuple[Dresser, object]:
         fit = fitting.stored_fit(obj, bundle)
         if fit is None:
             if not allow_fit:
-                raise DressError(f"{obj.name} has another topology than the bundle's body ({len(obj.data.vertices)} vs "
-                                 f"{bundle.vertex_count} vertices): fit it first (CAPE ▸ Model ▸ Fit to Mesh)")
+                n = len(obj.data.vertices)
+                if n != bundle.vertex_count:
+                    what = f"{n} vertices, the bundle's body {bundle.vertex_count}"
+                elif scene.triangles(obj.data) is None:
+                    what = f"{n} vertices as the bundle's body but faces that are not triangles"
+                else:
+                    what = f"{n} vertices as the bundle's body but a different triangle list"
+                raise DressError(f"{obj.name} has another topology than the bundle's body ({what}): "
+                                 "fit it first (CAPE ▸ Model ▸ Fit to Mesh)")
             check_bone_map(mapping, {b.name for b in arm.data.bones}, bundle.condition_joints)
             fit = fitting.fit_mesh(obj, bundle, mapping)
     tails = {b.name: np.array(b.tail_local) for b in arm.data.bones}

@@ -33,7 +33,7 @@ bpy.ops.mesh.primitive_cube_add()
 cube = bpy.context.view_layer.objects.active
 m = cube.modifiers.new("Armature", "ARMATURE")
 m.object = arm
-check(cube, bpy.ops.cape.dress, "mesh has 8 vertices, the bundle 'cape-anny-default' needs 13718")
+check(cube, bpy.ops.cape.dress, "Cube has another topology than the bundle's body (8 vertices, the bundle's body 13718): fit it first")
 
 # right vertex count, other topology: the body's triangles shuffled
 me = obj.data.copy()
