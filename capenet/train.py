@@ -89,8 +89,9 @@ class _Gen(torch.nn.Module):
 
 # ---------------------------------------------------------------- helpers
 class Progress:
-    def __init__(self, total, every=10, quiet=False):
-        self.total, self.every, self.quiet = total, every, quiet
+    def __init__(self, total, every=10, quiet=False, start=0):
+        """``start``: the step this epoch resumes at (the rate counts only steps run here)."""
+        self.total, self.every, self.quiet, self.start = total, every, quiet, start
         self.tty = sys.stdout.isatty()
         self.t0 = time.time()
 
@@ -98,7 +99,7 @@ class Progress:
         if self.quiet or (not self.tty and i % self.every and i != self.total):
             return
         el = time.time() - self.t0
-        rate = el / max(i, 1)
+        rate = el / max(i - self.start, 1)
         eta = rate * (self.total - i)
         bar = "#" * int(20 * i / max(self.total, 1))
         line = f"[{bar:<20}] {i}/{self.total} {text} | {rate:.2f} s/step, eta {eta / 60:.0f} min"
@@ -257,7 +258,7 @@ def train(args) -> dict:
         epoch = state["epoch"]
         perm = np.random.default_rng(o.seed * 1000 + epoch).permutation(n)
         perm = perm[rank::world][:steps_per_epoch * B]
-        prog = Progress(steps_per_epoch, every=args.log_every, quiet=rank != 0)
+        prog = Progress(steps_per_epoch, every=args.log_every, quiet=rank != 0, start=state["step"])
         acc, nacc = {}, 0
         if rank == 0:
             print(f"epoch {epoch + 1}/{o.epochs} lr {o.lr_at(epoch):.2e}", flush=True)

@@ -441,7 +441,8 @@ def create_rigged_body(context, body, bone_names: list[str], name: str, to_blend
     coll.objects.link(arm)
     view_layer = context.view_layer
     for o in view_layer.objects:
-        o.select_set(False)
+        if o is not None:  # a view layer can list objects removed this update as None
+            o.select_set(False)
     view_layer.objects.active = arm
     arm.select_set(True)
     bpy.ops.object.mode_set(mode="EDIT")
