@@ -59,6 +59,51 @@ def bench_ort(bundle_dir: str, batches, threads: int, seconds: float, model_file
     return out
 
 
+def quantize_int8(decoder_file: str, out_file: str) -> list[str]:
+    """Dynamic int8 quantisation (onnxruntime) of the decoder's per-vertex linear layers only:
+    MatMul/Gemm nodes whose weight is a 2-D initializer of at most 4,096 rows. The condition
+    FC (27,440 outputs) and the weighted gathers stay float32 (quantising them moves vertices by
+    centimetres). Returns the quantised node names."""
+    import onnx
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    m = onnx.load(decoder_file)
+    inits = {i.name: tuple(i.dims) for i in m.graph.initializer}
+    pick = [n.name for n in m.graph.node if n.op_type in ("MatMul", "Gemm") and len(n.input) > 1
+            and len(inits.get(n.input[1], ())) == 2 and max(inits[n.input[1]]) <= 4096]
+    quantize_dynamic(decoder_file, out_file, weight_type=QuantType.QInt8, nodes_to_quantize=pick,
+                     op_types_to_quantize=["MatMul", "Gemm"])
+    return pick
+
+
+def bench_int8(bundle_dir: str, threads: int, seconds: float, fp32_fps: dict) -> dict:
+    """The reduced-precision path: speed at batch 1 and 32, and the largest vertex deviation from
+    the float32 decoder over 32 frames of the demo motion (mm)."""
+    import tempfile
+
+    import onnxruntime as ort
+
+    from cape_addon.core.bundle import load_bundle
+
+    bundle = load_bundle(bundle_dir)
+    with tempfile.TemporaryDirectory() as tmp:
+        q = os.path.join(tmp, "decoder_int8.onnx")
+        nodes = quantize_int8(bundle.file("decoder"), q)
+        fps = bench_ort(bundle_dir, (1, 32), threads, seconds, model_file=q)
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        z, p, o = decoder_inputs(bundle, 32)
+        feeds = {"z": z, "pose": p, "outfit": o}
+        ref = ort.InferenceSession(bundle.file("decoder"), so, providers=["CPUExecutionProvider"]).run(None, feeds)[0]
+        got = ort.InferenceSession(q, so, providers=["CPUExecutionProvider"]).run(None, feeds)[0]
+    dev = float(np.linalg.norm(got - ref, axis=-1).max() * 1000)
+    flags = open("/proc/cpuinfo").read() if os.path.exists("/proc/cpuinfo") else ""
+    isa = [f for f in ("avx512_vnni", "avx_vnni", "amx_int8", "avx512_bf16", "amx_bf16") if f in flags]
+    return {"int8_fps_b1": fps[1], "int8_fps_b32": fps[32], "int8_max_dev_mm": dev, "int8_nodes": len(nodes),
+            "int8_isa": isa, "int8_speedup_b32": fps[32] / fp32_fps[32],
+            "int8_worth_it": bool(fps[32] > fp32_fps[32] * 1.05 and dev <= 1.0)}
+
+
 def bench_torch(bundle_dir: str, batches, threads: int, seconds: float) -> dict:
     """The bundle's network in PyTorch eager (same configuration; weights do not change the cost)."""
     import torch
@@ -120,6 +165,8 @@ def main(argv=None) -> int:
     torch_fps = bench_torch(a.bundle, (1, 32), T, a.seconds)
     r.update({"decoder_fps_ort_b1": ort_fps[1], "decoder_fps_ort_b32": ort_fps[32],
               "decoder_fps_torch_b1": torch_fps[1], "decoder_fps_torch_b32": torch_fps[32]})
+    print("decoder: int8 (dynamic quantisation) ...", flush=True)
+    r.update(bench_int8(a.bundle, T, a.seconds, ort_fps))
     fl = count_flops(bundle.file("decoder"), 1)
     rate = gemm_rate(T)
     r.update({"decoder_gflop_per_frame": fl["gemm_flops"] / 1e9, "decoder_other_gop_per_frame": fl["other_flops"] / 1e9,
@@ -183,6 +230,9 @@ def write_doc(r: dict, path: str, frames: int) -> None:
         ("float32 matrix-multiply rate", f"{r['gemm_gflops']:.0f} GFLOP/s", f"torch, 2048², {r['threads']} threads"),
         ("Ceiling (rate / work)", f"{r['roofline_fps']:.0f} frames/s", ""),
         ("Reached at batch 32", f"{100 * r['fraction_of_roofline_b32']:.1f} %", ""),
+        ("Decoder, int8 per-vertex linears, batch 1 / 32", f"{r['int8_fps_b1']:.1f} / {r['int8_fps_b32']:.1f} frames/s",
+         f"{r['int8_nodes']} layers quantised; max vertex deviation {r['int8_max_dev_mm']:.2f} mm; "
+         f"{'used' if r['int8_worth_it'] else 'not used (not faster, or too far from float32)'}; ISA {', '.join(r['int8_isa']) or 'none'}"),
         ("Live preview: frame_set → updated key (median of 100)", f"{r['live_update_ms']:.1f} ms", f"p90 {r['live_update_p90_ms']:.1f} ms; handler {r['live_handler_ms']:.1f} ms"),
         (f"Bake {frames} frames + Alembic", f"{r[f'bake{frames}_s']:.1f} s", f"pose {r['bake_pose_s']:.1f}, decode {r['bake_decode_s']:.1f}, keys {r['bake_write_s']:.1f}, export {r['bake_export_s']:.1f} s"),
         ("Bake: share of time decoding", f"{100 * r['bake_decode_fraction']:.0f} %", ""),

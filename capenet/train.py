@@ -294,14 +294,19 @@ def train(args) -> dict:
             if args.max_steps and state["global_step"] >= args.max_steps:
                 stop = True
                 break
-        if state["step"] >= steps_per_epoch:
+        end_of_epoch = state["step"] >= steps_per_epoch
+        if end_of_epoch:
             state["epoch"] += 1
             state["step"] = 0
+        if end_of_epoch or (stop and state["step"] > 0):
+            # validate at every epoch end, and where a time or step limit stops the run mid-epoch
+            # (so best.pt never misses the last hours of a stopped run)
             val = validate(model, val_split, device) if rank == 0 else None
             if rank == 0:
+                at = state["epoch"] + state["step"] / steps_per_epoch
                 with open(metrics_path, "a") as fh:
-                    fh.write(json.dumps({"kind": "val", "epoch": state["epoch"], **val}) + "\n")
-                print(f"epoch {state['epoch']}: val per-vertex error {val['ae_mean_mm']:.2f} mm (median {val['ae_median_mm']:.2f})", flush=True)
+                    fh.write(json.dumps({"kind": "val", "epoch": at, **val}) + "\n")
+                print(f"epoch {at:.2f}: val per-vertex error {val['ae_mean_mm']:.2f} mm (median {val['ae_median_mm']:.2f})", flush=True)
                 if val["ae_mean_mm"] < state["best"]:
                     state["best"] = val["ae_mean_mm"]
                     checkpoint(os.path.join(args.run, "best.pt"), val)

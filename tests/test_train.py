@@ -86,6 +86,9 @@ def test_train_resume_plot_export(tiny_data, tmp_path):
 
     st = torch.load(run2 / "last.pt", weights_only=False)
     assert st["progress"]["global_step"] == 7 and st["progress"]["step"] == 7
+    # a run stopped by a limit mid-epoch is validated there, so best.pt has its last steps
+    val2 = [json.loads(l) for l in open(run2 / "metrics.jsonl") if '"val"' in l]
+    assert [round(v["epoch"], 3) for v in val2] == [round(7 / 24, 3)] and (run2 / "best.pt").is_file()
     run_train(data, cfg, run2, "--resume", "--epochs", "1")
     st = torch.load(run2 / "last.pt", weights_only=False)
     assert st["progress"]["epoch"] == 1 and st["progress"]["global_step"] == 24
