@@ -27,7 +27,7 @@ import time
 import numpy as np
 
 from cape_addon.core.body import CONDITION_JOINTS, Body
-from cape_addon.core.bundle import load_bundle
+from cape_addon.core.bundle import load_bundle, write_manifest
 from cape_addon.core.geometry import vertex_normals
 from cape_addon.core.runtime import Decoder, encode, sample_z
 
@@ -107,9 +107,16 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
             err["coma"].append(np.linalg.norm(r.numpy() - gt, axis=-1))
         log(f"auto-encoding {e}/{N}")
     report = {"bundle": bundle.name, "data": os.path.relpath(os.path.abspath(data_dir), ROOT), "test_frames": int(N)}
+    # where the error sits: vertices some test garment covers vs bare skin (zero displacement)
+    covered = np.zeros(bundle.vertex_count, bool)
+    for s in range(0, N, 256):
+        covered |= np.abs(np.asarray(test.disp[s:min(N, s + 256)])).max(axis=(0, 2)) > 1e-4
     for k, v in err.items():
         if v:
-            report[k] = _stats(np.concatenate(v) * 1000)
+            e = np.concatenate(v) * 1000
+            part = lambda m: float(e[:, m].mean()) if m.any() else None  # noqa: E731
+            report[k] = dict(_stats(e), ae_covered_mm=part(covered), ae_bare_mm=part(~covered))
+    report["covered_vertices"] = int(covered.sum())
     # pose dependence: one frame's code decoded with every frame's pose, vs that frame reused
     seqs = np.asarray(test.seq[:N])
     pd = {"cape": [], "cape_anchored": [], "rigid": []}
@@ -151,8 +158,20 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
         spread.append(S.std(0).mean() * 1000)
     report["samples"] = {"inside_fraction": float(np.mean(inside)), "spread_mm": float(np.mean(spread)),
                          "n_samples": n_samples, "inside_threshold_mm": 1.0}
+    report["checks"] = checks(report)
     report["seconds"] = round(time.time() - t0, 1)
     return report
+
+
+def checks(report: dict) -> dict:
+    """The comparisons the paper's table makes, as booleans (lower error is better)."""
+    c = report["cape"]
+    out = {"cape_below_pca": c["ae_mean_mm"] < report["pca"]["ae_mean_mm"],
+           "cape_below_rigid": c["posedep_mean_mm"] < report["rigid"]["posedep_mean_mm"],
+           "cape_anchored_below_rigid": c["posedep_anchored_mean_mm"] < report["rigid"]["posedep_mean_mm"]}
+    if "coma" in report:
+        out["cape_below_coma"] = c["ae_mean_mm"] < report["coma"]["ae_mean_mm"]
+    return out
 
 
 def render_pictures(bundle_dir: str, data_dir: str, out_png: str, frames=(0, 1, 2), n_samples: int = 2) -> None:
@@ -194,11 +213,16 @@ def write_doc(report: dict, doc_path: str, pictures: list[str]) -> None:
     c, p, m, r = report["cape"], report["pca"], report.get("coma"), report["rigid"]
     lines = [BEGIN, "", f"`make eval` on `{report['data']}` (test split, {report['test_frames']} frames), bundle "
              f"`{report['bundle']}`. Per-vertex Euclidean error in millimetres over all vertices of every test frame.", "",
-             "| method | mean ± sd | median |", "|---|---|---|",
-             f"| PCA (latent {report.get('latent_size', '')}) | {p['ae_mean_mm']:.2f} ± {p['ae_sd_mm']:.2f} | {p['ae_median_mm']:.2f} |"]
+             f"The last two columns split the mean between the {report.get('covered_vertices', 0):,} vertices some test "
+             "garment covers and the bare ones (true displacement zero).", "",
+             "| method | mean ± sd | median | covered vertices | bare vertices |", "|---|---|---|---|---|"]
+    num = lambda v: "–" if v is None else f"{v:.2f}"  # noqa: E731
+    row = lambda name, x: (f"| {name} | {x['ae_mean_mm']:.2f} ± {x['ae_sd_mm']:.2f} | {x['ae_median_mm']:.2f} | "  # noqa: E731
+                           f"{num(x.get('ae_covered_mm'))} | {num(x.get('ae_bare_mm'))} |")
+    lines.append(row(f"PCA (latent {report.get('latent_size', '')})", p))
     if m:
-        lines.append(f"| CoMA-style autoencoder (unconditioned) | {m['ae_mean_mm']:.2f} ± {m['ae_sd_mm']:.2f} | {m['ae_median_mm']:.2f} |")
-    lines += [f"| **CAPE** | **{c['ae_mean_mm']:.2f} ± {c['ae_sd_mm']:.2f}** | **{c['ae_median_mm']:.2f}** |", "",
+        lines.append(row("CoMA-style autoencoder (unconditioned)", m))
+    lines += [row("**CAPE**", c), "",
               "Pose dependence (supplementary S3.2): one frame per test sequence (the middle one) encoded, every frame "
               f"of the sequence decoded from that code and its own pose ({report['posedep_sequences']} sequences). "
               "*Anchored* adds CAPE's predicted pose-dependent change (decoded frame minus decoded encoded frame) to the "
@@ -211,6 +235,13 @@ def write_doc(report: dict, doc_path: str, pictures: list[str]) -> None:
               f"Samples (random z, {report['samples']['n_samples']} per pose): {100 * report['samples']['inside_fraction']:.2f} % of "
               f"garment vertices pushed more than {report['samples']['inside_threshold_mm']:.0f} mm inside the body; spread across "
               f"samples {report['samples']['spread_mm']:.2f} mm (mean per-vertex standard deviation).", ""]
+    said = {"cape_below_pca": "CAPE's auto-encoding error is below PCA's",
+            "cape_below_coma": "CAPE's auto-encoding error is below the CoMA-style autoencoder's",
+            "cape_below_rigid": "CAPE decoded from each pose is below the rigid baseline",
+            "cape_anchored_below_rigid": "CAPE anchored is below the rigid baseline"}
+    lines += ["Against the paper's claims:", ""]
+    lines += [f"- {said[k]}: **{'yes' if v else 'no'}**" for k, v in checks(report).items()]
+    lines += [""]
     for pic in pictures:
         lines += [f"![evaluation]({os.path.relpath(pic, os.path.dirname(doc_path))})", ""]
     lines += ["*Rows: test frames; columns: ground truth, reconstruction, two samples; posed with the body's skinning.*", "", END]
@@ -225,6 +256,20 @@ def write_doc(report: dict, doc_path: str, pictures: list[str]) -> None:
         fh.write(text)
 
 
+def record_in_bundle(bundle_dir: str, report: dict) -> None:
+    """The evaluation's headline numbers in the bundle manifest, ``metrics.eval`` (mm)."""
+    import datetime
+
+    b = load_bundle(bundle_dir, check_networks=False)
+    m = dict(b.manifest)
+    m["metrics"] = dict(m.get("metrics") or {}, eval={
+        "data": report["data"], "test_frames": report["test_frames"], "date": datetime.date.today().isoformat(),
+        "cape": report["cape"], "pca": report["pca"], "rigid": report["rigid"],
+        **({"coma": report["coma"]} if "coma" in report else {}), "samples": report["samples"], "checks": report["checks"]})
+    write_manifest(bundle_dir, m)
+    load_bundle(bundle_dir, check_networks=False)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="evaluate a bundle on a dataset's test split")
     ap.add_argument("--bundle", default=os.path.join(ROOT, "models", "cape-anny-default"))
@@ -234,12 +279,16 @@ def main(argv=None) -> int:
     ap.add_argument("--doc", default=os.path.join(ROOT, "docs", "evaluation.md"))
     ap.add_argument("--frames", type=int, default=0, help="evaluate only the first N test frames")
     ap.add_argument("--no-pictures", action="store_true")
+    ap.add_argument("--no-bundle-metrics", dest="bundle_metrics", action="store_false",
+                    help="do not record the results in the bundle's manifest (metrics.eval)")
     a = ap.parse_args(argv)
     rep = evaluate(a.bundle, a.data, a.coma, n_frames=a.frames, log=lambda s: print(s, end="\r", flush=True))
     rep["latent_size"] = load_bundle(a.bundle).latent_size
     os.makedirs(a.out, exist_ok=True)
     with open(os.path.join(a.out, "report.json"), "w") as fh:
         json.dump(rep, fh, indent=2, sort_keys=True)
+    if a.bundle_metrics:
+        record_in_bundle(a.bundle, rep)
     pics = []
     if not a.no_pictures:
         pic = os.path.join(os.path.dirname(a.doc), "images", "evaluation.png")

@@ -168,6 +168,19 @@ def body_hierarchy(body: Body, n_down: int = 4):
     return cached_hierarchy(body.vertices, body.faces, os.path.join(ROOT, ".cache", "hierarchy"), n_down=n_down)
 
 
+def config_rationale(path: str) -> str:
+    """The leading comment block of a training config (why it departs from the paper), as one
+    paragraph; empty when the file is gone."""
+    if not os.path.isfile(path):
+        return ""
+    lines = []
+    for line in open(path, encoding="utf-8"):
+        if not line.startswith("#"):
+            break
+        lines.append(line[1:].strip())
+    return " ".join(l for l in lines if l)
+
+
 def main(argv=None) -> int:
     from .config import load_config
 
@@ -195,8 +208,10 @@ def main(argv=None) -> int:
         from .checkpoint import load_checkpoint
 
         model, meta = load_checkpoint(a.checkpoint, body_hierarchy(body))
-        write_bundle(model, body, a.out, name, trained=True, provenance=meta.get("provenance", {}),
-                     metrics=meta.get("metrics", {}), description=meta.get("description", ""))
+        prov = meta.get("provenance", {})
+        cfg_file = os.path.join(ROOT, prov.get("training", {}).get("config", ""))
+        write_bundle(model, body, a.out, name, trained=True, provenance=prov,
+                     metrics=meta.get("metrics", {}), description=meta.get("description") or config_rationale(cfg_file))
     print(f"wrote bundle {a.out}")
     return 0
 

@@ -109,9 +109,15 @@ def test_train_resume_plot_export(tiny_data, tmp_path):
         assert np.isfinite(rep["cape"][key]), key
     assert rep["pca"]["ae_mean_mm"] > 0 and rep["rigid"]["posedep_mean_mm"] > 0 and rep["test_frames"] == 48
     assert 0 <= rep["samples"]["inside_fraction"] <= 1
+    assert set(rep["checks"]) == {"cape_below_pca", "cape_below_rigid", "cape_anchored_below_rigid"}
     doc = tmp_path / "evaluation.md"
     write_doc(dict(rep, latent_size=6), str(doc), [])
-    assert "| **CAPE** |" in doc.read_text()
+    assert "| **CAPE** |" in doc.read_text() and "below PCA's: **" in doc.read_text()
+    from capenet.evaluate import record_in_bundle
+
+    record_in_bundle(str(out), rep)
+    ev = load_bundle(out).manifest["metrics"]["eval"]
+    assert ev["cape"]["ae_mean_mm"] == rep["cape"]["ae_mean_mm"] and ev["test_frames"] == 48
 
 
 def test_one_command_trains_on_a_cape_release(tmp_path):
