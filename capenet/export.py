@@ -72,9 +72,11 @@ def export_encoder(model: CAPE, path: str) -> None:
 
 
 def git_revision() -> str:
+    """HEAD's short hash, ``+dirty`` when code or configs differ from it (bundles under models/,
+    which an export rewrites, do not count)."""
     try:
         rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":!models"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
         return rev + ("+dirty" if dirty else "")
     except Exception:
         return "unknown"
