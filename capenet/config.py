@@ -24,10 +24,15 @@ class OptimConfig:
     batch_size: int = 16
     seed: int = 0
     grad_clip: float = 0.0  # 0: off
+    final_epochs: int = 0  # the last this many epochs run at final_lr (0: no annealing phase, the paper's schedule)
+    final_lr: float = 0.0
 
     def lr_at(self, epoch: float) -> float:
         """Generator learning rate at a (fractional) epoch: linear warm-up from ``lr`` by
-        ``warmup_step`` per epoch, then ×``decay`` every ``decay_every`` epochs."""
+        ``warmup_step`` per epoch, then ×``decay`` every ``decay_every`` epochs; the last
+        ``final_epochs`` epochs at ``final_lr`` when set."""
+        if self.final_epochs and epoch >= self.epochs - self.final_epochs:
+            return self.final_lr
         if epoch < self.warmup_epochs:
             return self.lr + self.warmup_step * epoch
         peak = self.lr + self.warmup_step * self.warmup_epochs

@@ -1,6 +1,7 @@
 """Training smoke test on a tiny dataset: a few epochs run, the loss falls, checkpoints resume,
 the curve is plotted, and the checkpoint exports to a bundle the add-on loads."""
 import json
+import os
 
 import numpy as np
 import pytest
@@ -161,3 +162,15 @@ def test_coma_baseline_trains_without_conditions(tiny_data, tmp_path):
     body = Body.load(data / "body.npz")
     model, _ = load_checkpoint(str(tmp_path / "coma" / "best.pt"), build_hierarchy(body.vertices, body.faces))
     assert isinstance(model, MeshAutoencoder) and model.decoder.cond is None
+
+
+def test_learning_rate_schedule():
+    """The paper's warm-up then decay (code defaults), and the shipped config's annealing epoch."""
+    from capenet.config import OptimConfig, load_config
+
+    o = OptimConfig()
+    assert o.lr_at(0) == pytest.approx(2e-3) and o.lr_at(4) == pytest.approx(1e-2)
+    assert o.lr_at(5.5) == pytest.approx(1e-2 * 0.99) and o.final_epochs == 0
+    d = load_config(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", "default.toml")).optim
+    assert [d.lr_at(e) for e in (0, 1.5)] == pytest.approx([1e-3, 8e-4])
+    assert d.lr_at(d.epochs - 0.5) == pytest.approx(d.final_lr) and d.final_lr < d.lr
