@@ -11,6 +11,7 @@ Options:
     --outfit NAME       outfit type, e.g. longlong (default: the object's setting)
     --seed N            style seed (z ~ N(0, I) from it)
     --strength X        displacement scale (default 1)
+    --allow-inside      keep the inward part of the displacements (default: removed, no cloth inside the body)
     --frames A-B        frame range (default: the scene's)
     --alembic PATH      write the dressed object over the range to Alembic
     --save PATH         save the .blend (bake and settings included)
@@ -42,6 +43,7 @@ def parse(argv):
     ap.add_argument("--outfit")
     ap.add_argument("--seed", type=int)
     ap.add_argument("--strength", type=float)
+    ap.add_argument("--allow-inside", action="store_true")
     ap.add_argument("--frames")
     ap.add_argument("--alembic")
     ap.add_argument("--save")
@@ -134,6 +136,8 @@ def main(argv) -> int:
         s.seed = a.seed
     if a.strength is not None:
         s.strength = a.strength
+    if a.allow_inside:
+        s.keep_outside = False
     fitting = addon_module(bpy, "blender.fitting")
     bundle = addon_module(bpy, "blender.state").bundle_for(obj, networks=False)
     if a.refit or (not fitting.same_topology(obj, bundle) and fitting.stored_fit(obj, bundle) is None):

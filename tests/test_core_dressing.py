@@ -139,3 +139,32 @@ def test_mpfb_rigs_are_recognised():
     m = auto_bone_map(rig, joints)
     assert m == {j: MPFB_BONES[j] for j in joints}
     assert m["R_Elbow"] == "lowerarm01.R" and m["Spine3"] == "spine01"
+
+
+def test_keep_outside_removes_only_the_inward_normal_part():
+    from cape_addon.core.dressing import clamp_outside
+
+    n = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]], np.float32)
+    d = np.array([[[0.1, 0.2, -0.3], [0.4, 0.5, 0.6]]], np.float32)
+    c = clamp_outside(d, n)
+    assert np.allclose(c, [[[0.1, 0.2, 0.0], [0.4, 0.5, 0.6]]])
+    assert (np.einsum("bvk,vk->bv", c, n) >= 0).all()
+
+
+def test_dresser_keeps_cloth_outside_the_body_unless_told(bundle):
+    from cape_addon.core.geometry import vertex_normals
+
+    body = bundle.body
+    bone_map = {j: j for j in required_joints(bundle.condition_joints)}
+    rest = {n: np.eye(4) for n in SMPL_JOINT_NAMES}
+    d = Dresser(bundle, body.vertices, body.faces, bone_map, rest, np.eye(4))
+    feats = np.tile(np.eye(3, dtype=np.float32).reshape(1, 9), (2, 14))
+    z = np.random.default_rng(1).standard_normal((2, bundle.latent_size)).astype(np.float32)
+    oh = np.eye(len(bundle.outfits), dtype=np.float32)[[0, 3]]
+    raw = d.offsets(z, oh, feats, keep_outside=False)
+    out = d.offsets(z, oh, feats)
+    n = vertex_normals(body.vertices, body.faces)
+    assert (np.einsum("bvk,vk->bv", raw, n) < -1e-4).any()  # the network pushes some vertices in
+    assert (np.einsum("bvk,vk->bv", out, n) > -1e-6).all()
+    outward = np.einsum("bvk,vk->bv", raw, n) >= 0
+    np.testing.assert_allclose(out[outward], raw[outward], atol=1e-6)

@@ -129,7 +129,8 @@ def decode_frames(obj, dresser, posed: np.ndarray, progress=None) -> np.ndarray:
     s = obj.cape
     bundle = dresser.bundle
     feats = dresser.pose_features(posed)
-    off = dresser.offsets(z_vector(s, bundle.latent_size), outfit_vector(obj, bundle), feats, s.strength, progress)
+    off = dresser.offsets(z_vector(s, bundle.latent_size), outfit_vector(obj, bundle), feats, s.strength, progress,
+                          keep_outside=s.keep_outside)
     return dresser.rest_vertices.astype(np.float32)[None] + off
 
 

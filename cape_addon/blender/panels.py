@@ -114,6 +114,7 @@ class CAPE_PT_clothing(_Base, bpy.types.Panel):
         row.prop(s, "seed")
         row.operator("cape.resample", text="", icon="FILE_REFRESH")
         col.prop(s, "strength", slider=True)
+        col.prop(s, "keep_outside")
         row = col.row(align=True)
         row.operator("cape.dress", icon="MOD_CLOTH")
         row.prop(s, "live", toggle=True, icon="PLAY")

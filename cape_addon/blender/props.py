@@ -70,6 +70,8 @@ class CAPE_ObjectSettings(bpy.types.PropertyGroup):
     z: CollectionProperty(type=CAPE_ZValue)
     strength: FloatProperty(name="Strength", default=1.0, min=0.0, soft_max=2.0, update=_changed,
                             description="Scale of the clothing displacements (1: as generated)")
+    keep_outside: BoolProperty(name="Keep Outside Body", default=True, update=_changed,
+                               description="Remove the inward part of the displacements so that no cloth vertex goes inside the body")
     live: BoolProperty(name="Live Preview", default=False, update=_live_changed,
                        description="Re-dress the preview shape key for the pose of every frame you go to")
     bake_start: IntProperty(name="Start", default=1, description="First frame to bake")

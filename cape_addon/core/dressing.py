@@ -15,6 +15,7 @@ from .bonemap import required_joints
 from .bundle import Bundle
 from .pose import bone_deltas, orthonormalize, rest_offsets, similarity_fit, smpl_local_rotations
 from .runtime import Decoder
+from .geometry import vertex_normals
 
 #: Longest bake (frames) accepted in one go: 5,000 frames of the default body's offsets are
 #: 3.3 GB of shape keys in a .blend file.
@@ -106,6 +107,7 @@ class Dresser:
         bj = {n: body.joints[i] for i, n in enumerate(body.joint_names)}
         self.rest_offsets = rest_offsets(bj, rig, chain)
         self.decoder = Decoder(bundle, threads=threads)
+        self.body_normals = vertex_normals(body.vertices, body.faces).astype(np.float32)
 
     def pose_features(self, posed: np.ndarray) -> np.ndarray:
         """(B, len(joints), 4, 4) posed bone matrices (armature space, order of ``self.joints``)
@@ -118,9 +120,16 @@ class Dresser:
         R = smpl_local_rotations(by_joint, self.bundle.condition_joints, self.arm_to_bundle, self.rest_offsets)
         return R.reshape(R.shape[0], -1).astype(np.float32)
 
-    def offsets(self, z, outfit_one_hot, features, strength: float = 1.0, progress=None) -> np.ndarray:
-        """Decode and bring into mesh coordinates: (B, V, 3) float32, mesh data units."""
+    def offsets(self, z, outfit_one_hot, features, strength: float = 1.0, progress=None,
+                keep_outside: bool = True) -> np.ndarray:
+        """Decode and bring into mesh coordinates: (B, V, 3) float32, mesh data units.
+
+        ``keep_outside``: remove the inward part of every displacement (against the bundle
+        body's rest vertex normal), so that no cloth vertex goes inside the body.
+        """
         d = self.decoder.decode(z, features, outfit_one_hot, progress=progress)  # bundle frame, metres
+        if keep_outside:
+            d = clamp_outside(d, self.body_normals)
         if self.fit is not None:
             return strength * self.fit.transfer(d, self.bundle.body.faces)
         return (strength / self.scale) * (d @ self.mesh_to_bundle.astype(np.float32))
@@ -130,6 +139,19 @@ class Dresser:
         if self.fit is not None:
             raise DressError("encoding needs a mesh of the bundle's own topology (this one is dressed through a fit)")
         return self.scale * (np.asarray(offsets_mesh, np.float64) @ self.mesh_to_bundle.T)
+
+
+def clamp_outside(offsets: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Displacements without their inward normal component.
+
+    Args:
+        offsets: (B, V, 3) displacements of the body's rest vertices.
+        normals: (V, 3) unit outward vertex normals of the rest body.
+    Returns:
+        (B, V, 3) float32: ``d − min(d·n, 0) n`` per vertex (tangential part and outward part kept).
+    """
+    dn = np.einsum("bvk,vk->bv", offsets, normals)
+    return (offsets - np.minimum(dn, 0.0)[..., None] * normals[None]).astype(np.float32)
 
 
 def rest_pose_features(n_joints: int) -> np.ndarray:
