@@ -153,3 +153,24 @@ def test_training_step_lowers_the_loss_and_reaches_every_parameter(dec_hier, dec
         last = train_step(model, model.discriminator, (x, pose, outfit), opt_g, opt_d, edges, w)
     assert last["recon"] + last["edge"] < 0.7 * (first["recon"] + first["edge"]), (first, last)
     assert np.isfinite(last["gan_d"])
+
+
+def test_encoder_input_scale_makes_the_code_depend_on_the_input(dec_hier, dec_mesh):
+    """Displacements in metres are ~0.01: the literal encoder (scale 1) maps distinct garments to
+    nearly the same code, the scaled one (the shipped config's 100) tells them apart; the scale
+    is the same as feeding centimetres."""
+    V = torch.as_tensor(dec_mesh[0], dtype=torch.float32)
+    x = torch.stack([0.02 * torch.sin(3 * V[:, [2, 0, 1]] + k) for k in range(4)])
+    spread = {}
+    for s in (1.0, 100.0):
+        torch.manual_seed(0)
+        cfg = CapeConfig(enc_channels=[[16], [16, 16], [16, 32], [32, 32]], dec_channels=[32, 16, 16, 16],
+                         disc_channels=[8, 8, 16, 16], dec_fc=8, enc_out=8, enc_input_scale=s)
+        enc = CAPE(dec_hier, cfg).encoder
+        with torch.no_grad():
+            mu, _ = enc(x)
+            if s != 1.0:
+                enc.input_scale = 1.0
+                np.testing.assert_allclose(enc(100.0 * x)[0].numpy(), mu.numpy(), rtol=1e-5, atol=1e-6)
+        spread[s] = float(mu.std(0).mean())
+    assert spread[100.0] > 20 * spread[1.0], spread

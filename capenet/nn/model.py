@@ -41,6 +41,11 @@ class CapeConfig:
     dec_channels: list = field(default_factory=lambda: [512, 256, 128, 64])  # levels 3, 2, 1, 0
     dec_blocks: int = 2  # CResBlocks per level
     disc_channels: list = field(default_factory=lambda: [64, 64, 128, 128])  # levels 0..3, DS after each
+    # the encoder's input (displacements in metres, a few mm to cm) is multiplied by this first.
+    # 1 is the literal network; the encoder has no normalisation, so at 1 its first layers see
+    # inputs ~0.005 and (trained with Adam, whose steps ignore gradient scale) learn no code:
+    # every frame encodes to the same mean. 100 feeds it centimetres.
+    enc_input_scale: float = 1.0
 
     @property
     def cond_dim(self) -> int:
@@ -154,9 +159,13 @@ class Encoder(nn.Module):
         n = graph.sizes[self.out_level] * cfg.enc_out
         self.fc_mu = nn.Linear(n, cfg.nz)
         self.fc_logvar = nn.Linear(n, cfg.nz)
+        self.input_scale = float(cfg.enc_input_scale)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x: (B, V, 3) displacements, metres → mean, log-variance (B, nz) each."""
         x = x.transpose(0, 1)  # (B, V, 3) -> (V, B, 3)
+        if self.input_scale != 1.0:
+            x = x * self.input_scale
         level = 0
         for blk, lvl in zip(self.blocks, self.levels):
             while level < lvl:
