@@ -20,6 +20,7 @@ assert len(obj.data.vertices) == 13718 and obj.modifiers[0].type == "ARMATURE" a
 assert {b.name for b in arm.data.bones} == set(_bl.addon("core.body").SMPL_JOINT_NAMES)
 
 runtime = _bl.addon("core.runtime")
+geometry = _bl.addon("core.geometry")
 calls = []
 orig_decode = runtime.Decoder.decode
 
@@ -69,6 +70,16 @@ obj.cape.strength = 0.5
 np.testing.assert_allclose(_bl.offsets(obj, "CAPE_preview"), 0.5 * A, atol=2e-6)
 obj.cape.strength = 1.0
 
+# ---- Keep Outside Body off gives the network's raw offsets: some go inwards, the kept ones do not
+calls.clear()
+obj.cape.keep_outside = False
+assert len(calls) == 1
+raw = _bl.offsets(obj, "CAPE_preview")
+nrm = geometry.vertex_normals(np.array([v.co for v in obj.data.vertices]), np.array([p.vertices[:] for p in obj.data.polygons]))
+assert (np.einsum("vk,vk->v", raw, nrm) < -1e-4).any() and (np.einsum("vk,vk->v", A, nrm) > -1e-5).all()
+obj.cape.keep_outside = True
+np.testing.assert_array_equal(_bl.offsets(obj, "CAPE_preview"), A)
+
 # ---- z edited by hand in the Advanced panel
 obj.cape.z[0].value = obj.cape.z[0].value + 1.0
 assert np.abs(_bl.offsets(obj, "CAPE_preview") - A).max() > 1e-4
@@ -87,7 +98,8 @@ bundle = state.bundle_for(obj)
 P, _ = motion.demo_motion(24, fps=24)
 R = bundle.body.smpl_pose_to_rotmats(P[9])  # frame 10 = pose index 9
 feats = body_mod.pose_features(R)
-want = runtime.Decoder(bundle).decode(runtime.sample_z(1, bundle.latent_size), feats, runtime.outfit_one_hot(bundle, "shortlong"))[0]
+want = runtime.Decoder(bundle).decode(runtime.sample_z(1, bundle.latent_size), feats, runtime.outfit_one_hot(bundle, "shortlong"))
+want = _bl.addon("core.dressing").clamp_outside(want, geometry.vertex_normals(bundle.body.vertices, bundle.body.faces))[0]
 err = np.abs(want - L10).max()
 assert err < 2e-5, f"live preview differs from decoding the SMPL pose directly by {err}"
 scn.frame_set(5)
