@@ -24,7 +24,7 @@ class OptimConfig:
     batch_size: int = 16
     seed: int = 0
     grad_clip: float = 0.0  # 0: off
-    final_epochs: int = 0  # the last this many epochs run at final_lr (0: no annealing phase, the paper's schedule)
+    final_epochs: float = 0.0  # the last this many (fractional) epochs run at final_lr (0: none, the paper's schedule)
     final_lr: float = 0.0
 
     def lr_at(self, epoch: float) -> float:

@@ -172,5 +172,5 @@ def test_learning_rate_schedule():
     assert o.lr_at(0) == pytest.approx(2e-3) and o.lr_at(4) == pytest.approx(1e-2)
     assert o.lr_at(5.5) == pytest.approx(1e-2 * 0.99) and o.final_epochs == 0
     d = load_config(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", "default.toml")).optim
-    assert d.lr_at(0) == pytest.approx(d.lr) and d.final_epochs >= 1
-    assert d.lr_at(d.epochs - 0.5) == pytest.approx(d.final_lr) and d.final_lr < d.lr
+    assert d.lr_at(0) == pytest.approx(d.lr) and 0 < d.final_epochs <= d.epochs
+    assert d.lr_at(d.epochs - d.final_epochs / 2) == pytest.approx(d.final_lr) and d.final_lr < d.lr

@@ -85,6 +85,11 @@ class ConvBlock(nn.Module):
         super().__init__()
         self.conv = ChebConv(graph, level, c_in, c_out, K)
         self.act = nn.LeakyReLU(slope)
+        # variance-preserving (He) initialisation: these blocks have no normalisation, and with
+        # PyTorch's default init (std 1/sqrt(3·fan_in)) the input-dependent part of the signal
+        # shrinks ~3× per block: after the encoder's 8 blocks every input gave the same code
+        nn.init.kaiming_normal_(self.conv.lin.weight, a=slope, nonlinearity="leaky_relu")
+        nn.init.zeros_(self.conv.lin.bias)
 
     def forward(self, x):
         return self.act(self.conv(x))
