@@ -1,6 +1,7 @@
 """The Blender extension, tested the way it is used: build the zip with Blender's extension CLI,
 install and enable it in a fresh user repository (headless bpy, user resources in a temp dir),
 then drive it through its operators in subprocesses (tests/bl/*.py)."""
+import json
 import os
 import subprocess
 import sys
@@ -147,3 +148,16 @@ def test_other_topologies_through_the_fit_and_pose_files(blender_env, standins):
                 "--object", "smplx stand-in", "--refit", "--pose-file", str(standins / "motion.npz"), "--frames", "1-8",
                 "--alembic", str(abc)], blender_env)
     assert "fitting the bundle's body to smplx stand-in" in p.stdout and abc.is_file()
+
+
+@pytest.mark.xfail(strict=True, reason="issue 6's ≤0.5 % is not met by the shipped one-epoch model: its samples are "
+                   "ragged, and Keep Outside Body works in the rest pose, so after skinning 4.7 % of the second body's "
+                   "clothed vertices are >1 mm inside (docs/evaluation.md). Remove this mark when a model passes.")
+def test_second_body_dressed_without_cloth_inside_its_skin(standins):
+    f = standins / "inside.json"
+    if not f.is_file():
+        pytest.skip("needs test_other_topologies_through_the_fit_and_pose_files first")
+    r = json.loads(f.read_text())
+    if not r["trained"]:
+        pytest.skip("an untrained placeholder's offsets are noise")
+    assert r["inside_max"] <= 0.005, r

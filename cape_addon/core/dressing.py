@@ -108,6 +108,8 @@ class Dresser:
         self.rest_offsets = rest_offsets(bj, rig, chain)
         self.decoder = Decoder(bundle, threads=threads)
         self.body_normals = vertex_normals(body.vertices, body.faces).astype(np.float32)
+        self.mesh_normals = (vertex_normals(rest_vertices, np.asarray(triangles)).astype(np.float32)
+                             if fit is not None and triangles is not None else None)
 
     def pose_features(self, posed: np.ndarray) -> np.ndarray:
         """(B, len(joints), 4, 4) posed bone matrices (armature space, order of ``self.joints``)
@@ -131,7 +133,10 @@ class Dresser:
         if keep_outside:
             d = clamp_outside(d, self.body_normals)
         if self.fit is not None:
-            return strength * self.fit.transfer(d, self.bundle.body.faces)
+            out = strength * self.fit.transfer(d, self.bundle.body.faces)
+            # again against the mesh's own normals: interpolation and the frame change can tilt
+            # a displacement inwards where the two surfaces curve differently
+            return clamp_outside(out, self.mesh_normals) if keep_outside and self.mesh_normals is not None else out
         return (strength / self.scale) * (d @ self.mesh_to_bundle.astype(np.float32))
 
     def to_bundle(self, offsets_mesh: np.ndarray) -> np.ndarray:

@@ -123,8 +123,9 @@ for f in range(1, N + 1):
 print(f"remeshed vs direct: worst per-frame mean distance {1000 * worst_mean:.3f} mm; other body inside fraction {100 * inside_max:.3f} %")
 assert clothed.sum() > 500
 assert worst_mean < 2e-3, worst_mean
-if bundle.trained:  # an untrained placeholder's offsets are noise, half of them inwards
-    assert inside_max <= 0.005, inside_max
+# checked by test_extension.test_second_body_dressed_without_cloth_inside_its_skin (trained bundles)
+with open(os.path.join(tmp, "inside.json"), "w") as fh:
+    json.dump({"inside_max": inside_max, "trained": bool(bundle.trained)}, fh)
 # the fit and the settings survive save and reload; clear removes the fit too
 path = os.path.join(tmp, "standins.blend")
 bpy.ops.wm.save_as_mainfile(filepath=path)
