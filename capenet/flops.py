@@ -9,37 +9,54 @@ from __future__ import annotations
 import numpy as np
 
 
-def _fixed_batch(model, batch: int):
+ELEMENTWISE = {"Add", "Sub", "Mul", "Div", "Relu", "LeakyRelu", "Sqrt", "Reciprocal", "Pow", "Neg", "Exp", "Tanh",
+               "Sigmoid", "ReduceMean", "ReduceSum", "InstanceNormalization", "Max", "Min", "Clip", "Where"}
+
+
+def _measured_shapes(model, batch: int) -> dict:
+    """Every tensor's shape, from one onnxruntime run on zeros at ``batch`` (static shape
+    inference loses the vertex count after the vertex-major reshapes, and counting those
+    dimensions as the batch undercounts the work)."""
     import onnx
+    import onnxruntime as ort
 
     m = onnx.ModelProto()
     m.CopyFrom(model)
-    for vi in list(m.graph.input) + list(m.graph.output):
-        for d in vi.type.tensor_type.shape.dim:
-            if d.dim_param:
-                d.dim_value = batch
-    return m
-
-
-ELEMENTWISE = {"Add", "Sub", "Mul", "Div", "Relu", "LeakyRelu", "Sqrt", "Reciprocal", "Pow", "Neg", "Exp", "Tanh",
-               "Sigmoid", "ReduceMean", "ReduceSum", "InstanceNormalization", "Max", "Min", "Clip", "Where"}
+    have = {o.name for o in m.graph.output}
+    inits = {i.name for i in m.graph.initializer}
+    names = []
+    for node in m.graph.node:
+        if node.op_type in ("MatMul", "Gemm") or node.op_type in ELEMENTWISE:
+            for t in list(node.input) + list(node.output):
+                if t and t not in inits and t not in have and t not in names:
+                    names.append(t)
+    for t in names:
+        m.graph.output.append(onnx.helper.ValueInfoProto(name=t))
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    sess = ort.InferenceSession(m.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    feeds = {}
+    for i in sess.get_inputs():
+        shape = [d if isinstance(d, int) else batch for d in i.shape]
+        feeds[i.name] = np.zeros(shape, np.float32)
+    outs = [o.name for o in sess.get_outputs()]
+    return {n: list(v.shape) for n, v in zip(outs, sess.run(outs, feeds))}
 
 
 def count_flops(path: str, batch: int = 1) -> dict:
     """{"gemm_flops", "other_flops", "by_op": {op: flops}} per forward pass at ``batch``."""
     import onnx
-    from onnx import shape_inference
 
-    model = shape_inference.infer_shapes(_fixed_batch(onnx.load(path), batch), data_prop=True)
+    model = onnx.load(path)
     g = model.graph
-    shapes = {}
-    for vi in list(g.value_info) + list(g.input) + list(g.output):
-        # the batch is the only free dimension; shape inference sometimes loses its name
-        # after a Reshape ('unk__N'), so every symbolic dimension counts as the batch
-        dims = [d.dim_value if d.HasField("dim_value") else batch for d in vi.type.tensor_type.shape.dim]
-        shapes[vi.name] = dims
+    shapes = _measured_shapes(model, batch)
     for init in g.initializer:
         shapes[init.name] = list(init.dims)
+    for n in g.node:  # Constant nodes feeding products
+        if n.op_type == "Constant":
+            for at in n.attribute:
+                if at.name == "value":
+                    shapes[n.output[0]] = list(at.t.dims)
     by_op: dict[str, float] = {}
     gemm = other = 0.0
     for node in g.node:
