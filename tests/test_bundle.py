@@ -157,3 +157,27 @@ def test_manifest_is_enough_to_run_the_decoder():
     assert off.shape == (1, m["vertex_count"], 3)
     body = Body.load(os.path.join(BUNDLE, m["body"]))
     assert body.topology_hash == m["topology_hash"]
+
+
+def test_flop_count_keeps_the_vertex_count_through_reshapes(tmp_path):
+    """A per-vertex linear on vertex-major (V, B, C) features exported with a dynamic batch:
+    2·V·B·C_in·C_out, not the batch-only count static shape inference gave."""
+    import torch
+
+    from capenet.flops import count_flops
+    from capenet.nn.graph import VertexLinear
+
+    class Net(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin = VertexLinear(8, 16)
+
+        def forward(self, z):  # z: (B, 8) → tiled over 500 vertices → (B, 500, 16)
+            x = z[None].expand(500, -1, -1)
+            return self.lin(x).transpose(0, 1)
+
+    path = str(tmp_path / "lin.onnx")
+    torch.onnx.export(Net(), (torch.zeros(2, 8),), path, input_names=["z"], output_names=["y"],
+                      dynamic_axes={"z": {0: "B"}, "y": {0: "B"}}, dynamo=False)
+    r = count_flops(path, batch=3)
+    assert r["gemm_flops"] == 2 * 500 * 3 * 8 * 16
