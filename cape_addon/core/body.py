@@ -20,6 +20,7 @@ identity). :func:`smpl_pose_to_rotmats` expresses them in the body frame, where
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 from dataclasses import dataclass
@@ -70,6 +71,13 @@ class Body:
     @property
     def n_vertices(self) -> int:
         return int(self.vertices.shape[0])
+
+    @functools.cached_property
+    def normals(self) -> np.ndarray:
+        """(V, 3) float32 unit vertex normals of the rest vertices (area-weighted; computed once)."""
+        from .geometry import vertex_normals
+
+        return vertex_normals(self.vertices, self.faces).astype(np.float32)
 
     @property
     def topology_hash(self) -> str:

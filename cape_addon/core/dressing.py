@@ -107,7 +107,6 @@ class Dresser:
         bj = {n: body.joints[i] for i, n in enumerate(body.joint_names)}
         self.rest_offsets = rest_offsets(bj, rig, chain)
         self.decoder = Decoder(bundle, threads=threads)
-        self.body_normals = vertex_normals(body.vertices, body.faces).astype(np.float32)
         self.mesh_normals = (vertex_normals(rest_vertices, np.asarray(triangles)).astype(np.float32)
                              if fit is not None and triangles is not None else None)
 
@@ -131,7 +130,7 @@ class Dresser:
         """
         d = self.decoder.decode(z, features, outfit_one_hot, progress=progress)  # bundle frame, metres
         if keep_outside:
-            d = clamp_outside(d, self.body_normals)
+            d = clamp_outside(d, self.bundle.body.normals)
         if self.fit is not None:
             out = strength * self.fit.transfer(d, self.bundle.body.faces)
             # again against the mesh's own normals: interpolation and the frame change can tilt

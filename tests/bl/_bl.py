@@ -86,6 +86,18 @@ def evaluated_world(obj) -> np.ndarray:
     return addon("blender.scene").evaluated_world(obj)
 
 
+def evaluated_world_bare(obj) -> np.ndarray:
+    """The evaluated world coordinates with every shape key but the Basis muted (then unmuted)."""
+    keys = obj.data.shape_keys.key_blocks[1:]
+    for kb in keys:
+        kb.mute = True
+    try:
+        return evaluated_world(obj)
+    finally:
+        for kb in keys:
+            kb.mute = False
+
+
 def _h(a) -> str:
     return hashlib.sha1(np.ascontiguousarray(a).tobytes()).hexdigest()
 

@@ -110,11 +110,7 @@ for f in range(1, N + 1):
     worst_mean = max(worst_mean, float(dist.mean()))
     # the other body: clothed vertices must not go inside its own skin
     dressedB = _bl.evaluated_world(objB)
-    for kb in objB.data.shape_keys.key_blocks[1:]:
-        kb.mute = True
-    bareB = _bl.evaluated_world(objB)
-    for kb in objB.data.shape_keys.key_blocks[1:]:
-        kb.mute = False
+    bareB = _bl.evaluated_world_bare(objB)
     nB = geometry.vertex_normals(bareB, facesB)
     offB = dressedB - bareB
     clothedB = np.linalg.norm(offB, axis=1) > 1e-3

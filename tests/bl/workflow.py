@@ -121,11 +121,7 @@ for f in range(0, 27):
 # the clothed mesh is posed by the armature: dressed - undressed evaluated mesh differs
 scn.frame_set(12)
 dressed = _bl.evaluated_world(obj)
-for kb in obj.data.shape_keys.key_blocks[1:]:
-    kb.mute = True
-undressed = _bl.evaluated_world(obj)
-for kb in obj.data.shape_keys.key_blocks[1:]:
-    kb.mute = False
+undressed = _bl.evaluated_world_bare(obj)
 assert np.abs(dressed - undressed).max() > 1e-3
 
 # ---- Alembic: export, re-import, compare every vertex on every frame
