@@ -206,9 +206,9 @@ def write_doc(r: dict, path: str, frames: int) -> None:
     ax[0].set_ylabel("frames / s")
     ax[0].set_yscale("log")
     ax[0].set_title(f"decoder throughput ({r['threads']} threads, {r['bundle']})")
-    parts = ["bake_pose_s", "bake_decode_s", "bake_write_s", "bake_export_s", "bake_other_s"]
+    parts = ["bake_pose_s", "bake_decode_s", "bake_keep_outside_s", "bake_write_s", "bake_export_s", "bake_other_s"]
     left = 0.0
-    for p_, c in zip(parts, ["#c84", "#4a7", "#47a", "#a4a", "#aaa"]):
+    for p_, c in zip(parts, ["#c84", "#4a7", "#7c4", "#47a", "#a4a", "#aaa"]):
         ax[1].barh([0], [r[p_]], left=left, color=c, label=p_.replace("bake_", "").replace("_s", ""))
         left += r[p_]
     ax[1].barh([1], [r["cloth_s_per_frame"] * frames], color="#888", label="cloth simulation (same frames)")
@@ -234,7 +234,7 @@ def write_doc(r: dict, path: str, frames: int) -> None:
          f"{r['int8_nodes']} layers quantised; max vertex deviation {r['int8_max_dev_mm']:.2f} mm; "
          f"{'used' if r['int8_worth_it'] else 'not used (not faster, or too far from float32)'}; ISA {', '.join(r['int8_isa']) or 'none'}"),
         ("Live preview: frame_set → updated key (median of 100)", f"{r['live_update_ms']:.1f} ms", f"p90 {r['live_update_p90_ms']:.1f} ms; handler {r['live_handler_ms']:.1f} ms"),
-        (f"Bake {frames} frames + Alembic", f"{r[f'bake{frames}_s']:.1f} s", f"pose {r['bake_pose_s']:.1f}, decode {r['bake_decode_s']:.1f}, keys {r['bake_write_s']:.1f}, export {r['bake_export_s']:.1f} s"),
+        (f"Bake {frames} frames + Alembic", f"{r[f'bake{frames}_s']:.1f} s", f"pose {r['bake_pose_s']:.1f}, decode {r['bake_decode_s']:.1f}, keep outside {r['bake_keep_outside_s']:.1f}, keys {r['bake_write_s']:.1f}, export {r['bake_export_s']:.1f} s"),
         ("Bake: share of time decoding", f"{100 * r['bake_decode_fraction']:.0f} %", ""),
         ("Bake: peak memory", f"{r[f'bake{frames}_peak_mb']:.0f} MB", "max RSS of the Blender process"),
         ("Blender cloth, T-shirt on the same body and motion", f"{r['cloth_s_per_frame']:.2f} s/frame", f"{r['cloth_vertices']} vertices, quality {r['cloth_quality']}"),

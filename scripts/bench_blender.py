@@ -90,7 +90,7 @@ def bench_bake(bpy, frames: int) -> dict:
     total = t_bake + t_abc
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return {f"bake{frames}_s": total, "bake_pose_s": timings["pose"], "bake_decode_s": timings["decode"],
-            "bake_write_s": timings["write"], "bake_export_s": t_abc,
+            "bake_keep_outside_s": timings["keep_outside"], "bake_write_s": timings["write"], "bake_export_s": t_abc,
             "bake_other_s": total - sum(timings.values()) - t_abc, f"bake{frames}_peak_mb": peak_mb,
             "bake_decode_fraction": timings["decode"] / total, "abc_mb": os.path.getsize(path) / 1e6,
             "bundle": bundle.name}
@@ -110,11 +110,7 @@ def bench_cloth(bpy, frames: int) -> dict:
     idx = np.unique(faces)
     remap = -np.ones(len(V), int)
     remap[idx] = np.arange(len(idx))
-    n = np.zeros_like(V)
-    fn = np.cross(V[Fc[:, 1]] - V[Fc[:, 0]], V[Fc[:, 2]] - V[Fc[:, 0]])
-    for k in range(3):
-        np.add.at(n, Fc[:, k], fn)
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    n = body.normals
     sv = V[idx] + 0.015 * n[idx]
     me = bpy.data.meshes.new("shirt")
     me.from_pydata(sv.tolist(), [], remap[faces].tolist())

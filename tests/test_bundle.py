@@ -24,6 +24,9 @@ def exported(tmp_path_factory, body, body_hier):
 
     torch.manual_seed(3)
     cfg = load_config(os.path.join(ROOT, "configs", "default.toml"))
+    # untrained, the shipped output scale (0.01) gives sub-mm offsets; 0.5 keeps a scale other
+    # than 1 in the exported graph and offsets of clothing size
+    cfg.network.dec_output_scale = 0.5
     model = untrained_model(body_hier, cfg.network)
     out = str(tmp_path_factory.mktemp("export") / "bundle")
     write_bundle(model, body, out, "test", trained=False, provenance={"data": "none"}, metrics={})

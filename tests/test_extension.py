@@ -150,10 +150,9 @@ def test_other_topologies_through_the_fit_and_pose_files(blender_env, standins):
     assert "fitting the bundle's body to smplx stand-in" in p.stdout and abc.is_file()
 
 
-@pytest.mark.xfail(strict=True, reason="issue 6's ≤0.5 % is not met by the shipped one-epoch model: its samples are "
-                   "ragged, and Keep Outside Body works in the rest pose, so after skinning 4.7 % of the second body's "
-                   "clothed vertices are >1 mm inside (docs/evaluation.md). Remove this mark when a model passes.")
 def test_second_body_dressed_without_cloth_inside_its_skin(standins):
+    """Issue 6: ≤ 0.5 % of the second body's clothed vertices > 1 mm inside its posed skin, every
+    baked frame (Keep Outside in the posed frame, through Blender's own Armature modifier)."""
     f = standins / "inside.json"
     if not f.is_file():
         pytest.skip("needs test_other_topologies_through_the_fit_and_pose_files first")

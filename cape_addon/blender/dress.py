@@ -111,10 +111,47 @@ def make_dresser(obj, allow_fit: bool = False) -> tuple[Dresser, object]:
             fit = fitting.fit_mesh(obj, bundle, mapping)
     tails = {b.name: np.array(b.tail_local) for b in arm.data.bones}
     d = Dresser(bundle, scene.rest_coords(obj), scene.triangles(obj.data), mapping, scene.bone_rest(arm),
-                scene.arm_to_mesh(obj, arm), threads=state.threads(), fit=fit, bone_tails=tails)
+                scene.arm_to_mesh(obj, arm), threads=state.threads(), fit=fit, bone_tails=tails,
+                skin=scene.skin_weights(obj, arm))
     if detected:
         set_bone_map(obj.cape, mapping, joints)
+    _DRESSERS[obj.as_pointer()] = (_dresser_signature(obj, arm, bundle), d)
     return d, arm
+
+
+#: object pointer → (signature, Dresser) of the last Dresser built for it (the live preview reuses
+#: it on every frame change; reading the vertex-group weights alone takes tens of ms)
+_DRESSERS: dict[int, tuple] = {}
+
+
+def _dresser_signature(obj, arm, bundle) -> tuple:
+    """Everything a Dresser is built from, cheaply: the bundle, settings, armature rest pose,
+    transforms, rest coordinates and topology sizes, vertex-group names, fit (not the weight
+    values: after repainting weights, Dress again)."""
+    me = obj.data
+    rest = np.ascontiguousarray(scene.rest_coords(obj))
+    bones = np.stack([np.array(b.matrix_local) for b in arm.data.bones]) if len(arm.data.bones) else np.zeros(0)
+    mod = scene.armature_modifier(obj)
+    return (id(bundle), arm.as_pointer(), me.as_pointer(), len(me.vertices), len(me.polygons), len(me.loops),
+            hash(rest.tobytes()), hash(bones.tobytes()), scene.arm_to_mesh(obj, arm).tobytes(),
+            tuple(b.name for b in arm.data.bones), tuple(b.use_deform for b in arm.data.bones),
+            tuple(g.name for g in obj.vertex_groups), obj.cape.bone_map, obj.cape.fit_info, state.threads(),
+            (mod.use_vertex_groups, mod.use_bone_envelopes, mod.use_deform_preserve_volume, mod.use_multi_modifier,
+             mod.vertex_group) if mod else None)
+
+
+def cached_dresser(obj) -> tuple[Dresser, object]:
+    """:func:`make_dresser`, reusing the last one built for ``obj`` while its signature holds."""
+    arm = scene.armature_of(obj)
+    bundle = state.bundle_for(obj)
+    hit = _DRESSERS.get(obj.as_pointer())
+    if hit is not None and hit[0] == _dresser_signature(obj, arm, bundle):
+        return hit[1], arm
+    return make_dresser(obj)
+
+
+def forget_dressers() -> None:
+    _DRESSERS.clear()
 
 
 def outfit_vector(obj, bundle) -> np.ndarray:
@@ -125,19 +162,19 @@ def outfit_vector(obj, bundle) -> np.ndarray:
 
 
 def decode_frames(obj, dresser, posed: np.ndarray, progress=None) -> np.ndarray:
-    """(B, J, 4, 4) posed bone matrices → (B, V, 3) absolute shape-key coordinates."""
+    """(B, len(dresser.pose_bones), 4, 4) posed bone matrices → (B, V, 3) absolute shape-key
+    coordinates."""
     s = obj.cape
     bundle = dresser.bundle
     feats = dresser.pose_features(posed)
     off = dresser.offsets(z_vector(s, bundle.latent_size), outfit_vector(obj, bundle), feats, s.strength, progress,
-                          keep_outside=s.keep_outside)
+                          keep_outside=s.keep_outside, posed=posed)
     return dresser.rest_vertices.astype(np.float32)[None] + off
 
 
 def current_pose(dresser, arm, depsgraph=None) -> np.ndarray:
     dg = depsgraph or bpy.context.evaluated_depsgraph_get()
-    names = [dresser.bone_map[j] for j in dresser.joints]
-    return scene.posed_bones(arm.evaluated_get(dg), names)[None]
+    return scene.posed_bones(arm.evaluated_get(dg), dresser.pose_bones)[None]
 
 
 # ------------------------------------------------------------------ preview
@@ -167,7 +204,7 @@ def refresh_preview(obj, depsgraph=None) -> None:
     if not has_preview(obj):
         return
     try:
-        d, arm = make_dresser(obj)
+        d, arm = cached_dresser(obj)
         coords = decode_frames(obj, d, current_pose(d, arm, depsgraph))
         scene.write_key(obj, scene.PREVIEW_KEY, coords)
         obj.cape.status = ""
@@ -248,7 +285,8 @@ class BakeJob:
     leaves the object and the current frame exactly as they were.
 
     Phases: ``pose`` (frame by frame: set the frame, read the mapped bones), ``decode``
-    (batched), ``write`` (shape keys and keyframes, at once). ``timings`` holds seconds per phase.
+    (batched), ``write`` (shape keys and keyframes, at once). ``timings`` holds seconds per phase
+    (``keep_outside``, the posed-frame Keep Outside done during ``decode``, counted apart).
     """
 
     def __init__(self, context, obj, start: int, end: int):
@@ -257,13 +295,13 @@ class BakeJob:
         self.frames = frame_range(start, end)
         self.dresser, self.arm = make_dresser(obj)
         outfit_vector(obj, self.dresser.bundle)  # fail now, not after posing every frame
-        self.names = [self.dresser.bone_map[j] for j in self.dresser.joints]
+        self.names = self.dresser.pose_bones
         self.frame0 = (self.scene.frame_current, self.scene.frame_subframe)
         self.posed = np.empty((len(self.frames), len(self.names), 4, 4))
         self.coords = None
         self.i = 0
         self.phase = "pose"
-        self.timings = {"pose": 0.0, "decode": 0.0, "write": 0.0}
+        self.timings = {"pose": 0.0, "decode": 0.0, "keep_outside": 0.0, "write": 0.0}
         self.done = False
         _SUSPENDED[0] += 1
         self._released = False
@@ -301,13 +339,16 @@ class BakeJob:
                     self.coords = np.empty((len(self.frames), len(self.dresser.rest_vertices), 3), np.float32)
             elif self.phase == "decode":
                 B = self.dresser.decoder.max_batch
+                k0 = self.dresser.timings["keep_outside"]
                 while self.i < len(self.frames):  # at least one batch per step
                     e = min(len(self.frames), self.i + B)
                     self.coords[self.i:e] = decode_frames(self.obj, self.dresser, self.posed[self.i:e])
                     self.i = e
                     if time.perf_counter() - t0 >= budget_s:
                         break
-                self.timings["decode"] += time.perf_counter() - t0
+                k = self.dresser.timings["keep_outside"] - k0  # posed-frame Keep Outside, apart
+                self.timings["keep_outside"] += k
+                self.timings["decode"] += time.perf_counter() - t0 - k
                 if self.i == len(self.frames):
                     self.phase = "write"
             elif self.phase == "write":

@@ -47,14 +47,7 @@ def fit_mesh(obj, bundle, bone_map: dict[str, str]) -> Fit:
     joints = {j: A[:3, :3] @ np.array(arm.data.bones[b].head_local) + A[:3, 3] for j, b in bone_map.items()}
     # skinning weights of the mesh's own vertex groups, per SMPL joint (for the girth ratios)
     order = list(bone_map)
-    W = np.zeros((len(obj.data.vertices), len(order)))
-    groups = {g.name: g.index for g in obj.vertex_groups}
-    col = {groups[bone_map[j]]: k for k, j in enumerate(order) if bone_map[j] in groups}
-    for v in obj.data.vertices:
-        for g in v.groups:
-            k = col.get(g.group)
-            if k is not None:
-                W[v.index, k] = g.weight
+    W = scene.vertex_group_weights(obj, [bone_map[j] for j in order])
     try:
         fit = fit_correspondence(bundle.body, bundle.manifest["topology_hash"], scene.rest_coords(obj), tri, joints,
                                  W if W.any() else None, order)

@@ -75,6 +75,40 @@ def bone_rest(arm) -> dict[str, np.ndarray]:
     return {b.name: np.array(b.matrix_local, dtype=np.float64) for b in arm.data.bones}
 
 
+def vertex_group_weights(obj, names: list[str]) -> np.ndarray:
+    """(V, len(names)) weights of the mesh's vertex groups of those names (0 where a vertex or
+    name has none)."""
+    W = np.zeros((len(obj.data.vertices), len(names)))
+    groups = {g.name: g.index for g in obj.vertex_groups}
+    col = {groups[n]: k for k, n in enumerate(names) if n in groups}
+    for v in obj.data.vertices:
+        for g in v.groups:
+            k = col.get(g.group)
+            if k is not None:
+                W[v.index, k] = g.weight
+    return W
+
+
+def armature_modifier(obj):
+    return next((m for m in obj.modifiers if m.type == "ARMATURE"), None)
+
+
+def skin_weights(obj, arm) -> tuple[list[str], np.ndarray] | None:
+    """(deforming bone names, (V, nb) weights) of the mesh's Armature modifier, or None where the
+    modifier deforms otherwise than plain vertex-group linear blending (envelopes, preserve volume,
+    a multi-modifier, no vertex groups) or no vertex is weighted."""
+    mod = armature_modifier(obj)
+    if (mod is None or not mod.use_vertex_groups or mod.use_bone_envelopes or mod.use_deform_preserve_volume
+            or mod.use_multi_modifier or mod.vertex_group):
+        return None
+    groups = {g.name for g in obj.vertex_groups}
+    names = [b.name for b in arm.data.bones if b.use_deform and b.name in groups]
+    if not names:
+        return None
+    W = vertex_group_weights(obj, names)
+    return (names, W) if W.any() else None
+
+
 def posed_bones(arm_eval, names: list[str]) -> np.ndarray:
     """(J, 4, 4) armature-space pose matrices of the named bones (evaluated armature)."""
     pb = arm_eval.pose.bones

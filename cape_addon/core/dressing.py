@@ -8,6 +8,8 @@ decoder's pose features and brings decoded offsets back into mesh coordinates.
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from .body import topology_hash
@@ -16,6 +18,7 @@ from .bundle import Bundle
 from .pose import bone_deltas, orthonormalize, rest_offsets, similarity_fit, smpl_local_rotations
 from .runtime import Decoder
 from .geometry import vertex_normals
+from .skinning import Skin
 
 #: Longest bake (frames) accepted in one go: 5,000 frames of the default body's offsets are
 #: 3.3 GB of shape keys in a .blend file.
@@ -67,10 +70,14 @@ class Dresser:
             bundle's body (None: the mesh must have the body's topology).
         bone_tails: bone name → (3,) rest tail (armature space), to tell a rig's rest pose
             from the bundle's T-pose where a joint's chain child is not mapped.
+        skin: (bone names (nb), weights (V, nb)): the mesh's vertex-group weights of its
+            deforming bones. With it, Keep Outside works in the posed frame (see
+            :mod:`cape_addon.core.skinning`) and the posed matrices passed around are those of
+            :attr:`pose_bones` (the mapped joints' bones first, then the other skin bones).
     """
 
     def __init__(self, bundle: Bundle, rest_vertices, triangles, bone_map, bone_rest, arm_to_mesh, threads: int = 0,
-                 fit=None, bone_tails: dict | None = None):
+                 fit=None, bone_tails: dict | None = None, skin: tuple | None = None):
         rest_vertices = np.asarray(rest_vertices, dtype=np.float64)
         if not np.isfinite(rest_vertices).all():
             raise DressError("mesh rest coordinates contain NaN or infinity")
@@ -109,11 +116,24 @@ class Dresser:
         self.decoder = Decoder(bundle, threads=threads)
         self.mesh_normals = (vertex_normals(rest_vertices, np.asarray(triangles)).astype(np.float32)
                              if fit is not None and triangles is not None else None)
+        #: bones whose posed matrices :meth:`pose_features` and :meth:`offsets` take, in this order
+        self.pose_bones = [self.bone_map[j] for j in self.joints]
+        self.skin, self.skin_slots = None, None
+        self.timings = {"keep_outside": 0.0}  # seconds spent in the posed-frame Keep Outside, all calls
+        if skin is not None and triangles is not None:
+            names, weights = skin
+            missing = [b for b in names if b not in bone_rest]
+            if missing:
+                raise DressError(f"skin bones the armature lacks: {', '.join(missing)}")
+            self.pose_bones += [b for b in names if b not in self.pose_bones]
+            self.skin_slots = np.array([self.pose_bones.index(b) for b in names])
+            self.skin = Skin(weights, np.stack([bone_rest[b] for b in names]), arm_to_mesh, rest_vertices, triangles)
 
     def pose_features(self, posed: np.ndarray) -> np.ndarray:
-        """(B, len(joints), 4, 4) posed bone matrices (armature space, order of ``self.joints``)
-        → (B, 9·14) decoder pose input."""
-        posed = np.asarray(posed, dtype=np.float64)
+        """(B, len(pose_bones), 4, 4) posed bone matrices (armature space, order of
+        :attr:`pose_bones`; the first ``len(joints)`` are the joints' bones, and those are all
+        that is read) → (B, 9·14) decoder pose input."""
+        posed = np.asarray(posed, dtype=np.float64)[:, :len(self.joints)]
         if not np.isfinite(posed).all():
             raise DressError("armature pose contains NaN or infinity")
         deltas = bone_deltas(self.bone_rest[None], posed)  # (B, J, 3, 3)
@@ -122,11 +142,13 @@ class Dresser:
         return R.reshape(R.shape[0], -1).astype(np.float32)
 
     def offsets(self, z, outfit_one_hot, features, strength: float = 1.0, progress=None,
-                keep_outside: bool = True) -> np.ndarray:
+                keep_outside: bool = True, posed: np.ndarray | None = None) -> np.ndarray:
         """Decode and bring into mesh coordinates: (B, V, 3) float32, mesh data units.
 
-        ``keep_outside``: remove the inward part of every displacement (against the bundle
-        body's rest vertex normal), so that no cloth vertex goes inside the body.
+        ``keep_outside``: remove the inward part of every displacement against the bundle
+        body's rest vertex normal (and, for a fitted mesh, its own), so that no cloth vertex goes
+        inside the rest body; with a skin and ``posed`` ((B, len(pose_bones), 4, 4), the frames'
+        bone matrices), also against the posed skin (:meth:`Skin.keep_outside`).
         """
         d = self.decoder.decode(z, features, outfit_one_hot, progress=progress)  # bundle frame, metres
         if keep_outside:
@@ -135,8 +157,15 @@ class Dresser:
             out = strength * self.fit.transfer(d, self.bundle.body.faces)
             # again against the mesh's own normals: interpolation and the frame change can tilt
             # a displacement inwards where the two surfaces curve differently
-            return clamp_outside(out, self.mesh_normals) if keep_outside and self.mesh_normals is not None else out
-        return (strength / self.scale) * (d @ self.mesh_to_bundle.astype(np.float32))
+            if keep_outside and self.mesh_normals is not None:
+                out = clamp_outside(out, self.mesh_normals)
+        else:
+            out = (strength / self.scale) * (d @ self.mesh_to_bundle.astype(np.float32))
+        if keep_outside and self.skin is not None and posed is not None:
+            t = time.perf_counter()
+            out = self.skin.keep_outside(out, np.asarray(posed)[:, self.skin_slots])
+            self.timings["keep_outside"] += time.perf_counter() - t
+        return out
 
     def to_bundle(self, offsets_mesh: np.ndarray) -> np.ndarray:
         """Mesh-space displacements (B, V, 3) → bundle frame, metres (for the encoder)."""

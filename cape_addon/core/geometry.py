@@ -5,18 +5,48 @@ from __future__ import annotations
 import numpy as np
 
 
+class VertexNormals:
+    """Area-weighted unit vertex normals of one triangle list, for many vertex sets: the
+    corner → vertex grouping is worked out once, each call is a gather and a segmented sum.
+
+    Args:
+        F: (F, 3) triangles.
+        n_vertices: V (vertices in no triangle get a zero normal).
+    """
+
+    def __init__(self, F: np.ndarray, n_vertices: int):
+        self.F = np.asarray(F, dtype=np.int64)
+        corners = self.F.reshape(-1)
+        self.order = np.argsort(corners, kind="stable") // 3  # face of each corner, grouped by vertex
+        counts = np.bincount(corners, minlength=n_vertices)
+        self.used = np.flatnonzero(counts)
+        self.starts = (np.cumsum(counts) - counts)[self.used]
+        self.n_vertices = n_vertices
+
+    def soa(self, P: np.ndarray) -> np.ndarray:
+        """(3, B, V) vertices, component-major → (3, B, V) unit normals, same dtype (the fast
+        layout: every step works on contiguous (B, ·) arrays)."""
+        F = self.F
+        a = P[:, :, F[:, 0]]
+        e1, e2 = P[:, :, F[:, 1]] - a, P[:, :, F[:, 2]] - a
+        fn = np.stack([e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]])
+        n = np.zeros(P.shape[:2] + (self.n_vertices,), P.dtype)
+        n[:, :, self.used] = np.add.reduceat(fn[:, :, self.order], self.starts, axis=2)
+        return n / np.maximum(np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]), 1e-12)
+
+    def __call__(self, V: np.ndarray) -> np.ndarray:
+        """(B?, V, 3) vertices → (B?, V, 3) float64 unit normals."""
+        V = np.asarray(V, dtype=np.float64)
+        F = self.F
+        fn = np.cross(V[..., F[:, 1], :] - V[..., F[:, 0], :], V[..., F[:, 2], :] - V[..., F[:, 0], :])
+        n = np.zeros(V.shape[:-2] + (self.n_vertices, 3))
+        n[..., self.used, :] = np.add.reduceat(fn[..., self.order, :], self.starts, axis=-2)
+        return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+
+
 def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (V, 3) of (B?, V, 3) vertices."""
-    V = np.asarray(V, dtype=np.float64)
-    fn = np.cross(V[..., F[:, 1], :] - V[..., F[:, 0], :], V[..., F[:, 2], :] - V[..., F[:, 0], :])
-    n = np.zeros_like(V)
-    for k in range(3):
-        if V.ndim == 2:
-            np.add.at(n, F[:, k], fn)
-        else:
-            for b in range(V.shape[0]):
-                np.add.at(n[b], F[:, k], fn[b])
-    return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    """Area-weighted unit vertex normals (B?, V, 3) of (B?, V, 3) vertices and (F, 3) triangles."""
+    return VertexNormals(F, np.shape(V)[-2])(V)
 
 
 def closest_point_barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray,

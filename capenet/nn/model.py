@@ -46,6 +46,10 @@ class CapeConfig:
     # inputs ~0.005 and (trained with Adam, whose steps ignore gradient scale) learn no code:
     # every frame encodes to the same mean. 100 feeds it centimetres.
     enc_input_scale: float = 1.0
+    # the decoder's output is multiplied by this last (the same problem at the other end: at 1
+    # its last layers must produce values ~0.005 m, and Adam's fixed-size steps on weights of
+    # that size leave a noise floor of several mm). 0.01 lets it produce centimetres.
+    dec_output_scale: float = 1.0
 
     @property
     def cond_dim(self) -> int:
@@ -206,6 +210,7 @@ class Decoder(nn.Module):
         self.blocks = nn.ModuleList(blocks)
         self.out_conv = ChebConv(graph, 0, c, 3, cfg.K, bias=False)
         self.out_bias = nn.Parameter(torch.zeros(graph.sizes[0], 3))
+        self.output_scale = float(cfg.dec_output_scale)
 
     def forward(self, z: torch.Tensor, pose: torch.Tensor | None = None, outfit: torch.Tensor | None = None) -> torch.Tensor:
         cond = self.cond(pose, outfit) if self.conditioned else None
@@ -214,7 +219,10 @@ class Decoder(nn.Module):
         x = self.conv1x1(x.transpose(0, 1))  # (V_3, B, 512)
         for blk in self.blocks:
             x = blk(x, cond)
-        return (self.out_conv(x) + self.out_bias[:, None, :]).transpose(0, 1)
+        out = self.out_conv(x) + self.out_bias[:, None, :]
+        if self.output_scale != 1.0:
+            out = out * self.output_scale
+        return out.transpose(0, 1)
 
 
 class Discriminator(nn.Module):

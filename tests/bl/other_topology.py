@@ -96,8 +96,10 @@ for key, (obj, arm) in rigs.items():
     _bl.activate(obj)
     assert bpy.ops.cape.bake(frame_start=1, frame_end=N) == {"FINISHED"}
 faces_ref = np.array([p.vertices[:] for p in ref.data.polygons])
-worst_mean, inside_max = 0.0, 0.0
+worst_mean, inside_max, lbs_err = 0.0, 0.0, 0.0
 objB = rigs["smplx"][0]
+dB, _ = dress.cached_dresser(objB)
+assert dB.skin is not None and dB.skin.n_bones == len(names["smplx"])
 facesB = np.array([p.vertices[:] for p in objB.data.polygons])
 for f in range(1, N + 1):
     scn.frame_set(f)
@@ -111,12 +113,18 @@ for f in range(1, N + 1):
     # the other body: clothed vertices must not go inside its own skin
     dressedB = _bl.evaluated_world(objB)
     bareB = _bl.evaluated_world_bare(objB)
+    # Keep Outside's skinning reproduces Blender's Armature modifier on this rig
+    mine = dB.skin.pose(dress.current_pose(dB, rigs["smplx"][1])[:, dB.skin_slots])[0]
+    mine = mine @ np.array(objB.matrix_world)[:3, :3].T + np.array(objB.matrix_world)[:3, 3]
+    lbs_err = max(lbs_err, float(np.abs(mine - bareB).max()))
     nB = geometry.vertex_normals(bareB, facesB)
     offB = dressedB - bareB
     clothedB = np.linalg.norm(offB, axis=1) > 1e-3
     inside = ((offB * nB).sum(1) < -1e-3) & clothedB
     inside_max = max(inside_max, float(inside.sum() / max(clothedB.sum(), 1)))
 print(f"remeshed vs direct: worst per-frame mean distance {1000 * worst_mean:.3f} mm; other body inside fraction {100 * inside_max:.3f} %")
+print(f"skinning vs Blender's Armature modifier: {lbs_err:.2e}")
+assert lbs_err < 1e-5, lbs_err
 assert clothed.sum() > 500
 assert worst_mean < 2e-3, worst_mean
 # checked by test_extension.test_second_body_dressed_without_cloth_inside_its_skin (trained bundles)

@@ -99,9 +99,22 @@ P, _ = motion.demo_motion(24, fps=24)
 R = bundle.body.smpl_pose_to_rotmats(P[9])  # frame 10 = pose index 9
 feats = body_mod.pose_features(R)
 want = runtime.Decoder(bundle).decode(runtime.sample_z(1, bundle.latent_size), feats, runtime.outfit_one_hot(bundle, "shortlong"))
-want = _bl.addon("core.dressing").clamp_outside(want, geometry.vertex_normals(bundle.body.vertices, bundle.body.faces))[0]
-err = np.abs(want - L10).max()
+obj.cape.keep_outside = False  # the network's own output: exactly the decode of that pose
+err = np.abs(want[0] - _bl.offsets(obj, "CAPE_preview")).max()
 assert err < 2e-5, f"live preview differs from decoding the SMPL pose directly by {err}"
+obj.cape.keep_outside = True
+np.testing.assert_array_equal(_bl.offsets(obj, "CAPE_preview"), L10)
+# Keep Outside: the rest-pose step, then the posed-frame step, which moves only a few vertices ...
+rest_kept = _bl.addon("core.dressing").clamp_outside(want, bundle.body.normals)[0]
+moved = np.linalg.norm(L10 - rest_kept, axis=1) > 1e-6
+assert 0 < moved.mean() < 0.05, moved.mean()
+# ... and leaves no clothed vertex behind the posed skin (Blender's own Armature modifier result)
+bare = _bl.evaluated_world_bare(obj)
+off = _bl.evaluated_world(obj) - bare
+n_posed = geometry.vertex_normals(bare, np.array([p.vertices[:] for p in obj.data.polygons]))
+clothed = np.linalg.norm(off, axis=1) > 1e-3
+inside = ((off * n_posed).sum(1) < -1e-4) & clothed
+assert inside.sum() == 0 and clothed.sum() > 1000, (inside.sum(), clothed.sum())
 scn.frame_set(5)
 np.testing.assert_allclose(_bl.offsets(obj, "CAPE_preview"), A, atol=1e-6)
 
