@@ -93,7 +93,10 @@ def render(meshes, out, colors=None, labels=None, size=(1600, 800), view="front"
     W, H = size
     cam_data = bpy.data.cameras.new("cam")
     cam_data.type = "ORTHO"
-    cam_data.ortho_scale = float(max(ext[0], ext[2] * W / H) * 1.08)
+    # ortho_scale spans the larger image side (sensor fit AUTO): on a portrait image it is the
+    # height, so the width-based scale must grow by H / W there or the top row is cut off
+    portrait = max(1.0, H / W)
+    cam_data.ortho_scale = float(max(ext[0], ext[2] * W / H) * 1.08 * portrait)
     cam = bpy.data.objects.new("cam", cam_data)
     scene.collection.objects.link(cam)
     dirs = {"front": (0.0, -1.0, 0.0), "side": (1.0, 0.0, 0.0), "three-quarter": (0.7, -0.7, 0.15)}
@@ -101,7 +104,7 @@ def render(meshes, out, colors=None, labels=None, size=(1600, 800), view="front"
     cam.location = Vector(center.tolist()) + dv * 10.0
     cam.rotation_euler = (-dv).to_track_quat("-Z", "Y").to_euler()
     if view == "side":
-        cam_data.ortho_scale = float(max(ext[1] + 0.3, ext[2] * W / H) * 1.08)
+        cam_data.ortho_scale = float(max(ext[1] + 0.3, ext[2] * W / H) * 1.08 * portrait)
     scene.camera = cam
     scene.render.engine = "BLENDER_WORKBENCH"
     scene.display.shading.light = "STUDIO"
