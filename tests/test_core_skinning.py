@@ -104,3 +104,35 @@ def test_dresser_with_a_skin_keeps_decoded_cloth_outside_the_posed_body(bundle, 
     assert frac == 0.0 and frac_plain >= frac
     np.testing.assert_allclose(d.offsets(z, c, feats, keep_outside=False, posed=P),
                                d.offsets(z, c, feats, keep_outside=False), atol=0)
+
+
+def test_vertex_normals_by_padded_table_and_by_segmented_sum_match_a_plain_loop(bundle):
+    """VertexNormals.soa sums each vertex's face normals through a padded (valence, V) table on
+    ordinary meshes and by a segmented sum where one vertex has many faces; both must give the
+    area-weighted normals of a plain per-face loop."""
+    from cape_addon.core.geometry import VertexNormals
+
+    def loop_normals(V, F):
+        n = np.zeros_like(V)
+        for a, b, c in F:
+            fn = np.cross(V[b] - V[a], V[c] - V[a])
+            n[a] += fn
+            n[b] += fn
+            n[c] += fn
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+    rng = np.random.default_rng(5)
+    body = bundle.body
+    F = body.faces[:3000]
+    V = body.vertices + rng.normal(0, 0.002, body.vertices.shape)
+    fan_V = np.concatenate([[[0.0, 0.0, 0.0]], rng.normal(0, 1, (40, 3)) * [1, 1, 0.1]])
+    fan_F = np.array([[0, 1 + i, 1 + (i + 1) % 40] for i in range(40)])  # vertex 0 in 40 faces
+    for verts, faces, padded in ((V, F, True), (fan_V, fan_F, False)):
+        vn = VertexNormals(faces, len(verts))
+        assert (vn.table is not None) == padded
+        got = vn.soa(np.stack([verts.T, verts.T + 0.01], axis=1))  # (3, 2, V)
+        want = loop_normals(verts, faces)
+        used = np.unique(faces)
+        np.testing.assert_allclose(got[:, 0, used].T, want[used], atol=1e-9)
+        np.testing.assert_allclose(got[:, 1, used].T, want[used], atol=1e-9)  # translation-invariant
+        assert np.abs(got[:, :, np.setdiff1d(np.arange(len(verts)), used)]).max(initial=0) == 0

@@ -22,6 +22,17 @@ class VertexNormals:
         self.used = np.flatnonzero(counts)
         self.starts = (np.cumsum(counts) - counts)[self.used]
         self.n_vertices = n_vertices
+        # for soa(): each vertex's faces as a padded (valence, V) table (index len(F) = a zero
+        # face), so the sum is `valence` contiguous gathers instead of a segmented reduction
+        # (2× faster on the open body, valence ≤ 8); meshes with a high-valence vertex keep the
+        # segmented sum rather than a mostly empty table
+        k = int(counts.max(initial=0))
+        self.table = None
+        if 0 < k <= 16:
+            slot = np.arange(len(corners)) - np.repeat(np.cumsum(counts) - counts, counts)
+            table = np.full((k, n_vertices), len(self.F), np.int64)
+            table[slot, np.repeat(np.arange(n_vertices), counts)] = self.order
+            self.table = table
 
     def soa(self, P: np.ndarray) -> np.ndarray:
         """(3, B, V) vertices, component-major → (3, B, V) unit normals, same dtype (the fast
@@ -30,8 +41,14 @@ class VertexNormals:
         a = P[:, :, F[:, 0]]
         e1, e2 = P[:, :, F[:, 1]] - a, P[:, :, F[:, 2]] - a
         fn = np.stack([e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]])
-        n = np.zeros(P.shape[:2] + (self.n_vertices,), P.dtype)
-        n[:, :, self.used] = np.add.reduceat(fn[:, :, self.order], self.starts, axis=2)
+        if self.table is not None:
+            fn = np.concatenate([fn, np.zeros(fn.shape[:2] + (1,), fn.dtype)], axis=2)
+            n = fn[:, :, self.table[0]]
+            for row in self.table[1:]:
+                n += fn[:, :, row]
+        else:
+            n = np.zeros(P.shape[:2] + (self.n_vertices,), P.dtype)
+            n[:, :, self.used] = np.add.reduceat(fn[:, :, self.order], self.starts, axis=2)
         return n / np.maximum(np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]), 1e-12)
 
     def __call__(self, V: np.ndarray) -> np.ndarray:
