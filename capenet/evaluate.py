@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from cape_addon.core.body import CONDITION_JOINTS, Body
+from cape_addon.core.body import Body, pose_features
 from cape_addon.core.bundle import load_bundle, write_manifest
 from cape_addon.core.geometry import vertex_normals
 from cape_addon.core.runtime import Decoder, encode, sample_z
@@ -38,8 +38,8 @@ BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 
 
 def _pose126(rot: np.ndarray) -> np.ndarray:
-    r = np.asarray(rot, np.float32).reshape(len(rot), 24, 9)
-    return np.ascontiguousarray(r[:, list(CONDITION_JOINTS)].reshape(len(rot), -1))
+    """(N, 216) packed local rotations → (N, 126) float32 decoder pose condition."""
+    return pose_features(np.asarray(rot).reshape(len(rot), 24, 3, 3))
 
 
 def _stats(err_mm: np.ndarray) -> dict:

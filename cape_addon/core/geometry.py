@@ -20,7 +20,8 @@ class VertexNormals:
         self.order = np.argsort(corners, kind="stable") // 3  # face of each corner, grouped by vertex
         counts = np.bincount(corners, minlength=n_vertices)
         self.used = np.flatnonzero(counts)
-        self.starts = (np.cumsum(counts) - counts)[self.used]
+        first = np.cumsum(counts) - counts  # each vertex's first corner in `order`
+        self.starts = first[self.used]
         self.n_vertices = n_vertices
         # for soa(): each vertex's faces as a padded (valence, V) table (index len(F) = a zero
         # face), so the sum is `valence` contiguous gathers instead of a segmented reduction
@@ -29,7 +30,7 @@ class VertexNormals:
         k = int(counts.max(initial=0))
         self.table = None
         if 0 < k <= 16:
-            slot = np.arange(len(corners)) - np.repeat(np.cumsum(counts) - counts, counts)
+            slot = np.arange(len(corners)) - np.repeat(first, counts)  # corner's place among its vertex's
             table = np.full((k, n_vertices), len(self.F), np.int64)
             table[slot, np.repeat(np.arange(n_vertices), counts)] = self.order
             self.table = table
