@@ -26,6 +26,11 @@ class OptimConfig:
     grad_clip: float = 0.0  # 0: off
     final_epochs: float = 0.0  # the last this many (fractional) epochs run at final_lr (0: none, the paper's schedule)
     final_lr: float = 0.0
+    # probability that, for one example, the encoder sees another random frame of the same
+    # sequence (the same garment instance in another pose) than the frame the decoder must
+    # reconstruct from its own pose; 0: always the same frame (the paper). Above 0 the code can
+    # only carry what stays fixed along a sequence, so the pose condition must explain the rest.
+    encode_other_frame: float = 0.0
 
     def lr_at(self, epoch: float) -> float:
         """Generator learning rate at a (fractional) epoch: linear warm-up from ``lr`` by

@@ -50,10 +50,36 @@ class Split:
     def __len__(self):
         return len(self.pose)
 
-    def batch(self, idx, device):
+    def batch(self, idx, device, other=None):
+        """Frames ``idx`` (sorted) as (disp, pose, outfit); with ``other`` = (p, rng), a fourth
+        tensor: for each frame, with probability p another random frame of its sequence
+        (:meth:`same_sequence`), else the frame itself: what the encoder sees."""
         idx = np.sort(np.asarray(idx))
-        return (torch.from_numpy(np.ascontiguousarray(self.disp[idx], dtype=np.float32)).to(device),
-                torch.from_numpy(self.pose[idx]).to(device), torch.from_numpy(self.outfit[idx]).to(device))
+        out = (torch.from_numpy(np.ascontiguousarray(self.disp[idx], dtype=np.float32)).to(device),
+               torch.from_numpy(self.pose[idx]).to(device), torch.from_numpy(self.outfit[idx]).to(device))
+        if other is None:
+            return out
+        p, rng = other
+        enc = np.where(rng.random(len(idx)) < p, self.same_sequence(idx, rng), idx)
+        x_enc = np.asarray(self.disp[np.sort(enc)], dtype=np.float32)[np.argsort(np.argsort(enc))]
+        return out + (torch.from_numpy(np.ascontiguousarray(x_enc)).to(device),)
+
+    def same_sequence(self, idx, rng) -> np.ndarray:
+        """For each frame in ``idx``, a uniformly random other frame of the same sequence (the
+        frame itself where its sequence has one frame)."""
+        if not hasattr(self, "_by_seq"):
+            order = np.argsort(self.seq, kind="stable")  # frames grouped by sequence
+            _, start, count = np.unique(self.seq[order], return_index=True, return_counts=True)
+            group = np.repeat(np.arange(len(start)), count)  # sequence of each sorted position
+            pos = np.empty(len(order), np.int64)
+            pos[order] = np.arange(len(order))  # each frame's sorted position
+            self._by_seq = (order, start[group[pos]], count[group[pos]], pos)
+        order, first, count, pos = self._by_seq
+        idx = np.asarray(idx)
+        n = count[idx]
+        k = rng.integers(0, np.maximum(n - 1, 1))
+        k = k + (k >= pos[idx] - first[idx])  # skip the frame itself
+        return np.where(n > 1, order[first[idx] + np.minimum(k, n - 1)], idx)
 
 
 def dataset_body(folder: str) -> Body:
@@ -268,7 +294,10 @@ def train(args) -> dict:
                 g["lr"] = lr
             for g in (opt_d.param_groups if opt_d else []):
                 g["lr"] = lr * o.d_lr_scale
-            batch = train_split.batch(perm[step * B:(step + 1) * B], device)
+            other = None
+            if o.encode_other_frame > 0 and args.model == "cape":
+                other = (o.encode_other_frame, np.random.default_rng([o.seed, rank, epoch, step]))
+            batch = train_split.batch(perm[step * B:(step + 1) * B], device, other)
             try:
                 parts = train_step(gen_ddp, disc, batch, opt_g, opt_d, edges, w, disc_train=disc_ddp, grad_clip=o.grad_clip)
             except FloatingPointError as exc:

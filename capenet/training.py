@@ -7,10 +7,14 @@ import torch
 from .losses import LossWeights, edge_loss, gan_loss, kl_divergence, recon_l1
 
 
-def generator_losses(gen, disc, x, pose, outfit, edges, w: LossWeights):
+def generator_losses(gen, disc, x, pose, outfit, edges, w: LossWeights, x_enc=None):
     """Losses of the generator on a batch; ``gen(x, pose, outfit) -> (recon, mu, logvar)``.
+
+    ``x_enc`` (B, V, 3) metres, optional: what the encoder sees instead of ``x`` (another frame
+    of the same garment instance, see ``OptimConfig.encode_other_frame``); the decoder's output
+    is still compared with ``x``, decoded with ``x``'s pose and outfit.
     Returns (total, dict of floats, reconstruction)."""
-    recon, mu, logvar = gen(x, pose, outfit)
+    recon, mu, logvar = gen(x if x_enc is None else x_enc, pose, outfit)
     k = w.length_scale
     l_rec = k * recon_l1(recon, x)
     l_edge = k * edge_loss(recon, x, edges)
@@ -31,19 +35,21 @@ def discriminator_loss(disc, x, recon, pose, outfit):
 
 
 def train_step(gen, disc, batch, opt_g, opt_d, edges, w: LossWeights, disc_train=None, grad_clip: float = 0.0) -> dict:
-    """One G step then one D step on ``batch = (x (B,V,3), pose (B,126), outfit (B,n))``.
+    """One G step then one D step on ``batch = (x (B,V,3), pose (B,126), outfit (B,n))``, or
+    ``(x, pose, outfit, x_enc)`` where the encoder sees ``x_enc`` (see :func:`generator_losses`).
 
     ``disc`` is the discriminator used (frozen) in the generator's adversarial term;
     ``disc_train`` the one trained in the D step (its DistributedDataParallel wrapper when
     training on several devices; default ``disc``). ``opt_d=None`` or ``w.gan == 0`` skips D.
     """
-    x, pose, outfit = batch
+    x, pose, outfit = batch[:3]
+    x_enc = batch[3] if len(batch) > 3 else None
     use_gan = disc is not None and opt_d is not None and w.gan > 0
     d_params = list(disc.parameters()) if disc is not None else []
     for p in d_params:
         p.requires_grad_(False)
     try:
-        total, parts, recon = generator_losses(gen, disc if use_gan else None, x, pose, outfit, edges, w)
+        total, parts, recon = generator_losses(gen, disc if use_gan else None, x, pose, outfit, edges, w, x_enc=x_enc)
         if not torch.isfinite(total):
             raise FloatingPointError(f"non-finite generator loss {parts}")
         opt_g.zero_grad(set_to_none=True)

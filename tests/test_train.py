@@ -174,3 +174,73 @@ def test_learning_rate_schedule():
     d = load_config(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", "default.toml")).optim
     assert d.lr_at(0) == pytest.approx(d.lr) and 0 < d.final_epochs <= d.epochs
     assert d.lr_at(d.epochs - d.final_epochs / 2) == pytest.approx(d.final_lr) and d.final_lr < d.lr
+
+
+def test_encode_other_frame_pairs_frames_of_one_sequence(tiny_data, tmp_path, monkeypatch):
+    """With ``encode_other_frame`` the encoder's input is another frame of the same sequence
+    (never a frame of another sequence, never the frame itself where the sequence has more),
+    drawn with the given probability, and aligned with the batch's sorted frames."""
+    import torch
+
+    from capenet.train import Split
+
+    data, _ = tiny_data
+    split = Split(str(data), "train")
+    rng = np.random.default_rng(0)
+    idx = rng.permutation(len(split))[:64]
+    other = split.same_sequence(idx, rng)
+    assert (split.seq[other] == split.seq[idx]).all() and (other != idx).all()
+    assert len(set(other.tolist())) > 40  # spread over the sequence, not one fixed partner
+    x, pose, outfit, x_enc = split.batch(idx, "cpu", other=(1.0, np.random.default_rng(1)))
+    disp = np.asarray(split.disp)
+    rows = np.sort(idx)
+    assert torch.equal(x, torch.from_numpy(disp[rows]))
+    enc = x_enc.numpy()
+    for i, f in enumerate(rows):  # each row encodes some other frame of its own sequence
+        same = np.flatnonzero(split.seq == split.seq[f])
+        hits = [g for g in same if np.array_equal(disp[g], enc[i])]
+        assert hits and f not in hits
+    *_, x_same = split.batch(idx, "cpu", other=(0.0, np.random.default_rng(1)))
+    assert torch.equal(x_same, x)
+    # the training loop hands the pairs to the step when the config asks for them
+    import capenet.train as train_mod
+
+    seen = []
+    real_step = train_mod.train_step
+    monkeypatch.setattr(train_mod, "train_step", lambda gen, disc, batch, *a, **k: seen.append(len(batch)) or real_step(gen, disc, batch, *a, **k))
+    cfg = tmp_path / "other.toml"
+    cfg.write_text(TINY + "encode_other_frame = 0.5\n")
+    run_train(data, cfg, tmp_path / "run", "--max-steps", "3")
+    assert seen == [4, 4, 4]
+
+
+def test_generator_losses_encode_the_given_frame(tiny_data):
+    """``x_enc`` feeds the encoder only: the reconstruction is compared with ``x`` in both cases,
+    and encoding a different frame changes the code and so the loss."""
+    import torch
+
+    from capenet.config import load_config
+    from capenet.losses import mesh_edges
+    from capenet.mesh import build_hierarchy
+    from capenet.nn.model import CAPE
+    from capenet.train import Split, _Gen, dataset_body
+    from capenet.training import generator_losses
+
+    data, cfg_path = tiny_data
+    cfg = load_config(str(cfg_path))
+    body = dataset_body(str(data))
+    torch.manual_seed(0)
+    model = CAPE(build_hierarchy(body.vertices, body.faces), cfg.network).eval()
+    gen = _Gen(model)
+    split = Split(str(data), "train")
+    x, pose, outfit, x_enc = split.batch(np.arange(0, 160, 20), "cpu", other=(1.0, np.random.default_rng(0)))
+    edges = torch.as_tensor(mesh_edges(body.faces))
+    calls = []
+    hook = model.encoder.register_forward_hook(lambda m, inp, out: calls.append(inp[0]))
+    torch.manual_seed(1)
+    _, p_same, _ = generator_losses(gen, None, x, pose, outfit, edges, cfg.loss)
+    torch.manual_seed(1)
+    _, p_other, rec = generator_losses(gen, None, x, pose, outfit, edges, cfg.loss, x_enc=x_enc)
+    hook.remove()
+    assert torch.equal(calls[0], x) and torch.equal(calls[1], x_enc)
+    assert rec.shape == x.shape and p_same["recon"] != p_other["recon"]
