@@ -76,32 +76,75 @@ def quantize_int8(decoder_file: str, out_file: str) -> list[str]:
     return pick
 
 
-def bench_int8(bundle_dir: str, threads: int, seconds: float, fp32_fps: dict) -> dict:
-    """The reduced-precision path: speed at batch 1 and 32, and the largest vertex deviation from
-    the float32 decoder over 32 frames of the demo motion (mm)."""
-    import tempfile
-
+def _reduced_variant(bundle_dir: str, model_file: str, threads: int, seconds: float, fp32_fps: dict) -> dict:
+    """Speed at batch 1 and 32 of a reduced-precision copy of the decoder, and the largest vertex
+    deviation (mm) from the float32 decoder over 32 frames of the demo motion."""
     import onnxruntime as ort
 
     from cape_addon.core.bundle import load_bundle
 
     bundle = load_bundle(bundle_dir)
+    fps = bench_ort(bundle_dir, (1, 32), threads, seconds, model_file=model_file)
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    z, p, o = decoder_inputs(bundle, 32)
+    feeds = {"z": z, "pose": p, "outfit": o}
+    ref = ort.InferenceSession(bundle.file("decoder"), so, providers=["CPUExecutionProvider"]).run(None, feeds)[0]
+    got = ort.InferenceSession(model_file, so, providers=["CPUExecutionProvider"]).run(None, feeds)[0]
+    dev = float(np.linalg.norm(got.astype(np.float32) - ref, axis=-1).max() * 1000) if np.isfinite(got).all() else float("inf")
+    return {"fps_b1": fps[1], "fps_b32": fps[32], "max_dev_mm": dev, "speedup_b32": fps[32] / fp32_fps[32],
+            "worth_it": bool(fps[32] > fp32_fps[32] * 1.05 and dev <= 1.0)}
+
+
+def bf16_kernels() -> dict:
+    """Which of the decoder's arithmetic ops onnxruntime's CPU provider can run in bfloat16
+    (a one-node model per op; True where a session can be created)."""
+    import onnx
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    out = {}
+    for op in ("MatMul", "Gemm", "Add", "Mul"):
+        ins = [helper.make_tensor_value_info(n, TensorProto.BFLOAT16, [4, 4]) for n in "AB"]
+        g = helper.make_graph([helper.make_node(op, ["A", "B"], ["Y"])], op, ins,
+                              [helper.make_tensor_value_info("Y", TensorProto.BFLOAT16, None)])
+        m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+        try:
+            ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"])
+            out[op] = True
+        except Exception:  # NOT_IMPLEMENTED: no kernel registered for this type
+            out[op] = False
+    return out
+
+
+def bench_reduced(bundle_dir: str, threads: int, seconds: float, fp32_fps: dict) -> dict:
+    """The reduced-precision paths through onnxruntime: int8 (dynamic quantisation of the
+    per-vertex linears) and float16 (the whole decoder, float32 inputs and outputs); bfloat16
+    where the CPU provider has kernels for it. ``reduced_precision_choice`` is the fastest path
+    within 1 mm of float32 and faster than it, else "fp32"."""
+    import tempfile
+
+    import onnx
+    from onnxruntime.transformers.float16 import convert_float_to_float16
+
+    from cape_addon.core.bundle import load_bundle
+
+    bundle = load_bundle(bundle_dir)
+    r = {}
     with tempfile.TemporaryDirectory() as tmp:
         q = os.path.join(tmp, "decoder_int8.onnx")
         nodes = quantize_int8(bundle.file("decoder"), q)
-        fps = bench_ort(bundle_dir, (1, 32), threads, seconds, model_file=q)
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = threads
-        z, p, o = decoder_inputs(bundle, 32)
-        feeds = {"z": z, "pose": p, "outfit": o}
-        ref = ort.InferenceSession(bundle.file("decoder"), so, providers=["CPUExecutionProvider"]).run(None, feeds)[0]
-        got = ort.InferenceSession(q, so, providers=["CPUExecutionProvider"]).run(None, feeds)[0]
-    dev = float(np.linalg.norm(got - ref, axis=-1).max() * 1000)
+        r.update({f"int8_{k}": v for k, v in _reduced_variant(bundle_dir, q, threads, seconds, fp32_fps).items()})
+        r["int8_nodes"] = len(nodes)
+        h = os.path.join(tmp, "decoder_fp16.onnx")
+        onnx.save(convert_float_to_float16(onnx.load(bundle.file("decoder")), keep_io_types=True), h)
+        r.update({f"fp16_{k}": v for k, v in _reduced_variant(bundle_dir, h, threads, seconds, fp32_fps).items()})
     flags = open("/proc/cpuinfo").read() if os.path.exists("/proc/cpuinfo") else ""
-    isa = [f for f in ("avx512_vnni", "avx_vnni", "amx_int8", "avx512_bf16", "amx_bf16") if f in flags]
-    return {"int8_fps_b1": fps[1], "int8_fps_b32": fps[32], "int8_max_dev_mm": dev, "int8_nodes": len(nodes),
-            "int8_isa": isa, "int8_speedup_b32": fps[32] / fp32_fps[32],
-            "int8_worth_it": bool(fps[32] > fp32_fps[32] * 1.05 and dev <= 1.0)}
+    r["cpu_isa"] = [f for f in ("avx512_vnni", "avx_vnni", "amx_int8", "avx512_bf16", "amx_bf16", "avx512_fp16") if f in flags]
+    r["bf16_kernels"] = bf16_kernels()
+    ok = [(r[f"{k}_fps_b32"], k) for k in ("int8", "fp16") if r[f"{k}_worth_it"]]
+    r["reduced_precision_choice"] = max(ok)[1] if ok else "fp32"
+    return r
 
 
 def bench_torch(bundle_dir: str, batches, threads: int, seconds: float) -> dict:
@@ -165,8 +208,8 @@ def main(argv=None) -> int:
     torch_fps = bench_torch(a.bundle, (1, 32), T, a.seconds)
     r.update({"decoder_fps_ort_b1": ort_fps[1], "decoder_fps_ort_b32": ort_fps[32],
               "decoder_fps_torch_b1": torch_fps[1], "decoder_fps_torch_b32": torch_fps[32]})
-    print("decoder: int8 (dynamic quantisation) ...", flush=True)
-    r.update(bench_int8(a.bundle, T, a.seconds, ort_fps))
+    print("decoder: reduced precision (int8, float16, bfloat16) ...", flush=True)
+    r.update(bench_reduced(a.bundle, T, a.seconds, ort_fps))
     fl = count_flops(bundle.file("decoder"), 1)
     rate = gemm_rate(T)
     r.update({"decoder_gflop_per_frame": fl["gemm_flops"] / 1e9, "decoder_other_gop_per_frame": fl["other_flops"] / 1e9,
@@ -232,7 +275,13 @@ def write_doc(r: dict, path: str, frames: int) -> None:
         ("Reached at batch 32", f"{100 * r['fraction_of_roofline_b32']:.1f} %", ""),
         ("Decoder, int8 per-vertex linears, batch 1 / 32", f"{r['int8_fps_b1']:.1f} / {r['int8_fps_b32']:.1f} frames/s",
          f"{r['int8_nodes']} layers quantised; max vertex deviation {r['int8_max_dev_mm']:.2f} mm; "
-         f"{'used' if r['int8_worth_it'] else 'not used (not faster, or too far from float32)'}; ISA {', '.join(r['int8_isa']) or 'none'}"),
+         f"{'faster and within 1 mm' if r['int8_worth_it'] else 'not faster, or too far from float32'}"),
+        ("Decoder, float16, batch 1 / 32", f"{r['fp16_fps_b1']:.1f} / {r['fp16_fps_b32']:.1f} frames/s",
+         f"max vertex deviation {r['fp16_max_dev_mm']:.2f} mm; "
+         f"{'faster and within 1 mm' if r['fp16_worth_it'] else 'not faster, or too far from float32'}"),
+        ("Decoder, bfloat16", "no kernels" if not any(r["bf16_kernels"].values()) else "partial",
+         "onnxruntime CPU kernels in bfloat16: " + ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in r["bf16_kernels"].items())),
+        ("Reduced-precision path chosen", r["reduced_precision_choice"], f"ISA {', '.join(r['cpu_isa']) or 'none'}"),
         ("Live preview: frame_set → updated key (median of 100)", f"{r['live_update_ms']:.1f} ms", f"p90 {r['live_update_p90_ms']:.1f} ms; handler {r['live_handler_ms']:.1f} ms"),
         (f"Bake {frames} frames + Alembic", f"{r[f'bake{frames}_s']:.1f} s", f"pose {r['bake_pose_s']:.1f}, decode {r['bake_decode_s']:.1f}, keep outside {r['bake_keep_outside_s']:.1f}, keys {r['bake_write_s']:.1f}, export {r['bake_export_s']:.1f} s"),
         ("Bake: share of time decoding", f"{100 * r['bake_decode_fraction']:.0f} %", ""),
