@@ -121,6 +121,7 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
     seqs = np.asarray(test.seq[:N])
     pd = {"cape": [], "cape_anchored": [], "rigid": []}
     pd_cloth = {k: [] for k in pd}
+    offsets = []  # frames between each decoded frame and its sequence's encoded frame
     for sid in np.unique(seqs):
         rows = idx[seqs == sid]
         if len(rows) < 3:
@@ -133,6 +134,7 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
         # anchored: the encoded frame's true garment plus CAPE's pose-dependent change
         anchored = g0 + (rec - rec[rows == k0])
         cloth = np.abs(gt).max(axis=(0, 2)) > 1e-4
+        offsets.append(np.abs(rows - k0))
         for key, pred in (("cape", rec), ("cape_anchored", anchored), ("rigid", np.broadcast_to(g0, gt.shape))):
             e = np.linalg.norm(pred - gt, axis=-1)
             pd[key].append(e.mean(1))
@@ -144,6 +146,12 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
     report["cape"]["posedep_anchored_garment_mm"] = mm(pd_cloth["cape_anchored"])
     report["rigid"] = {"posedep_mean_mm": mm(pd["rigid"]), "posedep_garment_mm": mm(pd_cloth["rigid"])}
     report["posedep_sequences"] = len(pd["cape"])
+    off = np.concatenate(offsets) if offsets else np.zeros(0, int)
+    by = {"offset_frames": sorted(int(o) for o in np.unique(off) if (off == o).sum() >= len(offsets))}  # offsets the sequences reach
+    for key, v in pd_cloth.items():
+        e = np.concatenate(v) * 1000 if v else np.zeros(0)
+        by[key] = [float(e[off == o].mean()) for o in by["offset_frames"]]
+    report["posedep_garment_by_offset_mm"] = by
     # samples: validity and diversity
     normals = vertex_normals(body.vertices, body.faces)
     garment = np.abs(np.asarray(test.disp[: min(N, 200)])).max(axis=(0, 2)) > 1e-4  # vertices any garment covers
@@ -209,7 +217,31 @@ def render_pictures(bundle_dir: str, data_dir: str, out_png: str, frames=(0, 1, 
                        check=True, capture_output=True)
 
 
-def write_doc(report: dict, doc_path: str, pictures: list[str]) -> None:
+def plot_posedep(report: dict, out_png: str) -> None:
+    """Garment-vertex error against the number of frames between a decoded frame and the encoded
+    one, for CAPE, CAPE anchored and the rigid baseline (``posedep_garment_by_offset_mm``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by = report["posedep_garment_by_offset_mm"]
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    for key, label, style in (("rigid", "rigid: encoded frame reused", "k--"), ("cape", "CAPE: decoded with each pose", "C0-"),
+                              ("cape_anchored", "CAPE anchored", "C1-")):
+        ax.plot(by["offset_frames"], by[key], style, label=label)
+    ax.set_xlabel("frames from the encoded frame (30 fps)")
+    ax.set_ylabel("garment-vertex error (mm)")
+    ax.set_title(f"pose dependence on {report['posedep_sequences']} test sequences")
+    ax.set_ylim(bottom=0)
+    ax.legend()
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(out_png), exist_ok=True)
+    fig.savefig(out_png, dpi=90)
+    plt.close(fig)
+
+
+def write_doc(report: dict, doc_path: str, pictures: list[str], posedep_png: str | None = None) -> None:
     c, p, m, r = report["cape"], report["pca"], report.get("coma"), report["rigid"]
     lines = [BEGIN, "", f"`make eval` on `{report['data']}` (test split, {report['test_frames']} frames), bundle "
              f"`{report['bundle']}`. Per-vertex Euclidean error in millimetres over all vertices of every test frame.", "",
@@ -231,8 +263,13 @@ def write_doc(report: dict, doc_path: str, pictures: list[str]) -> None:
               f"| rigid: that frame's displacements reused on every frame | {r['posedep_mean_mm']:.2f} | {r['posedep_garment_mm']:.2f} |",
               f"| CAPE: decoded with each frame's pose | {c['posedep_mean_mm']:.2f} | {c['posedep_garment_mm']:.2f} |",
               f"| CAPE anchored: that frame + CAPE's pose-dependent change | {c['posedep_anchored_mean_mm']:.2f} | "
-              f"{c['posedep_anchored_garment_mm']:.2f} |", "",
-              f"Samples (random z, {report['samples']['n_samples']} per pose): {100 * report['samples']['inside_fraction']:.2f} % of "
+              f"{c['posedep_anchored_garment_mm']:.2f} |", ""]
+    if posedep_png:
+        lines += [f"![pose dependence]({os.path.relpath(posedep_png, os.path.dirname(doc_path))})", "",
+                  "*Error on the garment vertices against the distance in frames from the encoded frame: the rigid copy is "
+                  "exact at the encoded frame and drifts as the pose moves away; CAPE pays its auto-encoding error there "
+                  "and follows the pose.*", ""]
+    lines += [f"Samples (random z, {report['samples']['n_samples']} per pose): {100 * report['samples']['inside_fraction']:.2f} % of "
               f"garment vertices pushed more than {report['samples']['inside_threshold_mm']:.0f} mm inside the body; spread across "
               f"samples {report['samples']['spread_mm']:.2f} mm (mean per-vertex standard deviation).", ""]
     said = {"cape_below_pca": "CAPE's auto-encoding error is below PCA's",
@@ -289,13 +326,15 @@ def main(argv=None) -> int:
         json.dump(rep, fh, indent=2, sort_keys=True)
     if a.bundle_metrics:
         record_in_bundle(a.bundle, rep)
-    pics = []
+    pics, posedep_png = [], None
     if not a.no_pictures:
         pic = os.path.join(os.path.dirname(a.doc), "images", "evaluation.png")
         render_pictures(a.bundle, a.data, pic)
         pics.append(pic)
+        posedep_png = os.path.join(os.path.dirname(a.doc), "images", "posedep.png")
+        plot_posedep(rep, posedep_png)
     if a.doc:
-        write_doc(rep, a.doc, pics)
+        write_doc(rep, a.doc, pics, posedep_png)
     print()
     print(json.dumps(rep, indent=2))
     return 0

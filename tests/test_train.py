@@ -111,9 +111,17 @@ def test_train_resume_plot_export(tiny_data, tmp_path):
     assert rep["pca"]["ae_mean_mm"] > 0 and rep["rigid"]["posedep_mean_mm"] > 0 and rep["test_frames"] == 48
     assert 0 <= rep["samples"]["inside_fraction"] <= 1
     assert set(rep["checks"]) == {"cape_below_pca", "cape_below_rigid", "cape_anchored_below_rigid"}
+    by = rep["posedep_garment_by_offset_mm"]
+    assert by["offset_frames"][0] == 0 and by["rigid"][0] == 0.0 and by["rigid"][-1] > 0  # the copy is exact where it was taken
+    assert len(by["cape"]) == len(by["offset_frames"]) > 10 and all(np.isfinite(by["cape"]))
+    from capenet.evaluate import plot_posedep
+
+    plot_posedep(rep, str(tmp_path / "posedep.png"))
+    assert (tmp_path / "posedep.png").stat().st_size > 1000
     doc = tmp_path / "evaluation.md"
-    write_doc(dict(rep, latent_size=6), str(doc), [])
+    write_doc(dict(rep, latent_size=6), str(doc), [], str(tmp_path / "posedep.png"))
     assert "| **CAPE** |" in doc.read_text() and "below PCA's: **" in doc.read_text()
+    assert "![pose dependence](posedep.png)" in doc.read_text()
     from capenet.evaluate import record_in_bundle
 
     record_in_bundle(str(out), rep)
