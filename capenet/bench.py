@@ -41,16 +41,21 @@ def decoder_inputs(bundle, B: int, seed: int = 0):
     return z, feats, outfit_one_hot(bundle, 0, B)
 
 
-def bench_ort(bundle_dir: str, batches, threads: int, seconds: float, model_file: str | None = None) -> dict:
+def ort_session(model_file: str, threads: int):
+    """An onnxruntime CPU session of ``model_file`` on ``threads`` intra-op threads."""
     import onnxruntime as ort
 
-    from cape_addon.core.bundle import load_bundle
-
-    bundle = load_bundle(bundle_dir)
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
-    sess = ort.InferenceSession(model_file or bundle.file("decoder"), so, providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(model_file, so, providers=["CPUExecutionProvider"])
+
+
+def bench_ort(bundle_dir: str, batches, threads: int, seconds: float, model_file: str | None = None) -> dict:
+    from cape_addon.core.bundle import load_bundle
+
+    bundle = load_bundle(bundle_dir)
+    sess = ort_session(model_file or bundle.file("decoder"), threads)
     out = {}
     for B in batches:
         z, p, o = decoder_inputs(bundle, B)
@@ -76,21 +81,12 @@ def quantize_int8(decoder_file: str, out_file: str) -> list[str]:
     return pick
 
 
-def _reduced_variant(bundle_dir: str, model_file: str, threads: int, seconds: float, fp32_fps: dict) -> dict:
-    """Speed at batch 1 and 32 of a reduced-precision copy of the decoder, and the largest vertex
-    deviation (mm) from the float32 decoder over 32 frames of the demo motion."""
-    import onnxruntime as ort
-
-    from cape_addon.core.bundle import load_bundle
-
-    bundle = load_bundle(bundle_dir)
+def _reduced_variant(bundle_dir: str, model_file: str, threads: int, seconds: float, fp32_fps: dict,
+                     feeds: dict, ref: np.ndarray) -> dict:
+    """Speed at batch 1 and 32 of a reduced-precision copy of the decoder, and its largest vertex
+    deviation (mm) from ``ref``, the float32 decoder's offsets (B, V, 3) metres for ``feeds``."""
     fps = bench_ort(bundle_dir, (1, 32), threads, seconds, model_file=model_file)
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    z, p, o = decoder_inputs(bundle, 32)
-    feeds = {"z": z, "pose": p, "outfit": o}
-    ref = ort.InferenceSession(bundle.file("decoder"), so, providers=["CPUExecutionProvider"]).run(None, feeds)[0]
-    got = ort.InferenceSession(model_file, so, providers=["CPUExecutionProvider"]).run(None, feeds)[0]
+    got = ort_session(model_file, threads).run(None, feeds)[0]
     dev = float(np.linalg.norm(got.astype(np.float32) - ref, axis=-1).max() * 1000) if np.isfinite(got).all() else float("inf")
     return {"fps_b1": fps[1], "fps_b32": fps[32], "max_dev_mm": dev, "speedup_b32": fps[32] / fp32_fps[32],
             "worth_it": bool(fps[32] > fp32_fps[32] * 1.05 and dev <= 1.0)}
@@ -130,15 +126,18 @@ def bench_reduced(bundle_dir: str, threads: int, seconds: float, fp32_fps: dict)
     from cape_addon.core.bundle import load_bundle
 
     bundle = load_bundle(bundle_dir)
+    z, p, o = decoder_inputs(bundle, 32)  # 32 frames of the demo motion
+    feeds = {"z": z, "pose": p, "outfit": o}
+    ref = ort_session(bundle.file("decoder"), threads).run(None, feeds)[0]
     r = {}
     with tempfile.TemporaryDirectory() as tmp:
         q = os.path.join(tmp, "decoder_int8.onnx")
         nodes = quantize_int8(bundle.file("decoder"), q)
-        r.update({f"int8_{k}": v for k, v in _reduced_variant(bundle_dir, q, threads, seconds, fp32_fps).items()})
-        r["int8_nodes"] = len(nodes)
         h = os.path.join(tmp, "decoder_fp16.onnx")
         onnx.save(convert_float_to_float16(onnx.load(bundle.file("decoder")), keep_io_types=True), h)
-        r.update({f"fp16_{k}": v for k, v in _reduced_variant(bundle_dir, h, threads, seconds, fp32_fps).items()})
+        for name, f in (("int8", q), ("fp16", h)):
+            r.update({f"{name}_{k}": v for k, v in _reduced_variant(bundle_dir, f, threads, seconds, fp32_fps, feeds, ref).items()})
+        r["int8_nodes"] = len(nodes)
     flags = open("/proc/cpuinfo").read() if os.path.exists("/proc/cpuinfo") else ""
     r["cpu_isa"] = [f for f in ("avx512_vnni", "avx_vnni", "amx_int8", "avx512_bf16", "amx_bf16", "avx512_fp16") if f in flags]
     r["bf16_kernels"] = bf16_kernels()

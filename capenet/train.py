@@ -46,6 +46,14 @@ class Split:
         self.outfit = np.asarray(d.clo_label, np.float32)
         self.seq = np.asarray(d.seq)
         self.meta = d.meta
+        # frames grouped by sequence: for each frame its sorted position, its sequence's first
+        # sorted position and frame count (what same_sequence draws from)
+        order = np.argsort(self.seq, kind="stable")
+        _, start, count = np.unique(self.seq[order], return_index=True, return_counts=True)
+        pos = np.empty(len(order), np.int64)
+        pos[order] = np.arange(len(order))
+        group = np.repeat(np.arange(len(start)), count)[pos]
+        self._order, self._pos, self._first, self._count = order, pos, start[group], count[group]
 
     def __len__(self):
         return len(self.pose)
@@ -67,19 +75,11 @@ class Split:
     def same_sequence(self, idx, rng) -> np.ndarray:
         """For each frame in ``idx``, a uniformly random other frame of the same sequence (the
         frame itself where its sequence has one frame)."""
-        if not hasattr(self, "_by_seq"):
-            order = np.argsort(self.seq, kind="stable")  # frames grouped by sequence
-            _, start, count = np.unique(self.seq[order], return_index=True, return_counts=True)
-            group = np.repeat(np.arange(len(start)), count)  # sequence of each sorted position
-            pos = np.empty(len(order), np.int64)
-            pos[order] = np.arange(len(order))  # each frame's sorted position
-            self._by_seq = (order, start[group[pos]], count[group[pos]], pos)
-        order, first, count, pos = self._by_seq
         idx = np.asarray(idx)
-        n = count[idx]
+        n, first = self._count[idx], self._first[idx]
         k = rng.integers(0, np.maximum(n - 1, 1))
-        k = k + (k >= pos[idx] - first[idx])  # skip the frame itself
-        return np.where(n > 1, order[first[idx] + np.minimum(k, n - 1)], idx)
+        k = k + (k >= self._pos[idx] - first)  # skip the frame itself
+        return np.where(n > 1, self._order[first + np.minimum(k, n - 1)], idx)
 
 
 def dataset_body(folder: str) -> Body:
