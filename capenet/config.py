@@ -32,6 +32,10 @@ class OptimConfig:
     # only carry what stays fixed along a sequence, so the pose condition must explain the rest.
     encode_other_frame: float = 0.0
 
+    def __post_init__(self):
+        if not 0.0 <= self.encode_other_frame <= 1.0:
+            raise ValueError(f"encode_other_frame is a probability in [0, 1], got {self.encode_other_frame!r}")
+
     def lr_at(self, epoch: float) -> float:
         """Generator learning rate at a (fractional) epoch: linear warm-up from ``lr`` by
         ``warmup_step`` per epoch, then ×``decay`` every ``decay_every`` epochs; the last

@@ -252,3 +252,19 @@ def test_generator_losses_encode_the_given_frame(tiny_data):
     hook.remove()
     assert torch.equal(calls[0], x) and torch.equal(calls[1], x_enc)
     assert rec.shape == x.shape and p_same["recon"] != p_other["recon"]
+
+
+def test_encode_other_frame_outside_0_1_is_refused(tiny_data, tmp_path):
+    """A probability outside [0, 1] stops the run with a message naming the key, before any
+    run folder is written."""
+    from capenet.config import config_from_dict
+
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match=r"encode_other_frame is a probability in \[0, 1\], got " + str(bad)):
+            config_from_dict({"optim": {"encode_other_frame": bad}})
+    data, _ = tiny_data
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(TINY + "encode_other_frame = 2.0\n")
+    with pytest.raises(ValueError, match="encode_other_frame"):
+        run_train(data, cfg, tmp_path / "run")
+    assert not (tmp_path / "run").exists()
