@@ -137,3 +137,43 @@ def test_bad_body_assets_are_refused(body, tmp_path):
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="not a readable npz"):
         Body.load(tmp_path / "junk.npz")
+
+
+def test_quad_split_round_trip_and_refusals(tmp_path):
+    """The bundled diagonal choice reproduces the asset's triangles from anny's quads, whatever the
+    CPU's rounding; a split is recovered from its triangles, and foreign quads are refused."""
+    from capenet.body.anny_body import canonical_triangles, quad_split_of, save_quad_split, split_quads
+
+    rng = np.random.default_rng(0)
+    quads = rng.permutation(400).reshape(100, 4)
+    split = rng.integers(0, 2, 100).astype(np.uint8)
+    tris = split_quads(quads, split)
+    assert tris.shape == (200, 3)
+    a, b, c, d = quads[0]
+    assert tris[:2].tolist() == ([[a, b, c], [c, d, a]] if split[0] == 0 else [[a, b, d], [d, b, c]])
+    np.testing.assert_array_equal(quad_split_of(quads, tris), split)
+    bad = tris.copy()
+    bad[7] = bad[7][::-1]
+    with pytest.raises(ValueError, match="not a split of these quads"):
+        quad_split_of(quads, bad)
+    p = tmp_path / "split.npz"
+    save_quad_split(quads, tris, p)
+    np.testing.assert_array_equal(canonical_triangles(quads, p), tris)
+    with pytest.raises(ValueError, match="other quads"):
+        canonical_triangles(quads[::-1], p)
+
+
+def test_committed_split_gives_the_committed_triangles(body):
+    """The shipped split (models/bodies/anny_quad_split.npz) turns anny's quads into exactly the
+    asset's triangles: the quads are the triangle pairs' outlines (no anny needed)."""
+    from capenet.body.anny_body import QUAD_SPLIT_PATH, split_quads
+    from cape_addon.core.npzio import load_npz
+
+    split = load_npz(QUAD_SPLIT_PATH)["split"]
+    pairs = body.faces.reshape(-1, 2, 3)
+    # rebuild each quad a b c d from its two triangles: split 0 = (a b c)(c d a), 1 = (a b d)(d b c)
+    quads = np.where(split[:, None] == 0,
+                     np.stack([pairs[:, 0, 0], pairs[:, 0, 1], pairs[:, 0, 2], pairs[:, 1, 1]], 1),
+                     np.stack([pairs[:, 0, 0], pairs[:, 0, 1], pairs[:, 1, 2], pairs[:, 0, 2]], 1))
+    np.testing.assert_array_equal(split_quads(quads, split), body.faces)
+    assert 0.3 < split.mean() < 0.7  # both diagonals occur: a real choice, not a constant

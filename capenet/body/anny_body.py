@@ -12,6 +12,7 @@ add-ons use); feet on z = 0, pelvis joint above the origin.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
 import sys
 
@@ -19,7 +20,16 @@ import numpy as np
 
 from cape_addon.core.bonemap import MPFB_BONES
 from cape_addon.core.body import SMPL_JOINT_NAMES, SMPL_PARENTS, SMPL_TO_ZUP, Body, forward_kinematics, skin
+from cape_addon.core.npzio import load_npz, save_npz
 from cape_addon.core.rotations import rotation_between
+
+#: The canonical triangulation of anny's default quads: which diagonal splits each quad.
+#: anny triangulates on the fly by the shorter diagonal, so quads whose diagonals are nearly
+#: equal flip with the CPU's floating-point rounding (seen: 6 quads between an AVX-512 Xeon and
+#: an AVX2 EPYC). Like anny's own ``soma_faces.pt``, the diagonal choice is bundled as data: the
+#: one anny 0.6.2 made when the committed body asset was first built (the shipped bundles'
+#: topology hash depends on it).
+QUAD_SPLIT_PATH = os.path.join(os.path.dirname(__file__), "..", "..", "models", "bodies", "anny_quad_split.npz")
 
 #: SMPL joint → anny bones whose skinning weights it takes (left side; ``.R`` mirrors ``.L``).
 #: The first bone (anny's rig is MakeHuman's, ``MPFB_BONES``) gives the joint position, unless
@@ -88,19 +98,55 @@ def bone_to_joint_map(labels: list[str]) -> np.ndarray:
     return owner
 
 
+def _quads_hash(quads: np.ndarray) -> str:
+    return "sha256:" + hashlib.sha256(np.ascontiguousarray(quads, dtype="<i4").tobytes()).hexdigest()
+
+
+def split_quads(quads: np.ndarray, split: np.ndarray) -> np.ndarray:
+    """(2Q, 3) triangles of the quads (Q, 4) ``a b c d``: split 0 gives ``a b c, c d a`` (the
+    diagonal a–c), split 1 gives ``a b d, d b c`` (b–d), in anny's own vertex order."""
+    a, b, c, d = np.asarray(quads, dtype=np.int64).T
+    first = np.where(split[:, None] == 0, np.stack([a, b, c], 1), np.stack([a, b, d], 1))
+    second = np.where(split[:, None] == 0, np.stack([c, d, a], 1), np.stack([d, b, c], 1))
+    return np.stack([first, second], 1).reshape(-1, 3)
+
+
+def quad_split_of(quads: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(Q,) uint8 diagonal choice (see :func:`split_quads`) that gives ``triangles`` (2Q, 3)."""
+    pairs = np.asarray(triangles).reshape(-1, 2, 3)
+    hit = [(split_quads(quads, np.full(len(quads), s)).reshape(-1, 2, 3) == pairs).all((1, 2)) for s in (0, 1)]
+    if not (hit[0] | hit[1]).all():
+        raise ValueError("the triangles are not a split of these quads")
+    return hit[1].astype(np.uint8)
+
+
+def canonical_triangles(quads: np.ndarray, path: str = QUAD_SPLIT_PATH) -> np.ndarray:
+    """(2Q, 3) triangles of anny's quads by the bundled diagonal choice, whatever the CPU."""
+    d = load_npz(path)
+    if str(d["quads_hash"][0]) != _quads_hash(quads):
+        raise ValueError(f"{path} was made for other quads than this anny version's (anny 0.6.2 expected)")
+    return split_quads(quads, d["split"])
+
+
+def save_quad_split(quads: np.ndarray, triangles: np.ndarray, path: str = QUAD_SPLIT_PATH) -> None:
+    """Store the diagonal choice that turns ``quads`` into ``triangles`` (once, from the asset)."""
+    save_npz(path, {"split": quad_split_of(quads, triangles), "quads_hash": np.array([_quads_hash(quads)])})
+
+
 def load_anny(phenotype: dict | None = None):
     """An anny body (default topology and rig; default phenotype unless ``phenotype`` sets some of
     gender, age, muscle, weight, height, proportions in 0..1): (vertices (V,3) m, faces (F,3),
-    heads (B,3) m, parents, labels, weights (V,B))."""
+    heads (B,3) m, parents, labels, weights (V,B)). The faces are anny's quads split by the
+    bundled diagonal choice (:data:`QUAD_SPLIT_PATH`), not by anny's rounding-dependent rule."""
     import anny  # imported here: only the asset builder needs it
     import torch
 
-    model = anny.Anny()  # default (bundled) topology and rig
+    model = anny.Anny(topology="anny-quads")  # default (bundled) topology and rig, untriangulated
     with torch.no_grad():
         out = model(phenotype_kwargs=dict(phenotype)) if phenotype else model()
     V = out["rest_vertices"][0].double().numpy()
     heads = out["rest_bone_heads"][0].double().numpy()
-    faces = model.faces.numpy().astype(np.int64)
+    faces = canonical_triangles(model.faces.numpy())
     parents = np.asarray(model.bone_parents, dtype=np.int64)
     labels = list(model.bone_labels)
     idx = model.vertex_bone_indices.numpy()
