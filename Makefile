@@ -20,7 +20,7 @@ HOURS ?= 0
 SMPL_MODEL ?=
 FACES ?=
 
-.PHONY: venv test demo body bundle-untrained extension data train train-baseline eval bundle bench clean
+.PHONY: venv test demo body bundle-untrained extension data simdata train train-baseline eval bundle bench clean
 
 $(STAMP): requirements.txt
 	@test -x $(PY) || $(PY_SYS) -m venv $(VENV)
@@ -55,6 +55,12 @@ demo: $(STAMP)
 # Synthetic training data on the default body (deterministic by seed).
 data: $(STAMP)
 	$(PY) -m capenet.data.synthetic --out data/synthetic --seed 0
+
+# Training data from Blender's cloth solver on the default body (resumable: a rerun simulates
+# only what is missing; JOBS worker processes; ~1.7 h on 2 cores).
+JOBS ?= 2
+simdata: $(STAMP)
+	$(PY) -m capenet.data.simulated --out data/simulated --jobs $(JOBS)
 
 # Train CAPE with the config's schedule; resumes a stopped run. HOURS=3 stops cleanly after 3 h.
 train: $(STAMP)

@@ -1,0 +1,601 @@
+"""Training data from Blender's own cloth solver on the open body (``make simdata``).
+
+    python -m capenet.data.simulated --out data/simulated [--jobs 2]          # simulate + pack
+    python -m capenet.data.simulated --out data/simulated --chunk 3/8          # one chunk only
+    python -m capenet.data.simulated --out data/simulated --pack               # pack the chunks
+    python -m capenet.data.simulated --grid docs/images/simulated_grid.png --data data/simulated
+
+Every sequence is one outfit instance (a top and a bottom cut from the body, :mod:`.cloth`, with
+a style drawn per sequence: outline, looseness, thickness) on one procedural motion
+(:mod:`.motions`). Blender (the ``bpy`` module, or ``blender -b``) simulates both garments as
+separate cloth objects: an Armature modifier before the Cloth modifier pins the collar and
+shoulders of the top and the waistband of the bottom to the skinned body, and a light collision
+proxy of the body (the body coarsened to ~3,400 vertices, 2 mm out, under the same armature)
+keeps the cloth outside. The garments settle for :data:`SETTLE` frames in the rest pose, the
+body moves into the motion's first pose over :data:`TRANSITION` frames, then the motion plays.
+
+Each recorded frame is mapped back to the body (:func:`cloth_to_displacements`): from every
+body vertex that can carry cloth, a ray along the posed body normal meets the outermost garment
+(only cloth cut from the vertex's own body part counts); the point it meets, at least
+:data:`CLEARANCE` out, is unposed with the vertex's own skinning transform. So
+``LBS(body.vertices + disp, rot)`` is the clothed posed surface, as the layout asks.
+
+Sequences are simulated by worker processes into ``<out>/sequences/<phase>/<name>.npz``
+(atomic writes; a rerun skips what exists: resumable, and chunks can run on separate machines)
+and packed into the layout of :mod:`.layout` with three phases: ``train``, ``val`` (held-out
+sequences of the training motion types, for checkpoint selection) and ``test`` (motion types
+never trained on: :data:`TEST_MOTIONS`). ``meta.json`` records the plan, per-sequence quality
+checks (nothing exploded, slipped off or left holes) and :func:`quasi_static` — how much of the
+simulated motion no model of the current pose alone can explain.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from cape_addon.core.body import Body, forward_kinematics, pose_features, skin
+from cape_addon.core.npzio import load_npz, save_npz
+from cape_addon.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+
+from . import motions as M
+from .cloth import PART_MIN_WEIGHT, PARTS, ClothBase, cloth_settings, sample_cloth_style
+from .layout import OUTFITS, SequenceSource, write_dataset
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+DEFAULT_BODY = os.path.join(ROOT, "models", "bodies", "anny_default.npz")
+SIM_VERSION = "blender-cloth-2"
+FPS = 30
+SETTLE = 10  # rest-pose frames before the motion (the garments drop onto the body)
+TRANSITION = 16  # frames from the rest pose into the motion's first pose
+DROP = 2  # recorded frames dropped at each end, as CAPE does
+CLEARANCE = 0.002  # metres: the mapped cloth is at least this far out along the body normal
+RAY_BACK = 0.01  # rays start this far inside the skin (cloth slightly inside still counts)
+RAY_REACH = 0.08  # and reach this far out of it
+GARMENT_REACH = 0.15  # a body vertex looks for a garment cut within this distance of it (rest pose)
+PROXY_VERTICES = 3400
+#: motion generators of the test split; training and validation never see them
+TEST_MOTIONS = ("jumping_jack", "punch", "lunge", "reach")
+TRAIN_MOTIONS = tuple(g for g in M.GENERATORS if g not in TEST_MOTIONS)
+#: sequences per phase and motion frames per sequence (before DROP at each end)
+DEFAULTS = {"train": (200, 36), "val": (20, 36), "test": (32, 60)}
+PHASE_ID = {"train": 0, "val": 2, "test": 1}
+
+
+# ================================================================================ the plan
+@dataclass
+class Plan:
+    """What one sequence is: its phase, index, motion generator, frames and outfit."""
+
+    phase: str
+    k: int
+    generator: str
+    frames: int
+    outfit: int
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.phase}{self.k:04d}_{self.generator}_{OUTFITS[self.outfit]}"
+
+    def key(self) -> str:
+        """Changes whenever the sequence would come out differently (resume re-simulates it)."""
+        s = json.dumps([SIM_VERSION, self.phase, self.k, self.generator, self.frames, self.outfit, self.seed])
+        return hashlib.sha256(s.encode()).hexdigest()[:16]
+
+    def motion(self) -> M.Motion:
+        # validation draws training-type motions from its own streams, in the training ranges
+        rng = np.random.default_rng([self.seed, PHASE_ID[self.phase], self.k])
+        return M.make_motion(self.generator, rng, "test" if self.phase == "test" else "train", self.frames)
+
+    def style(self):
+        return sample_cloth_style(np.random.default_rng([self.seed, PHASE_ID[self.phase], self.k, 1]), self.outfit)
+
+
+def plan(seed: int = 0, counts: dict | None = None) -> list[Plan]:
+    """Every sequence of the dataset: generators cycle through the phase's motion types in a
+    shuffled order per round, outfits through the four types in a shuffled order per block of 4."""
+    counts = counts or DEFAULTS
+    out = []
+    for phase, (n, frames) in counts.items():
+        mix = TEST_MOTIONS if phase == "test" else TRAIN_MOTIONS
+        order: list[str] = []
+        for k in range(n):
+            rnd, pos = divmod(k, len(mix))
+            if pos == 0:
+                order = list(np.random.default_rng([seed, PHASE_ID[phase], 10_000 + rnd]).permutation(mix))
+            outfit = int(np.random.default_rng([seed, PHASE_ID[phase], 20_000 + k // 4]).permutation(4)[k % 4])
+            out.append(Plan(phase, k, order[pos], frames, outfit, seed))
+    return out
+
+
+def sequence_path(out_dir: str, p: Plan) -> str:
+    return os.path.join(out_dir, "sequences", p.phase, p.name + ".npz")
+
+
+def full_poses(motion_poses: np.ndarray) -> np.ndarray:
+    """(SETTLE + TRANSITION + T, 72): the rest pose, a smooth turn of every joint from the rest
+    pose into the first motion pose (along the shortest rotation), then the motion."""
+    first = axis_angle_to_matrix(motion_poses[0].reshape(24, 3))
+    aa = matrix_to_axis_angle(first)
+    trans = []
+    for i in range(TRANSITION):
+        a = (i + 1) / TRANSITION
+        a = a * a * (3 - 2 * a)
+        trans.append((aa * a).reshape(72))
+    return np.concatenate([np.zeros((SETTLE, 72)), np.array(trans), motion_poses])
+
+
+# ================================================================================ mapping back
+class BodyMapper:
+    """Maps posed cloth back to rest-pose displacements of the body's vertices.
+
+    The body vertices that can carry cloth are those of the garment model's candidate set (not
+    head, hands, feet); each takes hits only on cloth triangles of the parts where it has at
+    least ``PART_MIN_WEIGHT`` skinning weight, and only from garments cut within
+    :data:`GARMENT_REACH` of it at rest.
+    """
+
+    def __init__(self, body: Body, base: ClothBase):
+        import scipy.sparse as sp
+
+        from cape_addon.core.geometry import VertexNormals
+
+        self.body = body
+        self.normals = VertexNormals(body.faces, body.n_vertices)
+        self.cand = base.model.geom.idx
+        pw = base.part_weights[self.cand]
+        self.parts_of = [tuple(int(k) for k in np.flatnonzero(row >= PART_MIN_WEIGHT)) for row in pw]
+        F = body.faces
+        e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+        n = body.n_vertices
+        A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+        self.adjacency = ((A + A.T) > 0).astype(np.float64).tocsr()
+
+    def reach(self, garments) -> list[np.ndarray]:
+        """Per garment, (len(cand),) bool: candidate vertices within GARMENT_REACH of the body
+        points the garment was cut from (its :class:`cloth.Garment` sources), at rest."""
+        from scipy.spatial import cKDTree
+
+        out = []
+        P = self.body.vertices[self.cand]
+        for g in garments:
+            src = np.einsum("vk,vkd->vd", g.src_weight, self.body.vertices[g.src_index])
+            d, _ = cKDTree(src).query(P, distance_upper_bound=GARMENT_REACH)
+            out.append(np.isfinite(d))
+        return out
+
+    def posed_body(self, rot: np.ndarray):
+        """(V, 3) posed vertices, (V, 3) posed normals, (V, 4, 4) skinning transforms."""
+        T = forward_kinematics(self.body.joints, self.body.parents, rot[None])[0]
+        A = np.einsum("vj,jab->vab", self.body.weights, T)
+        Vp = skin(self.body.vertices[None], self.body.weights, T[None])[0]
+        return Vp, self.normals(Vp), A
+
+    def cast(self, Vp: np.ndarray, Np: np.ndarray, garments, reach: list[np.ndarray]) -> np.ndarray:
+        """(len(cand),) distance out of the skin (m) of the outermost garment along each candidate
+        vertex's normal, NaN where the ray meets none of its own part's cloth."""
+        import bpy  # noqa: F401  (mathutils comes with bpy)
+        from mathutils.bvhtree import BVHTree
+
+        length = RAY_BACK + RAY_REACH
+        best = np.full(len(self.cand), -np.inf)
+        O = (Vp[self.cand] - RAY_BACK * Np[self.cand]).tolist()
+        D = Np[self.cand].tolist()
+        for (P, F, part), near in zip(garments, reach):
+            trees = {}
+            for k in range(len(PARTS)):
+                sel = F[part == k]
+                if len(sel):
+                    trees[k] = BVHTree.FromPolygons(P.tolist(), sel.tolist(), all_triangles=True)
+            for i in np.flatnonzero(near):
+                first = np.inf
+                for k in self.parts_of[i]:
+                    tree = trees.get(k)
+                    if tree is not None:
+                        hit = tree.ray_cast(O[i], D[i], length)
+                        if hit[0] is not None and hit[3] < first:
+                            first = hit[3]
+                if first < np.inf and first > best[i]:
+                    best[i] = first
+        return np.where(np.isfinite(best), best - RAY_BACK, np.nan)
+
+    def fill_holes(self, h: np.ndarray, expect: np.ndarray) -> tuple[np.ndarray, int]:
+        """Close holes in the normal offsets ``h`` (V,) (NaN = no cloth): a connected patch of
+        vertices without cloth that lies wholly inside the garments' rest coverage ``expect`` (V,)
+        is skin poking through the cloth (the solver let it pass), not a hem that moved, so it
+        gets the harmonic interpolation of the offsets around it. Returns (h, vertices filled)."""
+        from scipy.sparse.csgraph import connected_components
+
+        miss = np.isnan(h)
+        idx = np.flatnonzero(miss)
+        if not len(idx):
+            return h, 0
+        sub = self.adjacency[idx][:, idx]
+        _, lab = connected_components(sub, directed=False)
+        bare_outside = np.bincount(lab, weights=(~expect[idx]).astype(float))
+        hole = idx[bare_outside[lab] == 0]
+        if not len(hole):
+            return h, 0
+        h = h.copy()
+        h[hole] = np.nanmean(h) if np.isfinite(h).any() else CLEARANCE
+        A = self.adjacency[hole]
+        deg = np.asarray(A.sum(1)).ravel()
+        known = np.where(np.isnan(h), 0.0, h)
+        for _ in range(200):  # Jacobi steps of the discrete Laplace equation on the hole
+            known[hole] = (A @ known) / deg
+        h[hole] = known[hole]
+        return h, int(len(hole))
+
+    def map_frame(self, rot: np.ndarray, garments: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                  reach: list[np.ndarray], expect: np.ndarray) -> tuple[np.ndarray, dict]:
+        """Displacements (V, 3) metres, rest pose, body frame, for one frame.
+
+        Args:
+            rot: (24, 3, 3) local rotations, body frame.
+            garments: per garment (posed cloth vertices (n, 3), faces (m, 3), part per face (m,)).
+            reach: :meth:`reach` of the garments.
+            expect: (V,) bool, vertices well inside a garment at rest (:meth:`fill_holes`).
+        Returns:
+            (disp, counts of hits, holes filled, points lifted out of the skin).
+        """
+        Vp, Np, A = self.posed_body(rot)
+        h = np.full(self.body.n_vertices, np.nan)
+        h[self.cand] = self.cast(Vp, Np, garments, reach)
+        hits = int(np.isfinite(h).sum())
+        h, filled = self.fill_holes(h, expect)
+        v = np.flatnonzero(np.isfinite(h))
+        lifted = int((h[v] < CLEARANCE).sum())
+        disp = np.zeros((self.body.n_vertices, 3))
+        if len(v):
+            point = Vp[v] + np.maximum(h[v], CLEARANCE)[:, None] * Np[v]
+            Ainv = np.linalg.inv(A[v])
+            rest = np.einsum("vab,vb->va", Ainv[:, :3, :3], point) + Ainv[:, :3, 3]
+            disp[v] = rest - self.body.vertices[v]
+        return disp, {"hits": hits, "holes": filled, "lifted": lifted}
+
+
+# ================================================================================ simulation (bpy)
+def _link_mesh(bpy, name, V, F, arm, weights, joint_names):
+    me = bpy.data.meshes.new(name)
+    me.from_pydata(np.asarray(V).tolist(), [], np.asarray(F).tolist())
+    me.update()
+    ob = bpy.data.objects.new(name, me)
+    bpy.context.scene.collection.objects.link(ob)
+    ob.parent = arm
+    for j, jn in enumerate(joint_names):
+        vg = ob.vertex_groups.new(name=jn)
+        for i in np.flatnonzero(weights[:, j] > 1e-4):
+            vg.add([int(i)], float(weights[i, j]), "REPLACE")
+    mod = ob.modifiers.new("Armature", "ARMATURE")
+    mod.object = arm
+    return ob
+
+
+class Simulator:
+    """Builds one Blender scene per sequence and runs the cloth solver (needs ``bpy``)."""
+
+    def __init__(self, body: Body, base: ClothBase | None = None):
+        from ..mesh import decimate_qem
+
+        self.body = body
+        self.base = base or ClothBase(body)
+        keep, faces = decimate_qem(body.vertices, body.faces, PROXY_VERTICES)
+        self.proxy = (body.vertices[keep] + 0.001 * self.base.normals[keep], faces, body.weights[keep])
+        self.mapper = BodyMapper(body, self.base)
+
+    def run(self, p: Plan, log=print, on_frame=None) -> tuple[dict, dict]:
+        """Simulate one planned sequence: (arrays pose, rot, disp, outfit of its sequence file;
+        info: plan, style, cloth settings, quality checks, timings)."""
+        import bpy
+
+        from cape_addon.blender.animate import keyframe_smpl_motion
+        from cape_addon.blender.dress import create_rigged_body
+
+        t0 = time.time()
+        body = self.body
+        names = list(body.joint_names)
+        style = p.style()
+        top, bottom = self.base.garments(style)
+        motion = p.motion()
+        poses = full_poses(motion.poses)
+        nF = len(poses)
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        scn = bpy.context.scene
+        mesh, arm = create_rigged_body(bpy.context, body, names, "Body")
+        bpy.data.objects.remove(mesh)
+        Vp, Fp, Wp = self.proxy
+        proxy = _link_mesh(bpy, "Proxy", Vp, Fp, arm, Wp, names)
+        proxy.modifiers.new("Collision", "COLLISION")
+        proxy.collision.thickness_outer = 0.002
+        proxy.collision.cloth_friction = 5.0
+        settings = cloth_settings(style)
+        objs = []
+        for g in (top, bottom):
+            ob = _link_mesh(bpy, g.name, g.vertices, g.faces, arm, g.weights, names)
+            pin = ob.vertex_groups.new(name="pin")
+            for i in np.flatnonzero(g.pin > 1e-3):
+                pin.add([int(i)], float(g.pin[i]), "REPLACE")
+            cm = ob.modifiers.new("Cloth", "CLOTH")
+            s = cm.settings
+            for key in ("quality", "mass", "air_damping", "tension_stiffness", "compression_stiffness",
+                        "shear_stiffness", "bending_stiffness", "tension_damping", "compression_damping",
+                        "shear_damping", "bending_damping", "pin_stiffness"):
+                setattr(s, key, settings[key])
+            s.vertex_group_mass = "pin"
+            c = cm.collision_settings
+            c.use_self_collision = False
+            c.distance_min = settings["distance_min"]
+            c.collision_quality = settings["collision_quality"]
+            cm.point_cache.frame_start, cm.point_cache.frame_end = 1, nF
+            objs.append((ob, g))
+        # the top collides with the bottom (after its own simulation), so a shirt hem stays
+        # outside the waistband instead of passing through it
+        objs[1][0].modifiers.new("Collision", "COLLISION")
+        objs[1][0].collision.thickness_outer = 0.002
+        objs[1][0].collision.cloth_friction = 5.0
+        keyframe_smpl_motion(arm, poses, None, {n: n for n in names}, {n: body.joints[i] for i, n in enumerate(names)},
+                             body.smpl_to_body, 1)
+        scn.frame_start, scn.frame_end = 1, nF
+        rot_all = body.smpl_pose_to_rotmats(poses)
+        first = SETTLE + TRANSITION
+        cu, cl = self.base.coverage(style)
+        expect = np.maximum(cu, cl) > 0.9  # well inside a garment at rest
+        reach = self.mapper.reach([top, bottom])
+        disp, qa = [], {"hits": [], "holes": [], "lifted": []}
+        t_sim = t_map = 0.0
+        for f in range(1, nF + 1):
+            t1 = time.perf_counter()
+            scn.frame_set(f)
+            t_sim += time.perf_counter() - t1
+            if f - 1 < first and on_frame is None:
+                continue
+            t1 = time.perf_counter()
+            dg = bpy.context.evaluated_depsgraph_get()
+            cloth = []
+            for ob, g in objs:
+                ev = ob.evaluated_get(dg)
+                me = ev.to_mesh()
+                co = np.empty(len(me.vertices) * 3, np.float32)
+                me.vertices.foreach_get("co", co)
+                ev.to_mesh_clear()
+                cloth.append((co.reshape(-1, 3).astype(np.float64), g.faces, g.part))
+            if on_frame is not None:  # a look at the raw cloth (debugging, pictures)
+                on_frame(f - 1, poses[f - 1], cloth)
+                if f - 1 < first:
+                    continue
+            d, c = self.mapper.map_frame(rot_all[f - 1], cloth, reach, expect)
+            disp.append(d)
+            for k in qa:
+                qa[k].append(c[k])
+            t_map += time.perf_counter() - t1
+        disp = np.stack(disp)[DROP:len(disp) - DROP]
+        keep = slice(first + DROP, nF - DROP)
+        mag = np.linalg.norm(disp, axis=-1)
+        info = {"name": p.name, "plan_key": p.key(), "phase": p.phase, "index": p.k, "motion": p.generator,
+                "motion_params": motion.params, "style": style.to_dict(), "cloth": settings,
+                "garment_vertices": [len(top.vertices), len(bottom.vertices)],
+                "max_disp_m": float(mag.max()), "expected_covered": int(expect.sum()),
+                "hits_min": int(min(qa["hits"])), "holes_max": int(max(qa["holes"])),
+                "lifted_mean": float(np.mean(qa["lifted"])),
+                "sim_s": round(t_sim, 2), "map_s": round(t_map, 2), "total_s": round(time.time() - t0, 2),
+                "simulated_frames": nF}
+        log(f"{p.name}: {nF} frames simulated in {t_sim:.1f} s, mapped in {t_map:.1f} s; "
+            f"max displacement {info['max_disp_m'] * 1000:.0f} mm, holes ≤ {info['holes_max']}")
+        return {"pose": poses[keep].astype(np.float32), "rot": rot_all[keep].astype(np.float32),
+                "disp": disp.astype(np.float32), "outfit": np.array([p.outfit], np.int32)}, info
+
+
+def check_sequence(info: dict) -> str | None:
+    """Why a simulated sequence is unusable (exploded, slipped off, holes), or None."""
+    if info["max_disp_m"] > 0.15:
+        return f"cloth exploded (displacement {info['max_disp_m'] * 1000:.0f} mm)"
+    if info["hits_min"] < 0.7 * info["expected_covered"]:
+        return f"garment slipped off ({info['hits_min']} of {info['expected_covered']} covered vertices reached)"
+    if info["holes_max"] > 0.25 * info["expected_covered"]:
+        return f"cloth passed through the body ({info['holes_max']} covered vertices without cloth along the normal)"
+    return None
+
+
+def read_sequence(path: str) -> dict:
+    d = load_npz(path)
+    d["info"] = json.loads(str(d["info"][0]))
+    return d
+
+
+def simulate(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=print) -> int:
+    """Simulate the plans whose sequence file is missing or stale (resumable); returns the count."""
+    todo = [p for p in plans if not _is_current(out_dir, p)]
+    if not todo:
+        return 0
+    body = Body.load(body_path)
+    sim = Simulator(body)
+    for p in todo:
+        path = sequence_path(out_dir, p)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        arrays, info = sim.run(p, log=log)
+        save_npz(path, dict(arrays, info=np.array([json.dumps(info, sort_keys=True)])))
+        log(f"DONE {p.name} {info['total_s']}")
+    return len(todo)
+
+
+def _is_current(out_dir: str, p: Plan) -> bool:
+    path = sequence_path(out_dir, p)
+    if not os.path.isfile(path):
+        return False
+    try:
+        with np.load(path) as d:
+            return json.loads(str(d["info"][0]))["plan_key"] == p.key()
+    except Exception:
+        return False
+
+
+def run_parallel(out_dir: str, plans: list[Plan], jobs: int, body_path: str, log=print) -> None:
+    """Simulate in ``jobs`` worker processes (chunk i of jobs: plans i, i + jobs, ...), relaying
+    their progress with a time estimate."""
+    todo = [p for p in plans if not _is_current(out_dir, p)]
+    total = len(plans)
+    done0 = total - len(todo)
+    log(f"simdata: {total} sequences, {done0} already simulated, {len(todo)} to go, {jobs} worker(s)")
+    if not todo:
+        return
+    procs = []
+    for i in range(jobs):
+        cmd = [sys.executable, "-u", "-m", "capenet.data.simulated", "--out", out_dir, "--chunk", f"{i}/{jobs}",
+               "--body", body_path, "--no-pack", "--plan-json", json.dumps(_counts_of(plans)), "--seed", str(plans[0].seed)]
+        procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+                                      env=dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))))
+    t0 = time.time()
+    done = 0
+    import selectors
+
+    sel = selectors.DefaultSelector()
+    for i, pr in enumerate(procs):
+        sel.register(pr.stdout, selectors.EVENT_READ, i)
+    open_ = len(procs)
+    while open_:
+        for key, _ in sel.select():
+            line = key.fileobj.readline()
+            if not line:
+                sel.unregister(key.fileobj)
+                open_ -= 1
+                continue
+            line = line.rstrip()
+            if line.startswith("DONE "):
+                done += 1
+                el = time.time() - t0
+                eta = el / done * (len(todo) - done)
+                log(f"  {done0 + done}/{total} sequences ({line.split()[1]}), {el / 60:.1f} min, eta {eta / 60:.0f} min")
+            elif line and not line.startswith(("Warp", "   ", "Module")):
+                log(f"  [w{key.data}] {line}")
+    bad = [i for i, pr in enumerate(procs) if pr.wait() != 0]
+    if bad:
+        raise SystemExit(f"simdata: worker(s) {bad} failed (see the lines above); rerun to resume")
+
+
+def _counts_of(plans: list[Plan]) -> dict:
+    out: dict = {}
+    for p in plans:
+        n, f = out.get(p.phase, (0, p.frames))
+        out[p.phase] = (n + 1, f)
+    return out
+
+
+# ================================================================================ packing
+def quasi_static(disp: np.ndarray, rot: np.ndarray, tol: float = 0.25, min_gap: int = 6) -> dict | None:
+    """How much of a sequence no pose-only model can explain: over pairs of frames at least
+    ``min_gap`` apart whose 126-d pose features differ by less than ``tol`` (Euclidean), the mean
+    displacement difference per garment vertex (m), against the rigid baseline (the middle
+    frame reused on every frame). None where the sequence revisits no pose."""
+    f = pose_features(np.asarray(rot, np.float64).reshape(len(rot), 24, 3, 3))
+    D = np.linalg.norm(f[:, None] - f[None], axis=-1)
+    i, j = np.nonzero((D < tol) & (np.abs(np.arange(len(f))[:, None] - np.arange(len(f))[None]) >= min_gap))
+    mask = (np.abs(disp) > 0).any(axis=(0, 2))
+    if not len(i) or not mask.any():
+        return None
+    d = np.asarray(disp[:, mask], np.float64)
+    same = np.linalg.norm(d[i] - d[j], axis=-1).mean()
+    rigid = np.linalg.norm(d - d[len(d) // 2][None], axis=-1).mean()
+    return {"same_pose_m": float(same), "rigid_m": float(rigid), "pairs": int(len(i) // 2)}
+
+
+def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=print) -> dict:
+    """Write the packed layout from the sequence files (deterministic: same files, same dataset)."""
+    body = Body.load(body_path)
+    missing = [p.name for p in plans if not _is_current(out_dir, p)]
+    if missing:
+        raise SystemExit(f"simdata: {len(missing)} sequence(s) not simulated yet (e.g. {missing[0]}): run without --pack first")
+    phases: dict[str, list] = {}
+    rejected, qs = [], {}
+    for p in plans:
+        path = sequence_path(out_dir, p)
+        d = read_sequence(path)
+        info = d["info"]
+        why = check_sequence(info)
+        if why:
+            rejected.append({"name": p.name, "why": why})
+            log(f"  left out {p.name}: {why}")
+            continue
+        q = quasi_static(d["disp"], d["rot"])
+        if q:
+            qs.setdefault(p.phase, []).append(q)
+        n = len(d["pose"])
+        phases.setdefault(p.phase, []).append(SequenceSource(
+            p.name, n, p.outfit, (lambda path=path: iter([(lambda d: (d["pose"], d["rot"], d["disp"]))(load_npz(path))])),
+            {k: info[k] for k in ("motion", "motion_params", "style", "cloth", "phase", "index", "max_disp_m",
+                                  "holes_max", "sim_s", "map_s")}))
+    order = [ph for ph in ("train", "val", "test") if ph in phases]
+    quasi = {}
+    for ph, rows in qs.items():
+        same = float(np.mean([r["same_pose_m"] for r in rows]))
+        rigid = float(np.mean([r["rigid_m"] for r in rows]))
+        quasi[ph] = {"sequences": len(rows), "same_pose_mm": same * 1e3, "rigid_mm": rigid * 1e3,
+                     "unexplained_fraction": same / rigid if rigid else None}
+    counts = {ph: {"sequences": len(phases[ph]), "frames": int(sum(s.n_frames for s in phases[ph])),
+                   "per_outfit": [int(sum(s.n_frames for s in phases[ph] if s.outfit == o)) for o in range(4)]}
+              for ph in order}
+    meta = {"source": "blender-cloth-simulation", "generator_version": SIM_VERSION, "seed": plans[0].seed,
+            "vertex_count": body.n_vertices, "topology_hash": body.topology_hash, "outfits": list(OUTFITS),
+            "fps": FPS, "body": "body.npz", "counts": counts, "rejected": rejected, "quasi_static": quasi,
+            "settle_frames": SETTLE, "transition_frames": TRANSITION, "dropped_frames_per_end": DROP,
+            "split_rule": (f"test: motion types {list(TEST_MOTIONS)} (never in train or val), parameters inside the "
+                           f"held-out band {list(M.HELD_OUT)}; val: held-out sequences (own motion and style streams) "
+                           f"of the training motion types {list(TRAIN_MOTIONS)}"),
+            "simulator": {"solver": "Blender cloth (bpy)", "proxy_vertices": PROXY_VERTICES, "clearance_m": CLEARANCE}}
+    shutil.copyfile(body_path, os.path.join(out_dir, "body.npz"))
+    meta = write_dataset(out_dir, {ph: phases[ph] for ph in order}, meta, vertex_count=body.n_vertices, log=None)
+    log(f"packed {out_dir}: " + ", ".join(f"{ph} {c['frames']} frames / {c['sequences']} sequences" for ph, c in counts.items())
+        + (f"; {len(rejected)} left out" if rejected else ""))
+    for ph, q in quasi.items():
+        log(f"  quasi-static ({ph}): frames of nearly the same pose differ by {q['same_pose_mm']:.2f} mm per garment "
+            f"vertex, the rigid baseline by {q['rigid_mm']:.2f} mm ({100 * q['unexplained_fraction']:.0f} % unexplained by the pose)")
+    return meta
+
+
+# ================================================================================ CLI
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m capenet.data.simulated", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", required=True, help="dataset folder (sequence files go to <out>/sequences)")
+    ap.add_argument("--body", default=DEFAULT_BODY)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--jobs", type=int, default=2, help="worker processes")
+    ap.add_argument("--chunk", help="i/n: simulate only chunk i of n (plans i, i + n, ...), then stop")
+    ap.add_argument("--pack", action="store_true", help="only pack the simulated sequences")
+    ap.add_argument("--no-pack", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--plan-json", help=argparse.SUPPRESS)
+    ap.add_argument("--sequences", help="phase=N,... sequences per phase (default "
+                    + ",".join(f"{k}={v[0]}" for k, v in DEFAULTS.items()) + ")")
+    ap.add_argument("--frames", help="phase=N,... motion frames per sequence (default "
+                    + ",".join(f"{k}={v[1]}" for k, v in DEFAULTS.items()) + ")")
+    a = ap.parse_args(argv)
+    counts = {k: tuple(v) for k, v in json.loads(a.plan_json).items()} if a.plan_json else dict(DEFAULTS)
+    for opt, slot in ((a.sequences, 0), (a.frames, 1)):
+        for item in (opt.split(",") if opt else []):
+            ph, _, v = item.partition("=")
+            if ph not in counts or not v.isdigit():
+                ap.error(f"bad phase count {item!r} (phases: {', '.join(counts)})")
+            c = list(counts[ph])
+            c[slot] = int(v)
+            counts[ph] = tuple(c)
+    plans = plan(a.seed, counts)
+    if a.chunk:
+        i, n = (int(x) for x in a.chunk.split("/"))
+        simulate(a.out, plans[i::n], a.body)
+        return 0
+    if not a.pack:
+        run_parallel(a.out, plans, a.jobs, a.body)
+    if not a.no_pack:
+        pack(a.out, plans, a.body)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,199 @@
+"""The cloth-simulation data source (capenet.data.cloth, capenet.data.simulated): garments cut
+from the body, the plan and its splits, the mapping back to the body, and a tiny `make simdata`
+run end to end (Blender's cloth solver through bpy, in subprocesses)."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def base(body):
+    from capenet.data.cloth import ClothBase
+
+    return ClothBase(body)
+
+
+def _style(outfit, seed=0):
+    from capenet.data.cloth import sample_cloth_style
+
+    return sample_cloth_style(np.random.default_rng([seed, outfit]), outfit)
+
+
+def _reach(body, g, names):
+    """How far down the limbs a garment reaches at rest: the largest distance of its source
+    points from the limb's root joint along the named joints' chain."""
+    J = {n: i for i, n in enumerate(body.joint_names)}
+    src = np.einsum("vk,vkd->vd", g.src_weight, body.vertices[g.src_index])
+    root = body.joints[J[names[0]]]
+    end = body.joints[J[names[1]]]
+    axis = (end - root) / np.linalg.norm(end - root)
+    return float(((src - root) @ axis).max() / np.linalg.norm(end - root))
+
+
+def test_garments_follow_the_outfit_and_are_clean_meshes(body, base):
+    from capenet.data.cloth import PARTS
+
+    for outfit, (long_sleeves, long_legs) in enumerate(((False, True), (False, False), (True, False), (True, True))):
+        top, bottom = base.garments(_style(outfit))
+        for g in (top, bottom):
+            n = len(g.vertices)
+            assert g.faces.min() == 0 and g.faces.max() == n - 1 and len(np.unique(g.faces)) == n
+            assert np.allclose(g.weights.sum(1), 1) and (g.weights >= 0).all()
+            assert 0 <= g.pin.min() and g.pin.max() == 1.0 and (g.pin > 0.99).sum() >= 10 and (g.pin > 0.3).sum() > 30  # a pinned band
+            assert set(np.unique(g.part)) <= set(range(len(PARTS)))
+            # every cloth vertex lies outside the skin it was cut from
+            src = np.einsum("vk,vkd->vd", g.src_weight, body.vertices[g.src_index])
+            nrm = np.einsum("vk,vkd->vd", g.src_weight, body.normals[g.src_index])
+            assert (np.einsum("ij,ij->i", g.vertices - src, nrm) >= 0.0029).all()
+        # sleeves past the elbow only for long sleeves, trouser legs past the knee only for long legs
+        sleeve = _reach(body, top, ("L_Shoulder", "L_Elbow"))
+        leg = _reach(body, bottom, ("L_Hip", "L_Knee"))
+        assert (sleeve > 1.3) == long_sleeves, (outfit, sleeve)
+        assert (leg > 1.3) == long_legs, (outfit, leg)
+        assert sleeve > 0.2 and leg > 0.2  # short ones still have sleeves and legs
+        # long sleeves and trousers have a pinned cuff
+        cuff = (top.pin > 0.99) & (top.vertices[:, 0] > 0.5)
+        assert cuff.any() == long_sleeves
+
+
+def test_the_cut_follows_the_hem_line(body, base):
+    """Boundary vertices of a garment sit on the coverage's 0.5 level (the hem), not on the coarse
+    mesh's jagged edges (there they would lie anywhere between 0.5 and 1). Where the coverage
+    ramp is narrower than a coarse edge (neckline, waistband: 1.5 cm) the cut, linear along
+    the edge, misses the level by more, so the bound is on most of the boundary."""
+    top, _ = base.garments(_style(3))
+    cu, _ = base.coverage(_style(3))
+    e = np.concatenate([top.faces[:, [0, 1]], top.faces[:, [1, 2]], top.faces[:, [2, 0]]])
+    e = np.sort(e, 1)
+    u, c = np.unique(e, axis=0, return_counts=True)
+    boundary = np.unique(u[c == 1])
+    level = np.einsum("vk,vk->v", top.src_weight, cu[top.src_index])
+    assert len(boundary) > 50
+    off = np.abs(level[boundary] - 0.5)
+    assert np.median(off) < 0.08 and np.percentile(off, 90) < 0.3, (np.median(off), np.percentile(off, 90))
+
+
+def test_plan_splits_motions_by_type_and_balances_outfits():
+    from capenet.data import simulated as S
+
+    plans = S.plan(0, {"train": (40, 10), "val": (8, 10), "test": (8, 12)})
+    assert plans == S.plan(0, {"train": (40, 10), "val": (8, 10), "test": (8, 12)})  # deterministic
+    by = {ph: [p for p in plans if p.phase == ph] for ph in ("train", "val", "test")}
+    assert {p.generator for p in by["test"]} <= set(S.TEST_MOTIONS)
+    assert not {p.generator for p in by["train"] + by["val"]} & set(S.TEST_MOTIONS)
+    for ph, ps in by.items():
+        for k in range(0, len(ps) - 3, 4):
+            assert sorted(p.outfit for p in ps[k:k + 4]) == [0, 1, 2, 3], ph
+    names = [p.name for p in plans]
+    assert len(set(names)) == len(names)
+    # a plan's key changes with what it simulates, so a resume re-simulates stale sequences
+    p = by["train"][0]
+    assert p.key() != S.Plan(p.phase, p.k, p.generator, p.frames + 1, p.outfit, p.seed).key()
+    # validation motions are not training motions
+    m_train = {p.k: p.motion().poses for p in by["train"][:8]}
+    m_val = {p.k: p.motion().poses for p in by["val"]}
+    assert all(not np.allclose(m_val[k], m_train[k]) for k in m_val if k in m_train)
+    poses = S.full_poses(by["train"][0].motion().poses)
+    assert len(poses) == S.SETTLE + S.TRANSITION + 10 and np.all(poses[:S.SETTLE] == 0)
+    np.testing.assert_allclose(poses[S.SETTLE + S.TRANSITION - 1], poses[S.SETTLE + S.TRANSITION], atol=1e-9)
+
+
+def test_holes_are_filled_only_where_the_garment_surrounds_them(body, base):
+    """Skin poking through the cloth (a patch without cloth inside the rest coverage) gets the
+    offsets around it; a bare patch open to uncovered skin (a hem that rode up) stays bare."""
+    from capenet.data.simulated import BodyMapper
+
+    m = BodyMapper.__new__(BodyMapper)
+    import scipy.sparse as sp
+
+    F = body.faces
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    n = body.n_vertices
+    A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    m.adjacency = ((A + A.T) > 0).astype(float).tocsr()
+    z = body.vertices[:, 2]
+    expect = (z > 0.9) & (z < 1.3)  # a "garment" band at rest
+    h = np.where(expect, 0.01, np.nan)
+    hole = expect & (np.linalg.norm(body.vertices - body.vertices[np.argmin(np.abs(z - 1.1))], axis=1) < 0.04)
+    h[hole] = np.nan
+    hem = expect & (z < 0.93)  # the lower edge of the band, open to bare skin below
+    h[hem] = np.nan
+    out, filled = m.fill_holes(h, expect)
+    assert filled == hole.sum() > 10
+    np.testing.assert_allclose(out[hole], 0.01, atol=1e-6)
+    assert np.isnan(out[hem]).all() and np.isnan(out[~expect]).all()
+
+
+def test_quasi_static_measure_and_sequence_checks():
+    from capenet.data.simulated import check_sequence, quasi_static
+
+    rng = np.random.default_rng(0)
+    T, V = 90, 50
+    angle = np.sin(np.linspace(0, 6 * np.pi, T))  # the pose comes back again and again
+    rot = np.tile(np.eye(3), (T, 24, 1, 1))
+    rot[:, 1, 0, 0] = np.cos(angle)
+    rot[:, 1, 0, 1] = -np.sin(angle)
+    rot[:, 1, 1, 0] = np.sin(angle)
+    rot[:, 1, 1, 1] = np.cos(angle)
+    field = rng.normal(size=(V, 3))
+    pose_only = 0.01 * angle[:, None, None] * field[None]
+    q = quasi_static(pose_only, rot, tol=0.05)
+    assert q["pairs"] > 10 and q["same_pose_m"] < 0.1 * q["rigid_m"]
+    noisy = pose_only + 0.003 * rng.normal(size=pose_only.shape)
+    assert quasi_static(noisy, rot, tol=0.05)["same_pose_m"] > 3 * q["same_pose_m"]
+    ok = {"max_disp_m": 0.05, "hits_min": 900, "expected_covered": 1000, "holes_max": 20}
+    assert check_sequence(ok) is None
+    assert "exploded" in check_sequence(dict(ok, max_disp_m=0.4))
+    assert "slipped off" in check_sequence(dict(ok, hits_min=100))
+    assert "passed through the body" in check_sequence(dict(ok, holes_max=400))
+
+
+def _run(args, timeout=900):
+    p = subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+                       env=dict(os.environ, PYTHONPATH=ROOT))
+    assert p.returncode == 0, f"{args} exited {p.returncode}\n{p.stdout[-4000:]}\n{p.stderr[-4000:]}"
+    return p.stdout
+
+
+def test_the_solver_run_maps_cloth_back_onto_the_body():
+    """In bpy: pinned cloth follows Blender's armature exactly as core skinning poses the body,
+    and every mapped vertex's clothed point lies on the simulated cloth or on its clearance."""
+    out = _run([os.path.join(ROOT, "tests", "bl", "simulate.py")])
+    assert "SIMULATE OK" in out
+
+
+def test_make_simdata_end_to_end_resumes_and_packs(tmp_path):
+    from capenet.data.layout import read_dataset
+
+    out = tmp_path / "sim"
+    args = ["-m", "capenet.data.simulated", "--out", str(out), "--sequences", "train=2,val=1,test=1",
+            "--frames", "train=6,val=6,test=8", "--jobs", "2"]
+    log = _run(args)
+    assert "4 to go" in log and "4/4 sequences" in log and "eta" in log
+    meta = json.load(open(out / "meta.json"))
+    assert meta["source"] == "blender-cloth-simulation" and set(meta["phases"]) == {"train", "val", "test"}
+    for ph, frames in (("train", 2 * (6 - 4)), ("val", 6 - 4), ("test", 8 - 4)):
+        d = read_dataset(str(out), ph)
+        assert len(d.pose) == frames and d.disp.shape[1:] == (13718, 3), ph
+        assert np.isfinite(d.disp).all() and np.abs(d.disp).max() < 0.15
+        assert (np.linalg.norm(d.disp, axis=-1) > 0.001).mean() > 0.15  # garments are there
+    assert (out / "body.npz").is_file() and "quasi_static" in meta
+    first = {f: (out / f).read_bytes() for f in os.listdir(out) if f.endswith(".npy")}
+    # a rerun simulates nothing and packs the same dataset; a lost sequence is re-simulated alone
+    log = _run(args)
+    assert "0 to go" in log
+    assert all((out / f).read_bytes() == b for f, b in first.items())
+    lost = sorted((out / "sequences" / "val").iterdir())[0]
+    lost.unlink()
+    log = _run(args)
+    assert "1 to go" in log and lost.is_file()
+    # one chunk of a farm run simulates only its share
+    log = _run(["-m", "capenet.data.simulated", "--out", str(tmp_path / "chunk"), "--sequences", "train=2,val=1,test=1",
+                "--frames", "train=6,val=6,test=8", "--chunk", "1/2"])
+    assert len(list((tmp_path / "chunk" / "sequences").rglob("*.npz"))) == 2
