@@ -31,6 +31,8 @@ class OptimConfig:
     # reconstruct from its own pose; 0: always the same frame (the paper). Above 0 the code can
     # only carry what stays fixed along a sequence, so the pose condition must explain the rest.
     encode_other_frame: float = 0.0
+    # stop after this many validations (one per epoch) without a better validation error (0: off)
+    patience: int = 0
 
     def __post_init__(self):
         if not 0.0 <= self.encode_other_frame <= 1.0:

@@ -11,6 +11,12 @@
   frame (the rigid "rig-and-skin" baseline).
 * Samples: for random z, the fraction of garment vertices pushed inside the body and the spread
   of displacements across samples.
+* Label adherence: for z ~ N(0, I) (100 seeds × each outfit), whether the outfit label decides
+  the garment: forearms clothed only for long sleeves, shins only for long legs
+  (:func:`follows_label`); the same rule on the test split's ground truth.
+
+The headline error is over the clothing vertices (every vertex some garment of the data covers,
+the analogue of the official code's 3,627 SMPL vertices); the all-vertex number comes second.
 Writes ``<out>/report.json``, pictures under ``docs/images/`` and the results section of
 ``docs/evaluation.md``.
 """
@@ -31,7 +37,7 @@ from cape_addon.core.bundle import load_bundle, write_manifest
 from cape_addon.core.geometry import vertex_normals
 from cape_addon.core.runtime import Decoder, encode, sample_z
 
-from .data.layout import read_dataset
+from .data.layout import coverage, read_dataset
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
@@ -40,6 +46,49 @@ BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 def _pose126(rot: np.ndarray) -> np.ndarray:
     """(N, 216) packed local rotations → (N, 126) float32 decoder pose condition."""
     return pose_features(np.asarray(rot).reshape(len(rot), 24, 3, 3))
+
+
+#: a region counts as clothed where more than half its vertices are displaced by more than this (m)
+CLOTHED_MM = 2.0
+ADHERENCE_SEEDS = 100
+
+
+def clothing_vertices(*phases) -> np.ndarray:
+    """(V,) bool: every vertex some garment of the given packed phases covers."""
+    return np.any([coverage(p.disp, np.asarray(p.clo_label).argmax(1), p.clo_label.shape[1]).any(0) for p in phases], axis=0)
+
+
+def adherence_regions(train, outfits) -> dict[str, np.ndarray]:
+    """The vertices that tell sleeve and leg length apart (from the training split): ``forearms``
+    are clothed in most frames of every long-sleeved outfit and in almost none of the
+    short-sleeved ones; ``shins`` likewise for the legs. (V,) bool each."""
+    labels = np.asarray(train.clo_label).argmax(1)
+    most = coverage(train.disp, labels, len(outfits), threshold=CLOTHED_MM / 1000, frequency=0.5)
+    rare = coverage(train.disp, labels, len(outfits), threshold=CLOTHED_MM / 1000, frequency=0.05)
+    long_s = [k for k, n in enumerate(outfits) if n.startswith("long")]
+    long_l = [k for k, n in enumerate(outfits) if n.endswith("long")]
+    short_s = [k for k in range(len(outfits)) if k not in long_s]
+    short_l = [k for k in range(len(outfits)) if k not in long_l]
+    return {"forearms": most[long_s].all(0) & ~rare[short_s].any(0), "shins": most[long_l].all(0) & ~rare[short_l].any(0)}
+
+
+def follows_label(disp: np.ndarray, outfit_idx: np.ndarray, regions: dict, outfits) -> np.ndarray:
+    """(N,) bool: whether displacements (N, V, 3) metres show the garment their outfit label
+    (N,) says: forearms clothed exactly for long sleeves, shins exactly for long legs (a region
+    is clothed where more than half its vertices move by more than :data:`CLOTHED_MM`)."""
+    mag = np.linalg.norm(disp, axis=-1) * 1000
+    ok = np.ones(len(disp), bool)
+    for region, long_ in (("forearms", lambda n: n.startswith("long")), ("shins", lambda n: n.endswith("long"))):
+        if not regions[region].any():
+            continue
+        clothed = (mag[:, regions[region]] > CLOTHED_MM).mean(1) > 0.5
+        ok &= clothed == np.array([long_(outfits[k]) for k in outfit_idx])
+    return ok
+
+
+def _adherence_summary(ok: np.ndarray, idx: np.ndarray, outfits) -> dict:
+    return {"overall": float(ok.mean()), "per_outfit": {n: float(ok[idx == k].mean()) for k, n in enumerate(outfits) if (idx == k).any()},
+            "samples": int(len(ok))}
 
 
 def _stats(err_mm: np.ndarray) -> dict:
@@ -106,8 +155,11 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
                 r, _, _ = coma(torch.from_numpy(gt))
             err["coma"].append(np.linalg.norm(r.numpy() - gt, axis=-1))
         log(f"auto-encoding {e}/{N}")
-    report = {"bundle": bundle.name, "data": os.path.relpath(os.path.abspath(data_dir), ROOT), "test_frames": int(N)}
-    # where the error sits: vertices some test garment covers vs bare skin (zero displacement)
+    report = {"bundle": bundle.name, "data": os.path.relpath(os.path.abspath(data_dir), ROOT), "test_frames": int(N),
+              "splits": splits_of(data_dir)}
+    # where the error sits: the clothing vertices (some garment of the data covers them: the
+    # headline), vertices some test garment covers vs bare skin (zero displacement)
+    clothing = clothing_vertices(train, test)
     covered = np.zeros(bundle.vertex_count, bool)
     for s in range(0, N, 256):
         covered |= np.abs(np.asarray(test.disp[s:min(N, s + 256)])).max(axis=(0, 2)) > 1e-4
@@ -115,7 +167,8 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
         if v:
             e = np.concatenate(v) * 1000
             part = lambda m: float(e[:, m].mean()) if m.any() else None  # noqa: E731
-            report[k] = dict(_stats(e), ae_covered_mm=part(covered), ae_bare_mm=part(~covered))
+            report[k] = dict(_stats(e), ae_clothing_mm=part(clothing), ae_covered_mm=part(covered), ae_bare_mm=part(~covered))
+    report["clothing_vertices"] = int(clothing.sum())
     report["covered_vertices"] = int(covered.sum())
     # pose dependence: one frame's code decoded with every frame's pose, vs that frame reused
     seqs = np.asarray(test.seq[:N])
@@ -164,21 +217,87 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
         dn = np.einsum("svk,vk->sv", S, normals)
         inside.append((dn[:, garment] < -1e-3).mean())
         spread.append(S.std(0).mean() * 1000)
+    # the outfit label against the code: z ~ N(0, I), each seed with every outfit, on test poses
+    names = list(bundle.outfits)
+    regions = adherence_regions(train, names)
+    seeds = ADHERENCE_SEEDS
+    Z = np.stack([sample_z(2000 + j, bundle.latent_size) for j in range(seeds)])
+    frames = np.linspace(0, N - 1, seeds).astype(int)
+    ok, oidx, raw_inside = [], [], []
+    for k, name in enumerate(names):
+        oh = np.zeros((seeds, len(names)), np.float32)
+        oh[:, k] = 1
+        S = dec.decode(Z, pose[frames], oh)
+        ok.append(follows_label(S, np.full(seeds, k), regions, names))
+        oidx.append(np.full(seeds, k))
+        dn = np.einsum("svk,vk->sv", S, normals)
+        raw_inside.append((dn[:, clothing] < -1e-3).mean(1))
+    gt_idx = np.asarray(test.clo_label[:N]).argmax(1)
+    gt_ok = np.concatenate([follows_label(np.asarray(test.disp[s:min(N, s + 256)]), gt_idx[s:s + 256], regions, names)
+                            for s in range(0, N, 256)])
+    report["label_adherence"] = {"model": _adherence_summary(np.concatenate(ok), np.concatenate(oidx), names),
+                                 "ground_truth": _adherence_summary(gt_ok, gt_idx, names),
+                                 "seeds": seeds, "clothed_threshold_mm": CLOTHED_MM,
+                                 "region_vertices": {k: int(v.sum()) for k, v in regions.items()}}
     report["samples"] = {"inside_fraction": float(np.mean(inside)), "spread_mm": float(np.mean(spread)),
-                         "n_samples": n_samples, "inside_threshold_mm": 1.0}
+                         "n_samples": n_samples, "inside_threshold_mm": 1.0,
+                         "inside_raw_fraction": float(np.mean(np.concatenate(raw_inside))),
+                         "inside_raw_samples": int(seeds * len(names))}
     report["checks"] = checks(report)
     report["seconds"] = round(time.time() - t0, 1)
     return report
 
 
+#: the targets of the model (docs/evaluation.md): CAPE's clothing-vertex auto-encoding error this
+#: fraction below PCA's; its pose-dependence error this fraction below the rigid baseline's from
+#: POSEDEP_FROM frames' distance on; label adherence and raw inside fraction bounds
+TARGETS = {"ae_below_pca": 0.15, "posedep_below_rigid": 0.30, "posedep_from_frames": 10, "label_adherence": 0.97,
+           "inside_raw": 0.01}
+
+
+def posedep_from(report: dict, frames: int = TARGETS["posedep_from_frames"]) -> dict | None:
+    """Mean garment-vertex pose-dependence error (mm) over offsets ≥ ``frames`` from the encoded
+    frame, for CAPE and rigid; None where the sequences are too short."""
+    by = report["posedep_garment_by_offset_mm"]
+    sel = [i for i, o in enumerate(by["offset_frames"]) if o >= frames]
+    if not sel:
+        return None
+    return {k: float(np.mean([by[k][i] for i in sel])) for k in ("cape", "rigid", "cape_anchored")}
+
+
 def checks(report: dict) -> dict:
-    """The comparisons the paper's table makes, as booleans (lower error is better)."""
+    """The paper's comparisons and the model's targets (:data:`TARGETS`), as booleans."""
     c = report["cape"]
-    out = {"cape_below_pca": c["ae_mean_mm"] < report["pca"]["ae_mean_mm"],
+    key = "ae_clothing_mm" if c.get("ae_clothing_mm") is not None else "ae_mean_mm"
+    out = {"cape_below_pca": c[key] < report["pca"][key],
            "cape_below_rigid": c["posedep_mean_mm"] < report["rigid"]["posedep_mean_mm"],
-           "cape_anchored_below_rigid": c["posedep_anchored_mean_mm"] < report["rigid"]["posedep_mean_mm"]}
+           "cape_anchored_below_rigid": c["posedep_anchored_mean_mm"] < report["rigid"]["posedep_mean_mm"],
+           "cape_15pct_below_pca_on_clothing": c[key] <= (1 - TARGETS["ae_below_pca"]) * report["pca"][key]}
     if "coma" in report:
-        out["cape_below_coma"] = c["ae_mean_mm"] < report["coma"]["ae_mean_mm"]
+        out["cape_below_coma"] = c[key] < report["coma"][key]
+    far = posedep_from(report)
+    if far:
+        out["posedep_30pct_below_rigid_from_10_frames"] = far["cape"] <= (1 - TARGETS["posedep_below_rigid"]) * far["rigid"]
+    if "label_adherence" in report:
+        out["label_adherence_97pct"] = report["label_adherence"]["model"]["overall"] >= TARGETS["label_adherence"]
+    if "inside_raw_fraction" in report.get("samples", {}):
+        out["inside_raw_at_most_1pct"] = report["samples"]["inside_raw_fraction"] <= TARGETS["inside_raw"]
+    return out
+
+
+def splits_of(data_dir: str) -> dict:
+    """{phase: {"sequences", "frames"}} of a packed dataset (its meta.json, else its arrays)."""
+    out = {}
+    meta_path = os.path.join(data_dir, "meta.json")
+    meta = json.load(open(meta_path)) if os.path.isfile(meta_path) else {}
+    for ph in ("train", "val", "test"):
+        if not os.path.isfile(os.path.join(data_dir, f"{ph}_pose.npy")):
+            continue
+        info = meta.get("phases", {}).get(ph, {})
+        seq = np.load(os.path.join(data_dir, f"{ph}_seq.npy")) if os.path.isfile(os.path.join(data_dir, f"{ph}_seq.npy")) else None
+        frames = info.get("frames", len(np.load(os.path.join(data_dir, f"{ph}_pose.npy"), mmap_mode="r")))
+        out[ph] = {"frames": int(frames), "sequences": len(info["sequences"]) if "sequences" in info else
+                   (int(len(np.unique(seq))) if seq is not None else None)}
     return out
 
 
@@ -242,15 +361,19 @@ def plot_posedep(report: dict, out_png: str) -> None:
 
 
 def write_doc(report: dict, doc_path: str, pictures: list[str], posedep_png: str | None = None) -> None:
+    """The results block of ``docs/evaluation.md`` (between the markers), from ``report``."""
     c, p, m, r = report["cape"], report["pca"], report.get("coma"), report["rigid"]
-    lines = [BEGIN, "", f"`make eval` on `{report['data']}` (test split, {report['test_frames']} frames), bundle "
-             f"`{report['bundle']}`. Per-vertex Euclidean error in millimetres over all vertices of every test frame.", "",
-             f"The last two columns split the mean between the {report.get('covered_vertices', 0):,} vertices some test "
-             "garment covers and the bare ones (true displacement zero).", "",
-             "| method | mean ± sd | median | covered vertices | bare vertices |", "|---|---|---|---|---|"]
     num = lambda v: "–" if v is None else f"{v:.2f}"  # noqa: E731
-    row = lambda name, x: (f"| {name} | {x['ae_mean_mm']:.2f} ± {x['ae_sd_mm']:.2f} | {x['ae_median_mm']:.2f} | "  # noqa: E731
-                           f"{num(x.get('ae_covered_mm'))} | {num(x.get('ae_bare_mm'))} |")
+    sp = report.get("splits", {})
+    split_txt = ", ".join(f"{ph} {v['frames']:,} frames / {v['sequences']} sequences" for ph, v in sp.items())
+    lines = [BEGIN, "", f"`make eval` on `{report['data']}` ({split_txt or str(report['test_frames']) + ' test frames'}), "
+             f"bundle `{report['bundle']}`; only the test split is evaluated. Per-vertex Euclidean error in millimetres.", "",
+             f"**Clothing vertices** ({report.get('clothing_vertices', 0):,}: every vertex some garment of the data covers, the "
+             "analogue of the official code's 3,627 SMPL vertices) are the headline; all vertices (bare skin included, where "
+             "every method is near zero) and the split between the vertices the test garments cover and the bare ones come second.", "",
+             "| method | clothing vertices | all vertices (mean ± sd) | median | covered | bare |", "|---|---|---|---|---|---|"]
+    row = lambda name, x: (f"| {name} | **{num(x.get('ae_clothing_mm'))}** | {x['ae_mean_mm']:.2f} ± {x['ae_sd_mm']:.2f} | "  # noqa: E731
+                           f"{x['ae_median_mm']:.2f} | {num(x.get('ae_covered_mm'))} | {num(x.get('ae_bare_mm'))} |")
     lines.append(row(f"PCA (latent {report.get('latent_size', '')})", p))
     if m:
         lines.append(row("CoMA-style autoencoder (unconditioned)", m))
@@ -259,29 +382,54 @@ def write_doc(report: dict, doc_path: str, pictures: list[str], posedep_png: str
               f"of the sequence decoded from that code and its own pose ({report['posedep_sequences']} sequences). "
               "*Anchored* adds CAPE's predicted pose-dependent change (decoded frame minus decoded encoded frame) to the "
               "encoded frame's true displacements, the way an existing garment is re-posed.", "",
-              "| method | all vertices (mm) | garment vertices (mm) |", "|---|---|---|",
-              f"| rigid: that frame's displacements reused on every frame | {r['posedep_mean_mm']:.2f} | {r['posedep_garment_mm']:.2f} |",
-              f"| CAPE: decoded with each frame's pose | {c['posedep_mean_mm']:.2f} | {c['posedep_garment_mm']:.2f} |",
+              "| method | all vertices (mm) | garment vertices (mm) | garment, ≥ 10 frames away (mm) |", "|---|---|---|---|"]
+    far = posedep_from(report) or {}
+    lines += [f"| rigid: that frame's displacements reused on every frame | {r['posedep_mean_mm']:.2f} | {r['posedep_garment_mm']:.2f} | {num(far.get('rigid'))} |",
+              f"| CAPE: decoded with each frame's pose | {c['posedep_mean_mm']:.2f} | {c['posedep_garment_mm']:.2f} | {num(far.get('cape'))} |",
               f"| CAPE anchored: that frame + CAPE's pose-dependent change | {c['posedep_anchored_mean_mm']:.2f} | "
-              f"{c['posedep_anchored_garment_mm']:.2f} |", ""]
+              f"{c['posedep_anchored_garment_mm']:.2f} | {num(far.get('cape_anchored'))} |", ""]
     if posedep_png:
         lines += [f"![pose dependence]({os.path.relpath(posedep_png, os.path.dirname(doc_path))})", "",
                   "*Error on the garment vertices against the distance in frames from the encoded frame: the rigid copy is "
                   "exact at the encoded frame and drifts as the pose moves away; CAPE pays its auto-encoding error there "
                   "and follows the pose.*", ""]
-    lines += [f"Samples (random z, {report['samples']['n_samples']} per pose): {100 * report['samples']['inside_fraction']:.2f} % of "
-              f"garment vertices pushed more than {report['samples']['inside_threshold_mm']:.0f} mm inside the body; spread across "
-              f"samples {report['samples']['spread_mm']:.2f} mm (mean per-vertex standard deviation).", ""]
-    said = {"cape_below_pca": "CAPE's auto-encoding error is below PCA's",
-            "cape_below_coma": "CAPE's auto-encoding error is below the CoMA-style autoencoder's",
-            "cape_below_rigid": "CAPE decoded from each pose is below the rigid baseline",
-            "cape_anchored_below_rigid": "CAPE anchored is below the rigid baseline"}
-    lines += ["Against the paper's claims:", ""]
-    lines += [f"- {said[k]}: **{'yes' if v else 'no'}**" for k, v in checks(report).items()]
+    smp = report["samples"]
+    lines += [f"Samples (random z, {smp['n_samples']} per pose): spread across samples {smp['spread_mm']:.2f} mm (mean per-vertex "
+              f"standard deviation); {100 * smp['inside_fraction']:.2f} % of garment vertices more than "
+              f"{smp['inside_threshold_mm']:.0f} mm inside the body."]
+    if "inside_raw_fraction" in smp:
+        lines[-1] += (f" Raw network output over {smp['inside_raw_samples']} samples (z ~ N(0, I), each outfit, before Keep "
+                      f"Outside): {100 * smp['inside_raw_fraction']:.2f} % of clothing vertices more than 1 mm inside.")
+    lines.append("")
+    la = report.get("label_adherence")
+    if la:
+        names = list(la["model"]["per_outfit"])
+        lines += [f"Label adherence ({la['seeds']} seeds × {len(names)} outfits, z ~ N(0, I), on test poses): a sample follows "
+                  f"its label when its forearms ({la['region_vertices']['forearms']} vertices) are clothed exactly for long sleeves "
+                  f"and its shins ({la['region_vertices']['shins']}) exactly for long legs (clothed: more than half the region's "
+                  f"vertices displaced by more than {la['clothed_threshold_mm']:.0f} mm).", "",
+                  "| | all | " + " | ".join(names) + " |", "|---" * (len(names) + 2) + "|"]
+        for who, key in (("CAPE samples", "model"), ("ground truth (test frames)", "ground_truth")):
+            d = la[key]
+            lines.append(f"| {who} | {100 * d['overall']:.1f} % | " + " | ".join(
+                f"{100 * d['per_outfit'][n]:.1f} %" if n in d["per_outfit"] else "–" for n in names) + " |")
+        lines.append("")
+    said = {"cape_below_pca": "CAPE's auto-encoding error (clothing vertices) is below PCA's",
+            "cape_15pct_below_pca_on_clothing": "... and at least 15 % below it",
+            "cape_below_coma": "CAPE's auto-encoding error (clothing vertices) is below the CoMA-style autoencoder's",
+            "cape_below_rigid": "CAPE decoded from each pose is below the rigid baseline (all vertices)",
+            "cape_anchored_below_rigid": "CAPE anchored is below the rigid baseline (all vertices)",
+            "posedep_30pct_below_rigid_from_10_frames": "CAPE decoded from each pose is at least 30 % below rigid on garment vertices, from 10 frames' distance on",
+            "label_adherence_97pct": "the outfit label decides the garment in at least 97 % of samples",
+            "inside_raw_at_most_1pct": "at most 1 % of clothing vertices of raw samples more than 1 mm inside the body"}
+    lines += ["Against the paper's claims and the model's targets:", ""]
+    lines += [f"- {said.get(k, k)}: **{'yes' if v else 'no'}**" for k, v in checks(report).items()]
     lines += [""]
     for pic in pictures:
         lines += [f"![evaluation]({os.path.relpath(pic, os.path.dirname(doc_path))})", ""]
-    lines += ["*Rows: test frames; columns: ground truth, reconstruction, two samples; posed with the body's skinning.*", "", END]
+    if pictures:
+        lines += ["*Rows: test frames; columns: ground truth, reconstruction, two samples; posed with the body's skinning.*", ""]
+    lines += [END]
     block = "\n".join(lines)
     text = open(doc_path).read() if os.path.isfile(doc_path) else "# Evaluation\n\n" + BEGIN + "\n" + END + "\n"
     if BEGIN in text and END in text:
@@ -302,7 +450,10 @@ def record_in_bundle(bundle_dir: str, report: dict) -> None:
     m["metrics"] = dict(m.get("metrics") or {}, eval={
         "data": report["data"], "test_frames": report["test_frames"], "date": datetime.date.today().isoformat(),
         "cape": report["cape"], "pca": report["pca"], "rigid": report["rigid"],
-        **({"coma": report["coma"]} if "coma" in report else {}), "samples": report["samples"], "checks": report["checks"]})
+        **({"coma": report["coma"]} if "coma" in report else {}), "samples": report["samples"], "checks": report["checks"],
+        "clothing_vertices": report.get("clothing_vertices"), "splits": report.get("splits"),
+        "label_adherence": {k: report["label_adherence"][k]["overall"] for k in ("model", "ground_truth")}
+        if "label_adherence" in report else None})
     write_manifest(bundle_dir, m)
     load_bundle(bundle_dir, check_networks=False)
 

@@ -21,6 +21,15 @@ class LossWeights:
     kl: float = 8e-4
     gan: float = 0.1
     unit: str = "m"
+    # weight of the encoder's confusion loss against the latent outfit classifier (cross-entropy
+    # of the classifier's prediction against the uniform distribution over outfits): 0 in the
+    # paper. Above 0 the code carries no outfit information, so a code drawn from N(0, I) takes
+    # its garment type from the outfit label (Fader-network style adversary, Lample et al. 2017)
+    adv: float = 0.0
+    # weight of the inside penalty: the mean inward normal component (same unit as recon) of the
+    # decoded displacements, against the body's rest normals; 0 in the paper. Cloth never lies
+    # inside the body, so this costs the fit nothing and keeps the raw output out of the skin
+    inside: float = 0.0
 
     @property
     def length_scale(self) -> float:
@@ -62,3 +71,20 @@ def gan_loss(logits: torch.Tensor, real: bool) -> torch.Tensor:
     """Sigmoid cross-entropy of a patch map (B, P) against all-real or all-fake labels."""
     target = torch.ones_like(logits) if real else torch.zeros_like(logits)
     return F.binary_cross_entropy_with_logits(logits, target)
+
+
+def confusion_loss(logits: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy of class logits (B, K) against the uniform distribution: log K when the
+    prediction says nothing, larger the more confident it is (what the encoder minimises)."""
+    return -F.log_softmax(logits, dim=-1).mean()
+
+
+def classifier_loss(logits: torch.Tensor, onehot: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy of class logits (B, K) against one-hot labels (B, K)."""
+    return F.cross_entropy(logits, onehot.argmax(-1))
+
+
+def inside_penalty(pred: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+    """Mean over vertices of how far displacements (B, V, 3) point into the body along the rest
+    normals (V, 3): relu(−d·n)."""
+    return torch.relu(-(pred * normals[None]).sum(-1)).mean()

@@ -22,11 +22,11 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from cape_addon.core.body import CONDITION_JOINTS, Body
+from cape_addon.core.body import Body, pose_features
 
 from .checkpoint import load_state, save_checkpoint
 from .config import Config, load_config
-from .data.layout import read_dataset
+from .data.layout import coverage, read_dataset
 from .losses import mesh_edges
 from .training import train_step
 from .nn.model import CAPE, MeshAutoencoder
@@ -35,16 +35,24 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 # ---------------------------------------------------------------- data
-class Split:
-    """One phase of a packed dataset as batches of (disp (B,V,3), pose (B,126), outfit (B,4))."""
+#: where a dataset has no validation phase, its last this many training frames are held out for
+#: validation (the official CAPE code's rule) and not trained on
+VAL_FALLBACK_FRAMES = 100
 
-    def __init__(self, folder: str, phase: str):
+
+class Split:
+    """One phase of a packed dataset (or the frames ``rows`` of it) as batches of
+    (disp (B,V,3) metres, pose (B,126), outfit (B,4) one-hot)."""
+
+    def __init__(self, folder: str, phase: str, rows: np.ndarray | None = None):
         d = read_dataset(folder, phase)
-        self.disp = d.disp  # memory-mapped
-        rot = np.asarray(d.rot, np.float32).reshape(len(d.rot), 24, 9)
-        self.pose = np.ascontiguousarray(rot[:, list(CONDITION_JOINTS)].reshape(len(rot), -1))
-        self.outfit = np.asarray(d.clo_label, np.float32)
-        self.seq = np.asarray(d.seq)
+        rows = np.arange(len(d.pose)) if rows is None else np.asarray(rows)
+        self.phase, self.rows = phase, rows
+        self.disp = d.disp if len(rows) == len(d.pose) else _Rows(d.disp, rows)  # memory-mapped
+        rot = np.asarray(d.rot, np.float32)[rows]
+        self.pose = pose_features(rot.reshape(len(rot), 24, 3, 3))  # the runtime's own condition
+        self.outfit = np.asarray(d.clo_label, np.float32)[rows]
+        self.seq = np.asarray(d.seq)[rows]
         self.meta = d.meta
         # frames grouped by sequence: for each frame its sorted position, its sequence's first
         # sorted position and frame count (what same_sequence draws from)
@@ -80,6 +88,45 @@ class Split:
         k = rng.integers(0, np.maximum(n - 1, 1))
         k = k + (k >= self._pos[idx] - first)  # skip the frame itself
         return np.where(n > 1, self._order[first + np.minimum(k, n - 1)], idx)
+
+    def coverage(self) -> np.ndarray:
+        """(n_outfits, V) bool: the vertices some frame of each outfit type moves (what a garment
+        of that type can cover; :func:`capenet.data.layout.coverage`)."""
+        return coverage(self.disp, self.outfit.argmax(1), self.outfit.shape[1])
+
+
+class _Rows:
+    """Row subset of a (memory-mapped) array, indexed like the array (``a[idx]``, ``a[s:e]``)."""
+
+    def __init__(self, a, rows):
+        self.a, self.rows = a, np.asarray(rows)
+        self.shape = (len(self.rows),) + tuple(a.shape[1:])
+
+    def __len__(self):
+        return len(self.rows)
+
+    def __getitem__(self, idx):
+        r = self.rows[idx]
+        if np.ndim(r) == 0:
+            return self.a[int(r)]
+        order = np.argsort(r)
+        got = np.asarray(self.a[r[order]])
+        return got[np.argsort(order)]
+
+
+def training_splits(folder: str) -> tuple[Split, Split, str]:
+    """(train, validation, rule): the dataset's ``val`` phase where it has one, else the last
+    :data:`VAL_FALLBACK_FRAMES` frames of ``train`` (a fifth of them for a set under 500
+    frames), held out and not trained on. The test phase is never touched here: it is
+    ``make eval``'s alone."""
+    if os.path.isfile(os.path.join(folder, "val_pose.npy")):
+        return Split(folder, "train"), Split(folder, "val"), "the dataset's val phase"
+    n = len(read_dataset(folder, "train").pose)
+    k = min(VAL_FALLBACK_FRAMES, n // 5)
+    if k < 1:
+        raise SystemExit(f"{folder}: no val phase, and {n} training frames are too few to hold some out for validation")
+    return (Split(folder, "train", np.arange(n - k)), Split(folder, "train", np.arange(n - k, n)),
+            f"the last {k} training frames (no val phase; the official CAPE code holds out the last {VAL_FALLBACK_FRAMES})")
 
 
 def dataset_body(folder: str) -> Body:
@@ -155,11 +202,16 @@ def plot_curves(run_dir: str) -> None:
     if "gan_g" in tr[0]:
         ax[1].plot(x, [r["gan_g"] for r in tr], label="GAN (G)")
         ax[1].plot(x, [r["gan_d"] for r in tr], label="GAN (D)")
+    if "adv_c" in tr[0]:
+        ax[1].plot(x, [r["adv_c"] for r in tr], label="outfit from z (classifier CE)")
+        ax[1].axhline(np.log(4), color="grey", lw=0.5)
     ax[1].set_xlabel("epoch")
     ax[1].legend()
     ax[1].set_title("KL and adversarial losses")
     if va:
-        ax[2].plot([r["epoch"] for r in va], [r["ae_mean_mm"] for r in va], "o-", label="val per-vertex error (mm)")
+        ax[2].plot([r["epoch"] for r in va], [r["ae_mean_mm"] for r in va], "o-", label="val per-vertex error, all (mm)")
+        if "ae_clothing_mm" in va[0]:
+            ax[2].plot([r["epoch"] for r in va], [r["ae_clothing_mm"] for r in va], "o-", label="val, clothing vertices (mm)")
         ax[2].set_xlabel("epoch")
         ax[2].legend()
         ax[2].set_title("validation auto-encoding error")
@@ -169,7 +221,10 @@ def plot_curves(run_dir: str) -> None:
 
 
 @torch.no_grad()
-def validate(model, split: Split, device, n_max=512, batch=32) -> dict:
+def validate(model, split: Split, device, clothing: np.ndarray | None = None, n_max=512, batch=32) -> dict:
+    """Auto-encoding error (mm, per vertex, encoder mean) on up to ``n_max`` frames of ``split``:
+    over all vertices, and over the ``clothing`` vertices (V,) bool when given (what selects
+    ``best.pt``)."""
     model.eval()
     idx = np.linspace(0, len(split) - 1, min(n_max, len(split))).astype(int)
     errs = []
@@ -177,178 +232,240 @@ def validate(model, split: Split, device, n_max=512, batch=32) -> dict:
         x, pose, outfit = split.batch(idx[s:s + batch], device)
         mu, _ = model.encoder(x)
         rec = model.decoder(mu, pose, outfit)
-        errs.append((rec - x).norm(dim=-1).flatten().cpu().numpy())
+        errs.append((rec - x).norm(dim=-1).cpu().numpy())
     e = np.concatenate(errs) * 1000
     model.train()
-    return {"ae_mean_mm": float(e.mean()), "ae_median_mm": float(np.median(e)), "frames": int(len(idx))}
+    out = {"ae_mean_mm": float(e.mean()), "ae_median_mm": float(np.median(e)), "frames": int(len(idx))}
+    if clothing is not None and clothing.any():
+        out["ae_clothing_mm"] = float(e[:, clothing].mean())
+    return out
 
 
 def make_optimizers(model, cfg: Config):
     """SGD (the paper) or Adam for the generator and, for CAPE, the discriminator at
-    ``d_lr_scale`` × the generator's rate. Returns (opt_g, opt_d or None)."""
+    ``d_lr_scale`` × the generator's rate and the latent outfit classifier at the generator's
+    rate. Returns (opt_g, opt_d or None, opt_c or None)."""
     o = cfg.optim
     disc = getattr(model, "discriminator", None)
-    gen = [p for n, p in model.named_parameters() if not n.startswith("discriminator.")]
+    clf = getattr(model, "latent_classifier", None)
+    gen = [p for n, p in model.named_parameters() if not n.startswith(("discriminator.", "latent_classifier."))]
     if o.optimizer == "sgd":
         make = lambda params, lr: torch.optim.SGD(params, lr=lr, momentum=o.momentum, weight_decay=o.weight_decay)  # noqa: E731
     elif o.optimizer == "adam":
         make = lambda params, lr: torch.optim.Adam(params, lr=lr, weight_decay=o.weight_decay)  # noqa: E731
     else:
         raise SystemExit(f"unknown optimizer {o.optimizer!r} (sgd or adam)")
-    return make(gen, o.lr), (make(disc.parameters(), o.lr * o.d_lr_scale) if disc is not None else None)
+    return (make(gen, o.lr), make(disc.parameters(), o.lr * o.d_lr_scale) if disc is not None else None,
+            make(clf.parameters(), o.lr) if clf is not None else None)
 
 
 # ---------------------------------------------------------------- training
-def train(args) -> dict:
-    rank, world, local = dist_setup()
-    cfg = load_config(args.config)
-    o = cfg.optim
-    if args.epochs:
-        o.epochs = args.epochs
-    device = torch.device(args.device or (f"cuda:{local}" if torch.cuda.is_available() else "cpu"))
-    if device.type == "cpu" and args.threads:
+class Run:
+    """Everything one training run holds: configuration, data, model, optimisers, progress."""
+
+    def __init__(self, args):
+        self.args = args
+        self.rank, self.world, local = dist_setup()
+        self.cfg = cfg = load_config(args.config)
+        if args.epochs:
+            cfg.optim.epochs = args.epochs
+        self.device = torch.device(args.device or (f"cuda:{local}" if torch.cuda.is_available() else "cpu"))
+        self.state = {"epoch": 0, "step": 0, "global_step": 0, "best": math.inf, "train_seconds": 0.0, "stale": 0}
+        self.t_start = time.time()
+        self.last_path = os.path.join(args.run, "last.pt")
+        self.metrics_path = os.path.join(args.run, "metrics.jsonl")
+
+
+def setup(args) -> Run:
+    """Data, mesh hierarchy, model (with its output mask from the training split), optimisers."""
+    r = Run(args)
+    cfg, o = r.cfg, r.cfg.optim
+    if r.device.type == "cpu" and args.threads:
         torch.set_num_threads(args.threads)
-    torch.manual_seed(o.seed + rank)
+    torch.manual_seed(o.seed + r.rank)
     np.random.seed(o.seed)
-    body = dataset_body(args.data)
-    train_split = Split(args.data, "train")
-    val_split = Split(args.data, "test")
-    if train_split.disp.shape[1] != body.n_vertices:
-        raise SystemExit(f"{args.data}: displacements have {train_split.disp.shape[1]} vertices, body.npz {body.n_vertices}")
+    r.body = dataset_body(args.data)
+    r.train_split, r.val_split, r.val_rule = training_splits(args.data)
+    if r.train_split.disp.shape[1] != r.body.n_vertices:
+        raise SystemExit(f"{args.data}: displacements have {r.train_split.disp.shape[1]} vertices, body.npz {r.body.n_vertices}")
     from .mesh import cached_hierarchy
 
-    hier = cached_hierarchy(body.vertices, body.faces, os.path.join(ROOT, ".cache", "hierarchy"))
+    hier = cached_hierarchy(r.body.vertices, r.body.faces, os.path.join(ROOT, ".cache", "hierarchy"))
     if args.model == "coma":  # the unconditioned baseline: reconstruction and edge losses only
-        model = MeshAutoencoder(hier, cfg.network).to(device)
-        cfg.loss.kl, cfg.loss.gan = 0.0, 0.0
+        r.model = MeshAutoencoder(hier, cfg.network).to(r.device)
+        cfg.loss.kl, cfg.loss.gan, cfg.loss.adv = 0.0, 0.0, 0.0  # (the inside penalty applies to both)
     else:
-        model = CAPE(hier, cfg.network).to(device)
-    edges = torch.as_tensor(mesh_edges(body.faces), device=device)
-    opt_g, opt_d = make_optimizers(model, cfg)
+        r.model = CAPE(hier, cfg.network).to(r.device)
+    cover = r.train_split.coverage()
+    r.clothing = cover.any(0)  # the clothing vertices: what validation measures
+    dec = r.model.decoder
+    if dec.masked:
+        mask = cover if (cfg.network.output_mask == "outfit" and dec.conditioned) else np.repeat(r.clothing[None], len(dec.out_mask), 0)
+        dec.out_mask.copy_(torch.from_numpy(mask.astype(np.float32)))
+    r.edges = torch.as_tensor(mesh_edges(r.body.faces), device=r.device)
+    r.normals = torch.as_tensor(r.body.normals, device=r.device)
+    r.opt_g, r.opt_d, r.opt_c = make_optimizers(r.model, cfg)
     os.makedirs(args.run, exist_ok=True)
-    last_path = os.path.join(args.run, "last.pt")
-    state = {"epoch": 0, "step": 0, "global_step": 0, "best": math.inf, "train_seconds": 0.0}
-    if args.resume and os.path.isfile(last_path):
-        st = load_state(last_path)
-        model.load_state_dict(st["model"])
-        opt_g.load_state_dict(st["opt_g"])
-        if opt_d is not None:
-            opt_d.load_state_dict(st["opt_d"])
-        state.update(st["progress"])
+    return r
+
+
+def resume(r: Run) -> None:
+    """Continue from ``last.pt`` (weights, optimisers, progress, RNG) with ``--resume``; refuse to
+    overwrite an existing run without ``--resume`` or ``--force``."""
+    a = r.args
+    if a.resume and os.path.isfile(r.last_path):
+        st = load_state(r.last_path)
+        r.model.load_state_dict(st["model"])
+        for opt, key in ((r.opt_g, "opt_g"), (r.opt_d, "opt_d"), (r.opt_c, "opt_c")):
+            if opt is not None and st.get(key) is not None:
+                opt.load_state_dict(st[key])
+        r.state.update(st["progress"])
         torch.set_rng_state(st["rng"])
-        if rank == 0:
-            print(f"resumed {last_path}: epoch {state['epoch']}, step {state['step']}", flush=True)
-    elif os.path.isfile(last_path) and not args.force:
-        raise SystemExit(f"{last_path} exists: pass --resume to continue that run or --force to start over")
-    gen = _Gen(model) if args.model == "cape" else model
-    disc = getattr(model, "discriminator", None)
-    if world > 1:
+        if r.rank == 0:
+            print(f"resumed {r.last_path}: epoch {r.state['epoch']}, step {r.state['step']}", flush=True)
+    elif os.path.isfile(r.last_path) and not a.force:
+        raise SystemExit(f"{r.last_path} exists: pass --resume to continue that run or --force to start over")
+
+
+def checkpoint(r: Run, path: str, val: dict | None = None) -> None:
+    if r.rank != 0:
+        return
+    a, B = r.args, r.cfg.optim.batch_size
+    meta_data = {k: r.train_split.meta.get(k) for k in ("source", "seed", "generator_version", "vertex_count", "topology_hash")}
+    hours = round((r.state["train_seconds"] + time.time() - r.t_start) / 3600, 3)
+    st = {"model": r.model.state_dict(), "opt_g": r.opt_g.state_dict(), "opt_d": r.opt_d.state_dict() if r.opt_d else None,
+          "opt_c": r.opt_c.state_dict() if r.opt_c else None, "model_kind": a.model,
+          "progress": dict(r.state, train_seconds=r.state["train_seconds"] + time.time() - r.t_start),
+          "rng": torch.get_rng_state(), "config": r.cfg.raw, "config_path": a.config,
+          "meta": {"provenance": {
+              "data": {"path": os.path.relpath(os.path.abspath(a.data), ROOT), **meta_data,
+                       "train_frames": len(r.train_split), "val_frames": len(r.val_split), "validation": r.val_rule,
+                       "clothing_vertices": int(r.clothing.sum())},
+              "training": {"config": os.path.relpath(os.path.abspath(a.config), ROOT), "epochs_done": r.state["epoch"],
+                           "steps": r.state["global_step"], "batch_size": B, "world_size": r.world,
+                           "device": str(r.device) if r.device.type == "cpu" else torch.cuda.get_device_name(r.device),
+                           "threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),
+                           "hours": hours, "finished": datetime.datetime.now().isoformat(timespec="seconds")}},
+              "metrics": {"val": val} if val else {}}}
+    save_checkpoint(path, st)
+
+
+def validate_and_checkpoint(r: Run, steps_per_epoch: int) -> None:
+    """Validate (rank 0), keep ``best.pt`` by the clothing-vertex error, count validations without
+    improvement (``optim.patience``), write ``last.pt`` and the curves."""
+    if r.rank != 0:
+        return
+    val = validate(r.model, r.val_split, r.device, r.clothing)
+    at = r.state["epoch"] + r.state["step"] / steps_per_epoch
+    with open(r.metrics_path, "a") as fh:
+        fh.write(json.dumps({"kind": "val", "epoch": at, **val}) + "\n")
+    key = val.get("ae_clothing_mm", val["ae_mean_mm"])
+    print(f"epoch {at:.2f}: val per-vertex error {key:.2f} mm on clothing vertices ({val['ae_mean_mm']:.2f} on all)", flush=True)
+    if key < r.state["best"]:
+        r.state["best"], r.state["stale"] = key, 0
+        checkpoint(r, os.path.join(r.args.run, "best.pt"), val)
+    else:
+        r.state["stale"] = r.state.get("stale", 0) + 1
+    checkpoint(r, r.last_path, val)
+    plot_curves(r.args.run)
+
+
+def train_epoch(r: Run, gen_ddp, disc_ddp, clf_ddp, steps_per_epoch: int, deadline) -> bool:
+    """The rest of the current epoch (from ``state['step']``). Returns True where a time or step
+    limit stopped it."""
+    a, o, st = r.args, r.cfg.optim, r.state
+    B, epoch = o.batch_size, st["epoch"]
+    perm = np.random.default_rng(o.seed * 1000 + epoch).permutation(len(r.train_split))
+    perm = perm[r.rank::r.world][:steps_per_epoch * B]
+    prog = Progress(steps_per_epoch, every=a.log_every, quiet=r.rank != 0, start=st["step"])
+    acc, nacc = {}, 0
+    disc = getattr(r.model, "discriminator", None)
+    clf = getattr(r.model, "latent_classifier", None)
+    if r.rank == 0:
+        print(f"epoch {epoch + 1}/{o.epochs} lr {o.lr_at(epoch):.2e}", flush=True)
+    for step in range(st["step"], steps_per_epoch):
+        lr = o.lr_at(epoch + step / steps_per_epoch)
+        for opt, scale in ((r.opt_g, 1.0), (r.opt_d, o.d_lr_scale), (r.opt_c, 1.0)):
+            for g in (opt.param_groups if opt else []):
+                g["lr"] = lr * scale
+        other = None
+        if o.encode_other_frame > 0 and a.model == "cape":
+            other = (o.encode_other_frame, np.random.default_rng([o.seed, r.rank, epoch, step]))
+        batch = r.train_split.batch(perm[step * B:(step + 1) * B], r.device, other)
+        try:
+            parts = train_step(gen_ddp, disc, batch, r.opt_g, r.opt_d, r.edges, r.cfg.loss, disc_train=disc_ddp,
+                               grad_clip=o.grad_clip, clf=clf_ddp if clf is not None else None, opt_c=r.opt_c,
+                               normals=r.normals)
+        except FloatingPointError as exc:
+            raise SystemExit(f"epoch {epoch + 1} step {step}: {exc}") from None
+        for k, v in parts.items():
+            acc[k] = acc.get(k, 0.0) + v
+        nacc += 1
+        st["step"] = step + 1
+        st["global_step"] += 1
+        prog.show(step + 1, f"rec {parts['recon'] * 1000:.2f} mm edge {parts['edge'] * 1000:.2f} mm kl {parts['kl']:.1f}"
+                  + (f" G {parts['gan_g']:.2f} D {parts['gan_d']:.2f}" if "gan_g" in parts else "")
+                  + (f" adv {parts['adv_c']:.2f}" if "adv_c" in parts else ""))
+        if r.rank == 0 and (st["global_step"] % a.log_every == 0):
+            with open(r.metrics_path, "a") as fh:
+                fh.write(json.dumps({"kind": "train", "epoch": epoch + (step + 1) / steps_per_epoch,
+                                     "step": st["global_step"], "lr": lr, **{k: v / nacc for k, v in acc.items()}}) + "\n")
+            acc, nacc = {}, 0
+        if r.rank == 0 and a.ckpt_every and st["global_step"] % a.ckpt_every == 0:
+            checkpoint(r, r.last_path)
+        if (deadline and time.time() > deadline) or (a.max_steps and st["global_step"] >= a.max_steps):
+            return True
+    return False
+
+
+def train(args) -> dict:
+    """``make train``: :func:`setup`, :func:`resume`, then epochs of :func:`train_epoch`, each
+    ending in :func:`validate_and_checkpoint`, until the config's epochs, a limit or
+    ``optim.patience`` validations without improvement."""
+    r = setup(args)
+    resume(r)
+    o = r.cfg.optim
+    gen = _Gen(r.model) if args.model == "cape" else r.model
+    disc = getattr(r.model, "discriminator", None)
+    clf = getattr(r.model, "latent_classifier", None)
+    gen_ddp, disc_ddp, clf_ddp = gen, disc, clf
+    if r.world > 1:
         from torch.nn.parallel import DistributedDataParallel as DDP
 
-        ids = [device.index] if device.type == "cuda" else None
+        ids = [r.device.index] if r.device.type == "cuda" else None
         gen_ddp = DDP(gen, device_ids=ids, broadcast_buffers=False)
         disc_ddp = DDP(disc, device_ids=ids, broadcast_buffers=False) if disc is not None else None
-    else:
-        gen_ddp, disc_ddp = gen, disc
-    w = cfg.loss
-    B = o.batch_size
-    n = len(train_split)
-    steps_per_epoch = n // (B * world)
-    meta_data = {k: train_split.meta.get(k) for k in ("source", "seed", "generator_version", "vertex_count", "topology_hash")}
-    metrics_path = os.path.join(args.run, "metrics.jsonl")
-    t_start = time.time()
-    deadline = t_start + args.max_hours * 3600 if args.max_hours else None
+        clf_ddp = DDP(clf, device_ids=ids, broadcast_buffers=False) if clf is not None else None
+    steps_per_epoch = len(r.train_split) // (o.batch_size * r.world)
+    if r.rank == 0:
+        print(f"train {len(r.train_split)} frames, validation {len(r.val_split)} ({r.val_rule}), "
+              f"{int(r.clothing.sum())} clothing vertices", flush=True)
+    deadline = r.t_start + args.max_hours * 3600 if args.max_hours else None
+    st = r.state
     stop = False
-
-    def checkpoint(path, val=None):
-        if rank != 0:
-            return
-        st = {"model": model.state_dict(), "opt_g": opt_g.state_dict(), "opt_d": opt_d.state_dict() if opt_d else None,
-              "model_kind": args.model,
-              "progress": dict(state, train_seconds=state["train_seconds"] + time.time() - t_start),
-              "rng": torch.get_rng_state(), "config": cfg.raw, "config_path": args.config,
-              "meta": {"provenance": {
-                  "data": {"path": os.path.relpath(os.path.abspath(args.data), ROOT), **meta_data,
-                           "train_frames": n, "test_frames": len(val_split)},
-                  "training": {"config": os.path.relpath(os.path.abspath(args.config), ROOT), "epochs_done": state["epoch"],
-                               "steps": state["global_step"], "batch_size": B, "world_size": world,
-                               "device": str(device) if device.type == "cpu" else torch.cuda.get_device_name(device),
-                               "threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),
-                               "hours": round((state["train_seconds"] + time.time() - t_start) / 3600, 3),
-                               "finished": datetime.datetime.now().isoformat(timespec="seconds")}},
-                  "metrics": {"val": val} if val else {}}}
-        save_checkpoint(path, st)
-
-    model.train()
-    while state["epoch"] < o.epochs and not stop:
-        epoch = state["epoch"]
-        perm = np.random.default_rng(o.seed * 1000 + epoch).permutation(n)
-        perm = perm[rank::world][:steps_per_epoch * B]
-        prog = Progress(steps_per_epoch, every=args.log_every, quiet=rank != 0, start=state["step"])
-        acc, nacc = {}, 0
-        if rank == 0:
-            print(f"epoch {epoch + 1}/{o.epochs} lr {o.lr_at(epoch):.2e}", flush=True)
-        for step in range(state["step"], steps_per_epoch):
-            lr = o.lr_at(epoch + step / steps_per_epoch)
-            for g in opt_g.param_groups:
-                g["lr"] = lr
-            for g in (opt_d.param_groups if opt_d else []):
-                g["lr"] = lr * o.d_lr_scale
-            other = None
-            if o.encode_other_frame > 0 and args.model == "cape":
-                other = (o.encode_other_frame, np.random.default_rng([o.seed, rank, epoch, step]))
-            batch = train_split.batch(perm[step * B:(step + 1) * B], device, other)
-            try:
-                parts = train_step(gen_ddp, disc, batch, opt_g, opt_d, edges, w, disc_train=disc_ddp, grad_clip=o.grad_clip)
-            except FloatingPointError as exc:
-                raise SystemExit(f"epoch {epoch + 1} step {step}: {exc}") from None
-            for k, v in parts.items():
-                acc[k] = acc.get(k, 0.0) + v
-            nacc += 1
-            state["step"] = step + 1
-            state["global_step"] += 1
-            prog.show(step + 1, f"rec {parts['recon'] * 1000:.2f} mm edge {parts['edge'] * 1000:.2f} mm kl {parts['kl']:.1f}"
-                      + (f" G {parts['gan_g']:.2f} D {parts['gan_d']:.2f}" if "gan_g" in parts else ""))
-            if rank == 0 and (state["global_step"] % args.log_every == 0):
-                with open(metrics_path, "a") as fh:
-                    fh.write(json.dumps({"kind": "train", "epoch": epoch + (step + 1) / steps_per_epoch,
-                                         "step": state["global_step"], "lr": lr,
-                                         **{k: v / nacc for k, v in acc.items()}}) + "\n")
-                acc, nacc = {}, 0
-            if rank == 0 and args.ckpt_every and state["global_step"] % args.ckpt_every == 0:
-                checkpoint(last_path)
-            if deadline and time.time() > deadline:
-                stop = True
-                break
-            if args.max_steps and state["global_step"] >= args.max_steps:
-                stop = True
-                break
-        end_of_epoch = state["step"] >= steps_per_epoch
+    r.model.train()
+    while st["epoch"] < o.epochs and not stop:
+        stop = train_epoch(r, gen_ddp, disc_ddp, clf_ddp, steps_per_epoch, deadline)
+        end_of_epoch = st["step"] >= steps_per_epoch
         if end_of_epoch:
-            state["epoch"] += 1
-            state["step"] = 0
-        if end_of_epoch or (stop and state["step"] > 0):
+            st["epoch"] += 1
+            st["step"] = 0
+        if end_of_epoch or (stop and st["step"] > 0):
             # validate at every epoch end, and where a time or step limit stops the run mid-epoch
             # (so best.pt never misses the last hours of a stopped run)
-            val = validate(model, val_split, device) if rank == 0 else None
-            if rank == 0:
-                at = state["epoch"] + state["step"] / steps_per_epoch
-                with open(metrics_path, "a") as fh:
-                    fh.write(json.dumps({"kind": "val", "epoch": at, **val}) + "\n")
-                print(f"epoch {at:.2f}: val per-vertex error {val['ae_mean_mm']:.2f} mm (median {val['ae_median_mm']:.2f})", flush=True)
-                if val["ae_mean_mm"] < state["best"]:
-                    state["best"] = val["ae_mean_mm"]
-                    checkpoint(os.path.join(args.run, "best.pt"), val)
-                checkpoint(last_path, val)
-                plot_curves(args.run)
+            validate_and_checkpoint(r, steps_per_epoch)
+            if o.patience and st.get("stale", 0) >= o.patience:
+                if r.rank == 0:
+                    print(f"early stop: {o.patience} validations without improvement", flush=True)
+                stop = True
         else:
-            checkpoint(last_path)
-    if rank == 0:
+            checkpoint(r, r.last_path)
+    if r.rank == 0:
         plot_curves(args.run)
-        print(f"stopped at epoch {state['epoch']} step {state['step']} ({'done' if state['epoch'] >= o.epochs else 'resume with --resume'})")
+        print(f"stopped at epoch {st['epoch']} step {st['step']} ({'done' if st['epoch'] >= o.epochs else 'resume with --resume'})")
     if dist.is_initialized():
         dist.destroy_process_group()
-    return state
+    return st
 
 
 def main(argv=None) -> int:

@@ -4,16 +4,20 @@ from __future__ import annotations
 
 import torch
 
-from .losses import LossWeights, edge_loss, gan_loss, kl_divergence, recon_l1
+from .losses import (
+    LossWeights, classifier_loss, confusion_loss, edge_loss, gan_loss, inside_penalty, kl_divergence, recon_l1,
+)
 
 
-def generator_losses(gen, disc, x, pose, outfit, edges, w: LossWeights, x_enc=None):
+def generator_losses(gen, disc, x, pose, outfit, edges, w: LossWeights, x_enc=None, clf=None, normals=None):
     """Losses of the generator on a batch; ``gen(x, pose, outfit) -> (recon, mu, logvar)``.
 
     ``x_enc`` (B, V, 3) metres, optional: what the encoder sees instead of ``x`` (another frame
     of the same garment instance, see ``OptimConfig.encode_other_frame``); the decoder's output
-    is still compared with ``x``, decoded with ``x``'s pose and outfit.
-    Returns (total, dict of floats, reconstruction)."""
+    is still compared with ``x``, decoded with ``x``'s pose and outfit. ``clf``: the latent
+    outfit classifier (frozen here) the encoder is to confuse (weight ``w.adv``). ``normals``
+    (V, 3): the body's rest normals, for the inside penalty (weight ``w.inside``).
+    Returns (total, dict of floats, reconstruction, mu)."""
     recon, mu, logvar = gen(x if x_enc is None else x_enc, pose, outfit)
     k = w.length_scale
     l_rec = k * recon_l1(recon, x)
@@ -25,8 +29,16 @@ def generator_losses(gen, disc, x, pose, outfit, edges, w: LossWeights, x_enc=No
         l_g = gan_loss(disc(recon, pose, outfit), real=True)
         total = total + w.gan * l_g
         parts["gan_g"] = l_g.item()
+    if normals is not None and w.inside > 0:
+        l_in = k * inside_penalty(recon, normals)
+        total = total + w.inside * l_in
+        parts["inside"] = l_in.item() / k
+    if clf is not None and w.adv > 0:
+        l_a = confusion_loss(clf(mu))
+        total = total + w.adv * l_a
+        parts["adv_g"] = l_a.item()
     parts["total"] = total.item()
-    return total, parts, recon
+    return total, parts, recon, mu
 
 
 def discriminator_loss(disc, x, recon, pose, outfit):
@@ -34,22 +46,29 @@ def discriminator_loss(disc, x, recon, pose, outfit):
     return 0.5 * (gan_loss(disc(x, pose, outfit), True) + gan_loss(disc(recon.detach(), pose, outfit), False))
 
 
-def train_step(gen, disc, batch, opt_g, opt_d, edges, w: LossWeights, disc_train=None, grad_clip: float = 0.0) -> dict:
-    """One G step then one D step on ``batch = (x (B,V,3), pose (B,126), outfit (B,n))``, or
-    ``(x, pose, outfit, x_enc)`` where the encoder sees ``x_enc`` (see :func:`generator_losses`).
+def train_step(gen, disc, batch, opt_g, opt_d, edges, w: LossWeights, disc_train=None, grad_clip: float = 0.0,
+               clf=None, opt_c=None, normals=None) -> dict:
+    """One G step, then one D step and one latent-classifier step, on
+    ``batch = (x (B,V,3), pose (B,126), outfit (B,n))``, or ``(x, pose, outfit, x_enc)`` where the
+    encoder sees ``x_enc`` (see :func:`generator_losses`).
 
     ``disc`` is the discriminator used (frozen) in the generator's adversarial term;
     ``disc_train`` the one trained in the D step (its DistributedDataParallel wrapper when
     training on several devices; default ``disc``). ``opt_d=None`` or ``w.gan == 0`` skips D.
+    ``clf`` / ``opt_c``: the latent outfit classifier and its optimiser (skipped when
+    ``w.adv == 0``): the encoder's code is confused against it, then it learns from the code.
+    ``normals``: the body's rest normals (V, 3) for the inside penalty.
     """
     x, pose, outfit = batch[:3]
     x_enc = batch[3] if len(batch) > 3 else None
     use_gan = disc is not None and opt_d is not None and w.gan > 0
-    d_params = list(disc.parameters()) if disc is not None else []
+    use_adv = clf is not None and opt_c is not None and w.adv > 0
+    d_params = (list(disc.parameters()) if disc is not None else []) + (list(clf.parameters()) if use_adv else [])
     for p in d_params:
         p.requires_grad_(False)
     try:
-        total, parts, recon = generator_losses(gen, disc if use_gan else None, x, pose, outfit, edges, w, x_enc=x_enc)
+        total, parts, recon, mu = generator_losses(gen, disc if use_gan else None, x, pose, outfit, edges, w, x_enc=x_enc,
+                                                   clf=clf if use_adv else None, normals=normals)
         if not torch.isfinite(total):
             raise FloatingPointError(f"non-finite generator loss {parts}")
         opt_g.zero_grad(set_to_none=True)
@@ -66,4 +85,10 @@ def train_step(gen, disc, batch, opt_g, opt_d, edges, w: LossWeights, disc_train
         (w.gan * l_d).backward()
         opt_d.step()
         parts["gan_d"] = l_d.item()
+    if use_adv:
+        l_c = classifier_loss(clf(mu.detach()), outfit)
+        opt_c.zero_grad(set_to_none=True)
+        l_c.backward()
+        opt_c.step()
+        parts["adv_c"] = l_c.item()
     return parts

@@ -132,27 +132,49 @@ def test_training_step_lowers_the_loss_and_reaches_every_parameter(dec_hier, dec
                      disc_channels=[8, 8, 16, 16], dec_fc=8, enc_out=8)
     model = CAPE(dec_hier, cfg)
     edges = torch.as_tensor(mesh_edges(dec_mesh[1]))
-    w = LossWeights()
+    w = LossWeights(adv=0.1)
     opt_g = torch.optim.Adam(model.generator_parameters(), lr=1e-3)
     opt_d = torch.optim.Adam(model.discriminator.parameters(), lr=1e-4)
+    opt_c = torch.optim.Adam(model.latent_classifier.parameters(), lr=1e-3)
     # a fixed small batch of smooth displacement fields
     V = torch.as_tensor(dec_mesh[0], dtype=torch.float32)
     x = torch.stack([0.02 * torch.sin(3 * V[:, [2, 0, 1]] + k) for k in range(4)])
     _, pose, outfit = batch(4, 6890)
-    # gradients reach every parameter (G and D) after one backward of each
+    # gradients reach every parameter (G, D and the latent outfit classifier) after one backward of each
+    from capenet.losses import classifier_loss
     from capenet.training import discriminator_loss, generator_losses
 
-    total, _, recon = generator_losses(model, model.discriminator, x, pose, outfit, edges, w)
+    total, parts, recon, mu = generator_losses(model, model.discriminator, x, pose, outfit, edges, w, clf=model.latent_classifier)
+    assert "adv_g" in parts
     total.backward()
     discriminator_loss(model.discriminator, x, recon, pose, outfit).backward()
+    classifier_loss(model.latent_classifier(mu.detach()), outfit).backward()
     dead = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0]
     assert not dead, f"no gradient reaches {dead}"
     model.zero_grad()
-    first = train_step(model, model.discriminator, (x, pose, outfit), opt_g, opt_d, edges, w)
+    step = lambda: train_step(model, model.discriminator, (x, pose, outfit), opt_g, opt_d, edges, w,  # noqa: E731
+                              clf=model.latent_classifier, opt_c=opt_c)
+    first = step()
     for _ in range(14):
-        last = train_step(model, model.discriminator, (x, pose, outfit), opt_g, opt_d, edges, w)
+        last = step()
     assert last["recon"] + last["edge"] < 0.7 * (first["recon"] + first["edge"]), (first, last)
-    assert np.isfinite(last["gan_d"])
+    assert np.isfinite(last["gan_d"]) and np.isfinite(last["adv_c"]) and np.isfinite(last["adv_g"])
+
+
+def test_confusion_and_classifier_losses():
+    """The encoder's confusion loss is log K for a prediction that says nothing and grows with
+    confidence, whichever class it is confident in; the classifier's is plain cross-entropy."""
+    from capenet.losses import classifier_loss, confusion_loss
+
+    flat = torch.zeros(5, 4)
+    assert abs(confusion_loss(flat).item() - np.log(4)) < 1e-6
+    sure = torch.tensor([[5.0, 0, 0, 0], [0, 0, 5.0, 0]])
+    assert confusion_loss(sure).item() > np.log(4) + 0.5
+    onehot = torch.eye(4)[[0, 2]]
+    assert classifier_loss(sure, onehot).item() < 0.05 < classifier_loss(sure, torch.eye(4)[[1, 3]]).item()
+    g = torch.tensor([[1.0, -1.0, 0.5, 0.0]], requires_grad=True)
+    confusion_loss(g).backward()
+    assert g.grad[0, 0] > 0 and g.grad[0, 1] < 0  # descending it flattens the prediction
 
 
 def test_encoder_input_scale_makes_the_code_depend_on_the_input(dec_hier, dec_mesh):

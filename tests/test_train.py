@@ -51,7 +51,8 @@ def tiny_data(tmp_path_factory, body):
         return Sequence(f"s{k}", pose, rot, disp.astype(np.float32), outfit)
 
     out = tmp_path_factory.mktemp("tiny_data")
-    write_dataset(str(out), {"train": [seq(k) for k in range(8)], "test": [seq(k) for k in range(8, 10)]},
+    write_dataset(str(out), {"train": [seq(k) for k in range(8)], "val": [seq(k) for k in range(10, 12)],
+                             "test": [seq(k) for k in range(8, 10)]},
                   {"source": "test", "vertex_count": len(V), "topology_hash": small.topology_hash,
                    "outfits": ["shortlong", "shortshort", "longshort", "longlong"], "fps": 30})
     small.save(out / "body.npz")
@@ -110,7 +111,13 @@ def test_train_resume_plot_export(tiny_data, tmp_path):
         assert np.isfinite(rep["cape"][key]), key
     assert rep["pca"]["ae_mean_mm"] > 0 and rep["rigid"]["posedep_mean_mm"] > 0 and rep["test_frames"] == 48
     assert 0 <= rep["samples"]["inside_fraction"] <= 1
-    assert set(rep["checks"]) == {"cape_below_pca", "cape_below_rigid", "cape_anchored_below_rigid"}
+    assert {"cape_below_pca", "cape_below_rigid", "cape_anchored_below_rigid", "cape_15pct_below_pca_on_clothing",
+            "label_adherence_97pct", "inside_raw_at_most_1pct"} <= set(rep["checks"])
+    assert rep["splits"]["train"] == {"frames": 8 * 24, "sequences": 8} and rep["splits"]["val"]["frames"] == 48
+    assert rep["clothing_vertices"] > 0 and np.isfinite(rep["cape"]["ae_clothing_mm"]) and np.isfinite(rep["pca"]["ae_clothing_mm"])
+    la = rep["label_adherence"]
+    assert la["model"]["samples"] == 4 * la["seeds"] and 0 <= la["model"]["overall"] <= 1 and la["ground_truth"]["samples"] == 48
+    assert 0 <= rep["samples"]["inside_raw_fraction"] <= 1
     by = rep["posedep_garment_by_offset_mm"]
     assert by["offset_frames"][0] == 0 and by["rigid"][0] == 0.0 and by["rigid"][-1] > 0  # the copy is exact where it was taken
     assert len(by["cape"]) == len(by["offset_frames"]) > 10 and all(np.isfinite(by["cape"]))
@@ -246,9 +253,9 @@ def test_generator_losses_encode_the_given_frame(tiny_data):
     calls = []
     hook = model.encoder.register_forward_hook(lambda m, inp, out: calls.append(inp[0]))
     torch.manual_seed(1)
-    _, p_same, _ = generator_losses(gen, None, x, pose, outfit, edges, cfg.loss)
+    _, p_same, _, _ = generator_losses(gen, None, x, pose, outfit, edges, cfg.loss)
     torch.manual_seed(1)
-    _, p_other, rec = generator_losses(gen, None, x, pose, outfit, edges, cfg.loss, x_enc=x_enc)
+    _, p_other, rec, _ = generator_losses(gen, None, x, pose, outfit, edges, cfg.loss, x_enc=x_enc)
     hook.remove()
     assert torch.equal(calls[0], x) and torch.equal(calls[1], x_enc)
     assert rec.shape == x.shape and p_same["recon"] != p_other["recon"]
@@ -268,3 +275,95 @@ def test_encode_other_frame_outside_0_1_is_refused(tiny_data, tmp_path):
     with pytest.raises(ValueError, match="encode_other_frame"):
         run_train(data, cfg, tmp_path / "run")
     assert not (tmp_path / "run").exists()
+
+
+def _copy_phases(src, dst, phases):
+    import shutil
+
+    dst.mkdir()
+    for f in os.listdir(src):
+        if f.split("_")[0] in phases or not f.endswith(".npy"):
+            shutil.copy(src / f, dst / f)
+
+
+def test_validation_uses_the_val_phase_and_never_the_test_split(tiny_data, tmp_path):
+    """best.pt is chosen on the val phase: training runs with the test arrays gone, validates on
+    the val phase's frames, and records the rule in the checkpoint."""
+    import torch
+
+    data, cfg = tiny_data
+    no_test = tmp_path / "no_test"
+    _copy_phases(data, no_test, ("train", "val"))
+    run_train(no_test, cfg, tmp_path / "run", "--epochs", "1")
+    val = [json.loads(l) for l in open(tmp_path / "run" / "metrics.jsonl") if '"val"' in l]
+    assert val[-1]["frames"] == 2 * 24 and "ae_clothing_mm" in val[-1]
+    prov = torch.load(tmp_path / "run" / "best.pt", weights_only=False)["meta"]["provenance"]["data"]
+    assert prov["validation"] == "the dataset's val phase" and prov["val_frames"] == 48 and prov["train_frames"] == 8 * 24
+
+
+def test_without_a_val_phase_the_last_training_frames_are_held_out(tiny_data, tmp_path):
+    """The official CAPE rule (the last training frames), for data with no val phase: those
+    frames are validated on and not trained on."""
+    import torch
+
+    from capenet.train import training_splits
+
+    data, cfg = tiny_data
+    no_val = tmp_path / "no_val"
+    _copy_phases(data, no_val, ("train", "test"))
+    train, val, rule = training_splits(str(no_val))
+    n = 8 * 24
+    k = min(100, n // 5)
+    assert len(train) == n - k and len(val) == k and "last" in rule
+    assert np.array_equal(val.disp[np.arange(k)], np.load(no_val / "train_disp.npy")[n - k:])
+    assert np.array_equal(np.asarray(train.disp[np.arange(n - k)]), np.load(no_val / "train_disp.npy")[:n - k])
+    run_train(no_val, cfg, tmp_path / "run", "--epochs", "1")
+    prov = torch.load(tmp_path / "run" / "best.pt", weights_only=False)["meta"]["provenance"]["data"]
+    assert prov["train_frames"] == n - k and prov["val_frames"] == k
+
+
+def test_outfit_mask_is_learned_from_the_data_and_exported(tiny_data, tmp_path):
+    """output_mask = "outfit": each outfit type moves only the vertices its training garments
+    cover; the mask is set from the training split, kept in the checkpoint and in the ONNX
+    decoder (exact zeros elsewhere)."""
+    import torch
+
+    from capenet.checkpoint import load_checkpoint
+    from capenet.data.layout import read_dataset
+    from capenet.mesh import build_hierarchy
+
+    data, cfg = tiny_data
+    masked = tmp_path / "masked"
+    _copy_phases(data, masked, ("train", "val", "test"))
+    body = Body.load(masked / "body.npz")
+    z = body.vertices[:, 2]
+    for ph in ("train", "val", "test"):
+        d = read_dataset(str(masked), ph)
+        label = np.asarray(d.clo_label).argmax(1)
+        keep = z[None, :] > np.quantile(z, 0.2 + 0.15 * label)[:, None]  # outfit k covers less the larger k
+        np.save(masked / f"{ph}_disp.npy", (np.asarray(d.disp) * keep[..., None]).astype(np.float32))
+    cfg2 = tmp_path / "masked.toml"
+    cfg2.write_text(TINY.replace("[network]", '[network]\noutput_mask = "outfit"'))
+    run_train(masked, cfg2, tmp_path / "run", "--epochs", "1")
+    model, _ = load_checkpoint(str(tmp_path / "run" / "best.pt"), build_hierarchy(body.vertices, body.faces))
+    d = read_dataset(str(masked), "train")
+    label = np.asarray(d.clo_label).argmax(1)
+    for k in range(4):
+        want = (np.abs(np.asarray(d.disp)[label == k]).max(axis=(0, 2)) > 1e-4)
+        np.testing.assert_array_equal(model.decoder.out_mask[k].numpy() > 0, want)
+    assert (model.decoder.out_mask.sum(1).numpy() > 0).all() and model.decoder.out_mask[3].sum() < model.decoder.out_mask[0].sum()
+    from capenet.export import main as export_main
+    from cape_addon.core.runtime import Decoder, outfit_one_hot, sample_z
+
+    export_main(["--checkpoint", str(tmp_path / "run" / "best.pt"), "--body", str(masked / "body.npz"), "--out", str(tmp_path / "b"), "--name", "m"])
+    b = load_bundle(tmp_path / "b")
+    dec = Decoder(b)
+    Z = np.stack([sample_z(s, b.latent_size) for s in range(3)])
+    pose = np.tile(np.eye(3).ravel(), (3, 14)).astype(np.float32)
+    for k, name in enumerate(b.outfits):
+        S = dec.decode(Z, pose, outfit_one_hot(b, name, 3))
+        off = model.decoder.out_mask[k].numpy() == 0
+        assert np.all(S[:, off] == 0) and np.abs(S[:, ~off]).max() > 0, name
+        with torch.no_grad():
+            ref = model.decoder(torch.from_numpy(Z), torch.from_numpy(pose), torch.from_numpy(outfit_one_hot(b, name, 3)))
+        np.testing.assert_allclose(S, ref.numpy(), atol=1e-5)

@@ -92,7 +92,10 @@ from cape_addon.core.body import (
     CONDITION_JOINTS, SMPL_JOINT_NAMES, SMPL_PARENTS, Body, smpl_pose_to_rotmats, topology_hash,
 )
 
-from .layout import OUTFITS, PHASES, SequenceSource, write_dataset
+from .layout import OUTFITS, SequenceSource, write_dataset
+
+#: the phases of a CAPE release (its own train/test split; training holds out validation frames)
+PHASES = ("train", "test")
 
 __all__ = [
     "CapeDataError", "RawSequence", "SmplModel", "SequenceSource", "DEFAULT_FPS", "DROP_FRAMES",

@@ -1,6 +1,7 @@
 """CAPE's packed training layout, shared by every data source.
 
-A dataset folder holds, per phase (``train``, ``test``):
+A dataset folder holds, per phase (``train``, ``val``, ``test``; ``val`` is optional: training
+holds out the last training frames where a dataset has none, see ``capenet.train``):
 
 ======================  ==============  =====================================================
 ``<phase>_disp.npy``    (N, V, 3) f4    clothing displacements, metres, body's canonical rest
@@ -30,7 +31,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 OUTFITS = ("shortlong", "shortshort", "longshort", "longlong")
-PHASES = ("train", "test")
+PHASES = ("train", "val", "test")
 ARRAYS = ("disp", "pose", "rot", "clo_label", "seq")
 
 
@@ -158,3 +159,23 @@ def read_dataset(folder: str, phase: str) -> PackedData:
         with open(mp) as fh:
             meta = json.load(fh)
     return PackedData(meta=meta, **arrays)
+
+
+def coverage(disp, labels: np.ndarray, n_outfits: int = len(OUTFITS), threshold: float = 1e-4, frequency: float = 0.0,
+             chunk: int = 256) -> np.ndarray:
+    """(n_outfits, V) bool: per outfit type, the vertices its frames move by more than
+    ``threshold`` metres, in more than ``frequency`` of those frames (0: in any frame).
+
+    Args:
+        disp: (N, V, 3) displacements (a memory map is read ``chunk`` frames at a time).
+        labels: (N,) outfit index of each frame.
+    """
+    labels = np.asarray(labels)
+    counts = np.zeros((n_outfits, disp.shape[1]))
+    for s in range(0, len(labels), chunk):
+        moved = np.abs(np.asarray(disp[s:s + chunk])).max(-1) > threshold
+        lab = labels[s:s + chunk]
+        for k in np.unique(lab):
+            counts[k] += moved[lab == k].sum(0)
+    frames = np.bincount(labels, minlength=n_outfits)[:, None]
+    return counts > frequency * np.maximum(frames, 1) if frequency > 0 else counts > 0

@@ -50,6 +50,20 @@ class CapeConfig:
     # its last layers must produce values ~0.005 m, and Adam's fixed-size steps on weights of
     # that size leave a noise floor of several mm). 0.01 lets it produce centimetres.
     dec_output_scale: float = 1.0
+    # which vertices the decoder may move: "none" (every vertex, the paper's network);
+    # "clothed" (vertices some training garment covers; the others, head, hands and feet, are
+    # fixed to zero, as the official demo zeroes them); "outfit" (per outfit type, the vertices
+    # some training garment of that type covers: the outfit label alone decides where there can
+    # be cloth, e.g. no sleeve on the forearm of a short-sleeved outfit). The mask itself is
+    # data (the decoder's ``out_mask`` buffer, set from the training split by capenet.train).
+    output_mask: str = "none"
+    # the hidden width of the latent outfit classifier (CAPE.latent_classifier), the adversary
+    # that keeps the outfit out of the code when LossWeights.adv > 0
+    classifier_hidden: int = 64
+
+    def __post_init__(self):
+        if self.output_mask not in ("none", "clothed", "outfit"):
+            raise ValueError(f"output_mask must be 'none', 'clothed' or 'outfit', got {self.output_mask!r}")
 
     @property
     def cond_dim(self) -> int:
@@ -211,6 +225,10 @@ class Decoder(nn.Module):
         self.out_conv = ChebConv(graph, 0, c, 3, cfg.K, bias=False)
         self.out_bias = nn.Parameter(torch.zeros(graph.sizes[0], 3))
         self.output_scale = float(cfg.dec_output_scale)
+        # (n_outfits, V) 0/1: where each outfit type may have cloth (cfg.output_mask; row 0 for
+        # the unconditioned decoder); all ones until set from data
+        self.masked = cfg.output_mask != "none"
+        self.register_buffer("out_mask", torch.ones(cfg.n_outfits if conditioned else 1, graph.sizes[0]))
 
     def forward(self, z: torch.Tensor, pose: torch.Tensor | None = None, outfit: torch.Tensor | None = None) -> torch.Tensor:
         cond = self.cond(pose, outfit) if self.conditioned else None
@@ -222,7 +240,11 @@ class Decoder(nn.Module):
         out = self.out_conv(x) + self.out_bias[:, None, :]
         if self.output_scale != 1.0:
             out = out * self.output_scale
-        return out.transpose(0, 1)
+        out = out.transpose(0, 1)
+        if self.masked:
+            m = outfit @ self.out_mask if self.conditioned else self.out_mask
+            out = out * m[..., None]
+        return out
 
 
 class Discriminator(nn.Module):
@@ -278,9 +300,14 @@ class CAPE(nn.Module):
         self.encoder = Encoder(self.graph, self.cfg)
         self.decoder = Decoder(self.graph, self.cfg)
         self.discriminator = Discriminator(self.graph, self.cfg)
+        # predicts the outfit from the code: trained to, while the encoder is trained to leave it
+        # guessing (LossWeights.adv), so that the outfit label, not z, decides the garment type
+        h = self.cfg.classifier_hidden
+        self.latent_classifier = nn.Sequential(nn.Linear(self.cfg.nz, h), nn.LeakyReLU(self.cfg.leaky_slope),
+                                               nn.Linear(h, self.cfg.n_outfits))
 
     def generator_parameters(self):
-        return [p for n, p in self.named_parameters() if not n.startswith("discriminator.")]
+        return [p for n, p in self.named_parameters() if not n.startswith(("discriminator.", "latent_classifier."))]
 
     def forward(self, x, pose, outfit, sample: bool = True):
         """Auto-encode: returns (reconstruction (B, V, 3), mu (B, nz), logvar (B, nz))."""
