@@ -71,9 +71,17 @@ train: $(STAMP)
 train-baseline: $(STAMP)
 	$(PY) -m capenet.train --model coma --config $(CONFIG) --data $(DATA) --run runs/coma --resume --max-hours $(HOURS)
 
-# Export the best checkpoint of RUN as the default bundle.
+# Export the best checkpoint of RUN as the default bundle, keeping its network weights in
+# WEIGHTS (in git: checkpoints live in runs/, which a new machine does not have); without a
+# checkpoint, re-export the bundle from those kept weights.
+WEIGHTS := models/weights/cape-anny-default.npz
 bundle: $(STAMP)
-	$(PY) -m capenet.export --checkpoint $(RUN)/best.pt --body $(DATA)/body.npz --out $(BUNDLE)
+	@if [ -f $(RUN)/best.pt ]; then \
+	  $(PY) -m capenet.export --checkpoint $(RUN)/best.pt --body $(DATA)/body.npz --out $(BUNDLE) --save-weights $(WEIGHTS); \
+	else \
+	  echo "no $(RUN)/best.pt: re-exporting $(BUNDLE) from $(WEIGHTS)"; \
+	  $(PY) -m capenet.export --weights $(WEIGHTS) --body $(BODY) --out $(BUNDLE); \
+	fi
 
 # Evaluate the shipped bundle on the test split: eval/report.json, docs/evaluation.md.
 eval: $(STAMP)

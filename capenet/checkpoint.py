@@ -33,3 +33,52 @@ def load_checkpoint(path: str, hierarchy):
     model = (MeshAutoencoder if st.get("model_kind") == "coma" else CAPE)(hierarchy, cfg.network)
     model.load_state_dict(st["model"])
     return model.eval(), st.get("meta", {})
+
+
+#: where ``make bundle`` keeps the shipped model's network weights (outside the bundle, so the
+#: extension zip does not carry them): enough to re-export the bundle without a training run
+WEIGHT_PREFIXES = ("encoder.", "decoder.")
+
+
+def save_weights(path: str, model, hierarchy, config: dict, meta: dict) -> None:
+    """The encoder's and decoder's parameters and buffers (not the discriminator, the latent
+    classifier or the shared mesh graph), the mesh hierarchy they were trained on (QEM
+    decimation need not give the same hierarchy on another CPU) and the config and metadata as
+    JSON, in one npz without pickle (:func:`cape_addon.core.npzio.save_npz`: deterministic, atomic)."""
+    import json
+
+    import numpy as np
+
+    from cape_addon.core.npzio import save_npz
+
+    arrays = {f"param/{k}": v.detach().cpu().numpy() for k, v in model.state_dict().items()
+              if k.startswith(WEIGHT_PREFIXES) and ".graph." not in k}
+    arrays.update({f"hierarchy/{k}": np.asarray(v) for k, v in hierarchy.to_arrays().items()})
+    arrays["config.json"] = np.array([json.dumps(config, sort_keys=True)])
+    arrays["meta.json"] = np.array([json.dumps(meta, sort_keys=True, default=str)])
+    arrays["model_kind"] = np.array(["cape"])
+    save_npz(path, arrays)
+
+
+def load_weights(path: str):
+    """(CAPE in eval mode with the stored encoder and decoder, meta) from :func:`save_weights`'
+    file; the discriminator and classifier are left at their initialisation (unused by export)."""
+    import json
+
+    from cape_addon.core.npzio import load_npz
+
+    from .mesh import MeshHierarchy
+
+    try:
+        d = load_npz(path)
+    except Exception as exc:
+        raise ValueError(f"{path} is not a readable weights file ({exc})") from exc
+    hier = MeshHierarchy.from_arrays({k[len("hierarchy/"):]: v for k, v in d.items() if k.startswith("hierarchy/")})
+    cfg = config_from_dict(json.loads(str(d["config.json"][0])), path)
+    model = CAPE(hier, cfg.network)
+    params = {k[len("param/"):]: torch.from_numpy(v) for k, v in d.items() if k.startswith("param/")}
+    missing = [k for k in model.state_dict() if k.startswith(WEIGHT_PREFIXES) and ".graph." not in k and k not in params]
+    if missing:
+        raise ValueError(f"{path} lacks {len(missing)} weights (e.g. {missing[0]})")
+    model.load_state_dict(params, strict=False)
+    return model.eval(), json.loads(str(d["meta.json"][0]))

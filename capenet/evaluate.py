@@ -336,6 +336,88 @@ def render_pictures(bundle_dir: str, data_dir: str, out_png: str, frames=(0, 1, 
                        check=True, capture_output=True)
 
 
+SKIN = (0.86, 0.72, 0.62)
+CLOTH = (0.25, 0.45, 0.68)
+
+
+def _posed(body, disp: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """(V, 3) clothed, posed vertices: rest + displacements (V, 3), skinned with rot (24, 3, 3)."""
+    from cape_addon.core.body import forward_kinematics, skin
+
+    T = forward_kinematics(body.joints, body.parents, np.asarray(rot, np.float64).reshape(1, 24, 3, 3))
+    return skin(body.vertices[None] + np.asarray(disp, np.float64)[None], body.weights, T)[0]
+
+
+def garment_colours(disp: np.ndarray, err_mm: np.ndarray | None = None, top_mm: float = 20.0) -> np.ndarray:
+    """(V, 3) vertex colours: skin where displacements (V, 3) are under 1 mm, else the cloth
+    colour, or, with ``err_mm`` (V,), a white → red ramp of the error up to ``top_mm``."""
+    cloth = np.linalg.norm(disp, axis=-1) > 1e-3
+    out = np.tile(np.array(SKIN), (len(disp), 1))
+    if err_mm is None:
+        out[cloth] = CLOTH
+    else:
+        t = np.clip(err_mm / top_mm, 0, 1)[cloth, None]
+        out[cloth] = (1 - t) * np.array([0.92, 0.92, 0.95]) + t * np.array([0.85, 0.1, 0.1])
+    return out
+
+
+def _render(meshes, colours, labels, out_png, rows, size, view="front") -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        npz = os.path.join(tmp, "m.npz")
+        np.savez(npz, faces=meshes[0][1], vertices=np.stack([m[0] for m in meshes]), labels=np.array(labels),
+                 vertex_colors=np.stack(colours), colors=np.tile(SKIN, (len(meshes), 1)))
+        os.makedirs(os.path.dirname(os.path.abspath(out_png)), exist_ok=True)
+        subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "render_meshes.py"), npz, out_png, "--rows", str(rows),
+                        "--size", f"{size[0]}x{size[1]}", "--view", view, "--gap", "0.15"], check=True, capture_output=True)
+
+
+def render_side_by_side(bundle_dir: str, data_dir: str, out_png: str, n_sequences: int = 2, n_frames: int = 4) -> None:
+    """Simulator against CAPE on held-out test motions: per test sequence a row of frames as
+    simulated (cloth blue) and a row as CAPE decodes them from the middle frame's code and each
+    frame's pose (cloth coloured by its per-vertex error, white 0 → red ≥ 20 mm)."""
+    bundle = load_bundle(bundle_dir)
+    test = read_dataset(data_dir, "test")
+    body, dec = bundle.body, Decoder(bundle)
+    seqs = np.asarray(test.seq)
+    ids = np.unique(seqs)
+    meshes, colours, labels = [], [], []
+    names = test.meta.get("phases", {}).get("test", {}).get("sequences", [])
+    for sid in ids[np.linspace(0, len(ids) - 1, n_sequences).astype(int)]:
+        rows = np.flatnonzero(seqs == sid)
+        k0 = rows[len(rows) // 2]
+        mu, _ = encode(bundle, np.asarray(test.disp[k0:k0 + 1], np.float32))
+        pick = rows[np.linspace(0, len(rows) - 1, n_frames).astype(int)]
+        gt = np.asarray(test.disp[pick], np.float32)
+        rec = dec.decode(np.repeat(mu, len(pick), 0), _pose126(test.rot[pick]), np.asarray(test.clo_label[pick], np.float32))
+        name = names[int(sid)] if int(sid) < len(names) else f"sequence {int(sid)}"
+        for who, D in (("simulator", gt), ("CAPE", rec)):
+            for j, k in enumerate(pick):
+                meshes.append((_posed(body, D[j], test.rot[k]), body.faces))
+                err = np.linalg.norm(rec[j] - gt[j], axis=-1) * 1000 if who == "CAPE" else None
+                colours.append(garment_colours(D[j] if who == "simulator" else np.maximum(np.abs(D[j]), np.abs(gt[j])), err))
+                labels.append((f"{who} · {name.split('_', 1)[-1]} · " if j == 0 else f"{who} ") + f"{k - k0:+d}")
+    _render(meshes, colours, labels, out_png, rows=2 * n_sequences, size=(n_frames * 420, 2 * n_sequences * 640))
+
+
+def render_samples(bundle_dir: str, data_dir: str, out_png: str, n_seeds: int = 5) -> None:
+    """The style code at work: one test pose, each outfit (rows) with ``n_seeds`` codes z ~ N(0, I)."""
+    bundle = load_bundle(bundle_dir)
+    test = read_dataset(data_dir, "test")
+    body, dec = bundle.body, Decoder(bundle)
+    k = len(test.pose) // 3
+    Z = np.stack([sample_z(3000 + j, bundle.latent_size) for j in range(n_seeds)])
+    meshes, colours, labels = [], [], []
+    for o, name in enumerate(bundle.outfits):
+        oh = np.zeros((n_seeds, len(bundle.outfits)), np.float32)
+        oh[:, o] = 1
+        S = dec.decode(Z, np.repeat(_pose126(test.rot[k:k + 1]), n_seeds, 0), oh)
+        for j in range(n_seeds):
+            meshes.append((_posed(body, S[j], test.rot[k]), body.faces))
+            colours.append(garment_colours(S[j]))
+            labels.append(f"{name} · seed {3000 + j}")
+    _render(meshes, colours, labels, out_png, rows=len(bundle.outfits), size=(n_seeds * 380, len(bundle.outfits) * 620))
+
+
 def plot_posedep(report: dict, out_png: str) -> None:
     """Garment-vertex error against the number of frames between a decoded frame and the encoded
     one, for CAPE, CAPE anchored and the rigid baseline (``posedep_garment_by_offset_mm``)."""
@@ -360,8 +442,9 @@ def plot_posedep(report: dict, out_png: str) -> None:
     plt.close(fig)
 
 
-def write_doc(report: dict, doc_path: str, pictures: list[str], posedep_png: str | None = None) -> None:
-    """The results block of ``docs/evaluation.md`` (between the markers), from ``report``."""
+def write_doc(report: dict, doc_path: str, pictures: list[tuple[str, str]], posedep_png: str | None = None) -> None:
+    """The results block of ``docs/evaluation.md`` (between the markers), from ``report``;
+    ``pictures``: (PNG path, caption) pairs shown after the numbers."""
     c, p, m, r = report["cape"], report["pca"], report.get("coma"), report["rigid"]
     num = lambda v: "–" if v is None else f"{v:.2f}"  # noqa: E731
     sp = report.get("splits", {})
@@ -425,10 +508,9 @@ def write_doc(report: dict, doc_path: str, pictures: list[str], posedep_png: str
     lines += ["Against the paper's claims and the model's targets:", ""]
     lines += [f"- {said.get(k, k)}: **{'yes' if v else 'no'}**" for k, v in checks(report).items()]
     lines += [""]
-    for pic in pictures:
-        lines += [f"![evaluation]({os.path.relpath(pic, os.path.dirname(doc_path))})", ""]
-    if pictures:
-        lines += ["*Rows: test frames; columns: ground truth, reconstruction, two samples; posed with the body's skinning.*", ""]
+    for pic, caption in pictures:
+        lines += [f"![{os.path.splitext(os.path.basename(pic))[0]}]({os.path.relpath(pic, os.path.dirname(doc_path))})", "",
+                  f"*{caption}*", ""]
     lines += [END]
     block = "\n".join(lines)
     text = open(doc_path).read() if os.path.isfile(doc_path) else "# Evaluation\n\n" + BEGIN + "\n" + END + "\n"
@@ -479,10 +561,20 @@ def main(argv=None) -> int:
         record_in_bundle(a.bundle, rep)
     pics, posedep_png = [], None
     if not a.no_pictures:
-        pic = os.path.join(os.path.dirname(a.doc), "images", "evaluation.png")
+        images = os.path.join(os.path.dirname(a.doc), "images")
+        pic = os.path.join(images, "side_by_side.png")
+        render_side_by_side(a.bundle, a.data, pic)
+        pics.append((pic, "Held-out test motions (motion types never trained on): rows alternate the simulator and CAPE. "
+                          "CAPE decodes every frame from the middle frame's code and that frame's pose; its cloth is "
+                          "coloured by the per-vertex error (white 0 → red ≥ 20 mm). Labels: frames from the encoded one."))
+        pic = os.path.join(images, "evaluation.png")
         render_pictures(a.bundle, a.data, pic)
-        pics.append(pic)
-        posedep_png = os.path.join(os.path.dirname(a.doc), "images", "posedep.png")
+        pics.append((pic, "Rows: test frames; columns: ground truth, reconstruction, two samples; posed with the body's skinning."))
+        pic = os.path.join(images, "samples.png")
+        render_samples(a.bundle, a.data, pic)
+        pics.append((pic, "The style code at work: one test pose, one outfit per row, five codes z ~ N(0, I) per row "
+                          f"(spread {rep['samples']['spread_mm']:.1f} mm per vertex)."))
+        posedep_png = os.path.join(images, "posedep.png")
         plot_posedep(rep, posedep_png)
     if a.doc:
         write_doc(rep, a.doc, pics, posedep_png)

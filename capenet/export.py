@@ -189,7 +189,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="export a CAPE network to a model bundle")
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", help="training checkpoint (.pt)")
+    src.add_argument("--weights", help="network weights kept by --save-weights (models/weights/*.npz), instead of a checkpoint")
     src.add_argument("--untrained", action="store_true", help="randomly initialised network (placeholder bundle)")
+    ap.add_argument("--save-weights", help="with --checkpoint: also keep the network weights in this npz (no pickle)")
     ap.add_argument("--config", default=os.path.join(ROOT, "configs", "default.toml"))
     ap.add_argument("--body", default=os.path.join(ROOT, "models", "bodies", "anny_default.npz"))
     ap.add_argument("--out", required=True, help="bundle folder to (re)write")
@@ -207,9 +209,19 @@ def main(argv=None) -> int:
                      metrics={}, description="Placeholder: an UNTRAINED network with the bundle format of a real one, "
                      "so that the extension can be built and tested. Its clothing is noise.")
     else:
-        from .checkpoint import load_checkpoint
+        from .checkpoint import load_checkpoint, load_state, load_weights, save_weights
 
-        model, meta = load_checkpoint(a.checkpoint, body_hierarchy(body))
+        if a.weights:
+            model, meta = load_weights(a.weights)
+            if model.graph.sizes[0] != body.n_vertices:
+                raise SystemExit(f"{a.weights}: a network for {model.graph.sizes[0]} vertices, {a.body} has {body.n_vertices}")
+        else:
+            hier = body_hierarchy(body)
+            model, meta = load_checkpoint(a.checkpoint, hier)
+            if a.save_weights:
+                os.makedirs(os.path.dirname(os.path.abspath(a.save_weights)), exist_ok=True)
+                save_weights(a.save_weights, model, hier, load_state(a.checkpoint)["config"], meta)
+                print(f"kept the network weights in {a.save_weights}")
         prov = meta.get("provenance", {})
         cfg_file = os.path.join(ROOT, prov.get("training", {}).get("config", ""))
         write_bundle(model, body, a.out, name, trained=True, provenance=prov,

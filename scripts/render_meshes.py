@@ -5,7 +5,8 @@ Usage (bpy module or real Blender):
     blender -b -P scripts/render_meshes.py -- IN.npz OUT.png
 
 IN.npz holds ``faces`` (F, 3) and ``vertices`` (K, V, 3) metres (Z up, facing −Y), optionally
-``colors`` (K, 3) in 0..1 and ``labels`` (K,) strings drawn under each mesh; or
+``colors`` (K, 3) in 0..1, ``vertex_colors`` (K, V, 3) in 0..1 and ``labels`` (K,) strings drawn
+under each mesh; or
 ``faces_<k>``/``vertices_<k>`` pairs for meshes of different topology. With ``--rows N`` the K
 meshes fill N rows left to right, top to bottom. ``render()`` does the same from Python.
 """
@@ -43,8 +44,11 @@ def load_meshes(d):
     return out
 
 
-def render(meshes, out, colors=None, labels=None, size=(1600, 800), view="front", gap=0.25, rows=1):
-    """Render ``meshes`` (list of (V (n, 3), F (m, 3))) to the PNG ``out``. Resets the session."""
+def render(meshes, out, colors=None, labels=None, size=(1600, 800), view="front", gap=0.25, rows=1, vertex_colors=None):
+    """Render ``meshes`` (list of (V (n, 3), F (m, 3))) to the PNG ``out``. Resets the session.
+
+    ``vertex_colors``: optional list, per mesh (n, 3) colours in 0..1 or None (then its
+    ``colors`` entry everywhere); with it the picture shows vertex colours."""
     import bpy
     from mathutils import Vector
 
@@ -73,6 +77,12 @@ def render(meshes, out, colors=None, labels=None, size=(1600, 800), view="front"
         mat = bpy.data.materials.new(f"mat{k}")
         mat.diffuse_color = (*[float(v) for v in colors[k]], 1.0)
         me.materials.append(mat)
+        if vertex_colors is not None:
+            vc = vertex_colors[k] if vertex_colors[k] is not None else np.tile(colors[k], (len(Vs), 1))
+            attr = me.color_attributes.new(name="Col", type="FLOAT_COLOR", domain="POINT")
+            rgba = np.concatenate([np.asarray(vc, np.float32), np.ones((len(Vs), 1), np.float32)], 1)
+            attr.data.foreach_set("color", rgba.ravel())
+            me.color_attributes.active_color = attr
         bbmin = np.minimum(bbmin, Vs.min(0))
         bbmax = np.maximum(bbmax, Vs.max(0))
         if k < len(labels) and labels[k]:
@@ -108,7 +118,7 @@ def render(meshes, out, colors=None, labels=None, size=(1600, 800), view="front"
     scene.camera = cam
     scene.render.engine = "BLENDER_WORKBENCH"
     scene.display.shading.light = "STUDIO"
-    scene.display.shading.color_type = "MATERIAL"
+    scene.display.shading.color_type = "MATERIAL" if vertex_colors is None else "VERTEX"
     scene.display.shading.show_cavity = True
     scene.display.shading.cavity_type = "WORLD"
     scene.render.resolution_x, scene.render.resolution_y = W, H
@@ -124,7 +134,9 @@ def main() -> int:
     a = _args()
     d = dict(np.load(a.inp, allow_pickle=False))
     W, H = (int(s) for s in a.size.split("x"))
-    render(load_meshes(d), a.out, d.get("colors"), [str(s) for s in d.get("labels", [])], (W, H), a.view, a.gap, a.rows)
+    vc = d.get("vertex_colors")
+    render(load_meshes(d), a.out, d.get("colors"), [str(s) for s in d.get("labels", [])], (W, H), a.view, a.gap, a.rows,
+           vertex_colors=list(vc) if vc is not None else None)
     return 0
 
 

@@ -367,3 +367,30 @@ def test_outfit_mask_is_learned_from_the_data_and_exported(tiny_data, tmp_path):
         with torch.no_grad():
             ref = model.decoder(torch.from_numpy(Z), torch.from_numpy(pose), torch.from_numpy(outfit_one_hot(b, name, 3)))
         np.testing.assert_allclose(S, ref.numpy(), atol=1e-5)
+
+
+def test_kept_weights_re_export_the_same_bundle(tiny_data, tmp_path):
+    """`make bundle` keeps the network weights (npz, no pickle, with the mesh hierarchy) so a
+    later export needs no checkpoint: the bundle re-exported from them decodes and encodes as the
+    one exported from the checkpoint."""
+    from capenet.export import main as export_main
+    from cape_addon.core.runtime import Decoder, encode, sample_z
+
+    data, cfg = tiny_data
+    run_train(data, cfg, tmp_path / "run", "--epochs", "1")
+    w = tmp_path / "weights" / "tiny.npz"
+    export_main(["--checkpoint", str(tmp_path / "run" / "best.pt"), "--body", str(data / "body.npz"),
+                 "--out", str(tmp_path / "a"), "--name", "tiny", "--save-weights", str(w)])
+    with np.load(w, allow_pickle=False) as z:
+        assert not any(k.startswith("param/discriminator") for k in z.files) and "hierarchy/n_levels" in z.files
+    export_main(["--weights", str(w), "--body", str(data / "body.npz"), "--out", str(tmp_path / "b"), "--name", "tiny"])
+    a, b = load_bundle(tmp_path / "a"), load_bundle(tmp_path / "b")
+    assert a.manifest["provenance"]["training"] == b.manifest["provenance"]["training"]
+    Z = np.stack([sample_z(s, a.latent_size) for s in range(4)])
+    pose = np.random.default_rng(0).normal(size=(4, 126)).astype(np.float32)
+    oh = np.eye(4, dtype=np.float32)
+    np.testing.assert_array_equal(Decoder(a).decode(Z, pose, oh), Decoder(b).decode(Z, pose, oh))
+    x = np.asarray(np.load(data / "test_disp.npy")[:3])
+    np.testing.assert_array_equal(encode(a, x)[0], encode(b, x)[0])
+    with pytest.raises(SystemExit, match="vertices"):
+        export_main(["--weights", str(w), "--out", str(tmp_path / "c")])  # the default body has 13,718

@@ -612,14 +612,19 @@ class MeshHierarchy:
     def load(cls, path) -> "MeshHierarchy":
         """Read a hierarchy written by ``save`` (allow_pickle=False)."""
         with np.load(os.fspath(path), allow_pickle=False) as z:
-            n = int(z["n_levels"])
-            return cls(
-                vertices=[z[f"vertices_{i}"] for i in range(n)],
-                faces=[z[f"faces_{i}"] for i in range(n)],
-                down=[z[f"down_{i}"] for i in range(n - 1)],
-                up_index=[z[f"up_index_{i}"] for i in range(n - 1)],
-                up_weight=[z[f"up_weight_{i}"] for i in range(n - 1)],
-            )
+            return cls.from_arrays(z)
+
+    @classmethod
+    def from_arrays(cls, z) -> "MeshHierarchy":
+        """The hierarchy of :meth:`to_arrays`' named arrays (a dict or an open npz)."""
+        n = int(np.asarray(z["n_levels"]).reshape(-1)[0])
+        return cls(
+            vertices=[np.asarray(z[f"vertices_{i}"]) for i in range(n)],
+            faces=[np.asarray(z[f"faces_{i}"]) for i in range(n)],
+            down=[np.asarray(z[f"down_{i}"]) for i in range(n - 1)],
+            up_index=[np.asarray(z[f"up_index_{i}"]) for i in range(n - 1)],
+            up_weight=[np.asarray(z[f"up_weight_{i}"]) for i in range(n - 1)],
+        )
 
 
 def build_hierarchy(vertices, faces, n_down: int = 4, factor: int = 2) -> MeshHierarchy:
