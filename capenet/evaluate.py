@@ -38,6 +38,7 @@ from cape_addon.core.geometry import vertex_normals
 from cape_addon.core.runtime import Decoder, encode, sample_z
 
 from .data.layout import coverage, read_dataset
+from .pictures import garment_colours, posed, render_coloured
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
@@ -336,41 +337,6 @@ def render_pictures(bundle_dir: str, data_dir: str, out_png: str, frames=(0, 1, 
                        check=True, capture_output=True)
 
 
-SKIN = (0.86, 0.72, 0.62)
-CLOTH = (0.25, 0.45, 0.68)
-
-
-def _posed(body, disp: np.ndarray, rot: np.ndarray) -> np.ndarray:
-    """(V, 3) clothed, posed vertices: rest + displacements (V, 3), skinned with rot (24, 3, 3)."""
-    from cape_addon.core.body import forward_kinematics, skin
-
-    T = forward_kinematics(body.joints, body.parents, np.asarray(rot, np.float64).reshape(1, 24, 3, 3))
-    return skin(body.vertices[None] + np.asarray(disp, np.float64)[None], body.weights, T)[0]
-
-
-def garment_colours(disp: np.ndarray, err_mm: np.ndarray | None = None, top_mm: float = 20.0) -> np.ndarray:
-    """(V, 3) vertex colours: skin where displacements (V, 3) are under 1 mm, else the cloth
-    colour, or, with ``err_mm`` (V,), a white → red ramp of the error up to ``top_mm``."""
-    cloth = np.linalg.norm(disp, axis=-1) > 1e-3
-    out = np.tile(np.array(SKIN), (len(disp), 1))
-    if err_mm is None:
-        out[cloth] = CLOTH
-    else:
-        t = np.clip(err_mm / top_mm, 0, 1)[cloth, None]
-        out[cloth] = (1 - t) * np.array([0.92, 0.92, 0.95]) + t * np.array([0.85, 0.1, 0.1])
-    return out
-
-
-def _render(meshes, colours, labels, out_png, rows, size, view="front") -> None:
-    with tempfile.TemporaryDirectory() as tmp:
-        npz = os.path.join(tmp, "m.npz")
-        np.savez(npz, faces=meshes[0][1], vertices=np.stack([m[0] for m in meshes]), labels=np.array(labels),
-                 vertex_colors=np.stack(colours), colors=np.tile(SKIN, (len(meshes), 1)))
-        os.makedirs(os.path.dirname(os.path.abspath(out_png)), exist_ok=True)
-        subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "render_meshes.py"), npz, out_png, "--rows", str(rows),
-                        "--size", f"{size[0]}x{size[1]}", "--view", view, "--gap", "0.15"], check=True, capture_output=True)
-
-
 def render_side_by_side(bundle_dir: str, data_dir: str, out_png: str, n_sequences: int = 2, n_frames: int = 4) -> None:
     """Simulator against CAPE on held-out test motions: per test sequence a row of frames as
     simulated (cloth blue) and a row as CAPE decodes them from the middle frame's code and each
@@ -392,11 +358,11 @@ def render_side_by_side(bundle_dir: str, data_dir: str, out_png: str, n_sequence
         name = names[int(sid)] if int(sid) < len(names) else f"sequence {int(sid)}"
         for who, D in (("simulator", gt), ("CAPE", rec)):
             for j, k in enumerate(pick):
-                meshes.append((_posed(body, D[j], test.rot[k]), body.faces))
+                meshes.append((posed(body, D[j], test.rot[k]), body.faces))
                 err = np.linalg.norm(rec[j] - gt[j], axis=-1) * 1000 if who == "CAPE" else None
                 colours.append(garment_colours(D[j] if who == "simulator" else np.maximum(np.abs(D[j]), np.abs(gt[j])), err))
                 labels.append((f"{who} · {name.split('_', 1)[-1]} · " if j == 0 else f"{who} ") + f"{k - k0:+d}")
-    _render(meshes, colours, labels, out_png, rows=2 * n_sequences, size=(n_frames * 420, 2 * n_sequences * 640))
+    render_coloured(meshes, colours, labels, out_png, rows=2 * n_sequences, size=(n_frames * 420, 2 * n_sequences * 640))
 
 
 def render_samples(bundle_dir: str, data_dir: str, out_png: str, n_seeds: int = 5) -> None:
@@ -412,10 +378,10 @@ def render_samples(bundle_dir: str, data_dir: str, out_png: str, n_seeds: int = 
         oh[:, o] = 1
         S = dec.decode(Z, np.repeat(_pose126(test.rot[k:k + 1]), n_seeds, 0), oh)
         for j in range(n_seeds):
-            meshes.append((_posed(body, S[j], test.rot[k]), body.faces))
+            meshes.append((posed(body, S[j], test.rot[k]), body.faces))
             colours.append(garment_colours(S[j]))
             labels.append(f"{name} · seed {3000 + j}")
-    _render(meshes, colours, labels, out_png, rows=len(bundle.outfits), size=(n_seeds * 380, len(bundle.outfits) * 620))
+    render_coloured(meshes, colours, labels, out_png, rows=len(bundle.outfits), size=(n_seeds * 380, len(bundle.outfits) * 620))
 
 
 def plot_posedep(report: dict, out_png: str) -> None:

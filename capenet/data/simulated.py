@@ -3,7 +3,7 @@
     python -m capenet.data.simulated --out data/simulated [--jobs 2]          # simulate + pack
     python -m capenet.data.simulated --out data/simulated --chunk 3/8          # one chunk only
     python -m capenet.data.simulated --out data/simulated --pack               # pack the chunks
-    python -m capenet.data.simulated --grid docs/images/simulated_grid.png --data data/simulated
+    python -m capenet.data.simulated --out data/simulated --grid docs/images/simulated_grid.png
 
 Every sequence is one outfit instance (a top and a bottom cut from the body, :mod:`.cloth`, with
 a style drawn per sequence: outline, looseness, thickness) on one procedural motion
@@ -560,10 +560,37 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
     return meta
 
 
+# ================================================================================ grid picture
+def render_grid(out_dir: str, png: str, plans: list[Plan], body_path: str = DEFAULT_BODY, columns: int = 6) -> None:
+    """Simulated garments as the network learns them (displacements posed with the body's
+    skinning): one outfit type per row, ``columns`` sequences of different motions, each at
+    the frame farthest from the rest pose; top blue, bottom grey (by the rest coverage)."""
+    from ..pictures import garment_colours, posed, render_coloured
+
+    body = Body.load(body_path)
+    base = ClothBase(body)
+    meshes, colours, labels = [], [], []
+    for outfit in range(4):
+        seen: set[str] = set()
+        for p in plans:
+            if p.outfit != outfit or p.generator in seen or not _is_current(out_dir, p) or len(seen) >= columns:
+                continue
+            seen.add(p.generator)
+            d = read_sequence(sequence_path(out_dir, p))
+            f = int(np.argmax(np.linalg.norm(pose_features(d["rot"].astype(np.float64)) - pose_features(
+                np.tile(np.eye(3), (1, 24, 1, 1))), axis=1)))
+            cu, cl = base.coverage(p.style())
+            meshes.append((posed(body, d["disp"][f], d["rot"][f]), body.faces))
+            colours.append(garment_colours(d["disp"][f], bottom=cl > cu))
+            labels.append(f"{OUTFITS[outfit]} · {p.generator} · {p.phase}")
+    render_coloured(meshes, colours, labels, png, rows=4, size=(columns * 380, 4 * 640))
+
+
 # ================================================================================ CLI
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m capenet.data.simulated", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", required=True, help="dataset folder (sequence files go to <out>/sequences)")
+    ap.add_argument("--grid", help="only render a picture of the simulated sequences in --out to this PNG")
     ap.add_argument("--body", default=DEFAULT_BODY)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--jobs", type=int, default=2, help="worker processes")
@@ -586,6 +613,10 @@ def main(argv=None) -> int:
             c[slot] = int(v)
             counts[ph] = tuple(c)
     plans = plan(a.seed, counts)
+    if a.grid:
+        render_grid(a.out, a.grid, plans, a.body)
+        print(f"wrote {a.grid}")
+        return 0
     if a.chunk:
         i, n = (int(x) for x in a.chunk.split("/"))
         simulate(a.out, plans[i::n], a.body)
