@@ -197,3 +197,26 @@ def test_make_simdata_end_to_end_resumes_and_packs(tmp_path):
     log = _run(["-m", "capenet.data.simulated", "--out", str(tmp_path / "chunk"), "--sequences", "train=2,val=1,test=1",
                 "--frames", "train=6,val=6,test=8", "--chunk", "1/2"])
     assert len(list((tmp_path / "chunk" / "sequences").rglob("*.npz"))) == 2
+
+
+def test_simulated_source_serves_the_data_source_interface(tmp_path, body):
+    """SimulatedSource yields layout.Sequence objects like the procedural source: the pose (T, 72),
+    rotations (T, 24, 3, 3) in the body frame, displacements (T, V, 3) and the outfit."""
+    from capenet.data.simulated import SimulatedSource, sequence_path, plan
+    from capenet.data.synthetic import DataSource
+
+    src = SimulatedSource(body, str(tmp_path))
+    assert isinstance(src, DataSource) and src.meta()["source"] == "blender-cloth-simulation"
+    p = plan(0, {"val": (1, 6)})[0]
+    # a stored sequence file is read back, not simulated again
+    T, V = 2, body.n_vertices
+    from cape_addon.core.npzio import save_npz
+
+    os.makedirs(os.path.dirname(sequence_path(str(tmp_path), p)))
+    pose = np.zeros((T, 72), np.float32)
+    save_npz(sequence_path(str(tmp_path), p), {
+        "pose": pose, "rot": body.smpl_pose_to_rotmats(pose).astype(np.float32), "disp": np.full((T, V, 3), 0.01, np.float32),
+        "outfit": np.array([p.outfit], np.int32), "info": np.array([json.dumps({"plan_key": p.key(), "name": p.name})])})
+    (seq,) = list(src.sequences("val", 1, 6))
+    assert seq.name == p.name and seq.outfit == p.outfit and seq.disp.shape == (T, V, 3) and seq.rot.shape == (T, 24, 3, 3)
+    np.testing.assert_array_equal(seq.rot, body.smpl_pose_to_rotmats(seq.pose))

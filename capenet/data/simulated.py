@@ -49,6 +49,7 @@ from cape_addon.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from . import motions as M
 from .cloth import PART_MIN_WEIGHT, PARTS, ClothBase, cloth_settings, sample_cloth_style
 from .layout import OUTFITS, SequenceSource, write_dataset
+from .synthetic import DataSource
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 DEFAULT_BODY = os.path.join(ROOT, "models", "bodies", "anny_default.npz")
@@ -394,6 +395,29 @@ class Simulator:
                 "disp": disp.astype(np.float32), "outfit": np.array([p.outfit], np.int32)}, info
 
 
+class SimulatedSource(DataSource):
+    """The simulation behind the data-source interface (:class:`capenet.data.synthetic.DataSource`):
+    ``sequences(split, n_sequences, frames)`` yields :class:`layout.Sequence` objects (simulated
+    into ``out_dir``'s sequence files where they are missing, read back where they exist)."""
+
+    name = "blender-cloth-simulation"
+
+    def __init__(self, body: Body, out_dir: str, seed: int = 0, body_path: str = DEFAULT_BODY):
+        self.body, self.out_dir, self.seed, self.body_path = body, out_dir, int(seed), body_path
+
+    def sequences(self, split: str, n_sequences: int, frames: int = DEFAULTS["train"][1]):
+        from .layout import Sequence
+
+        plans = [p for p in plan(self.seed, {split: (n_sequences, frames)})]
+        simulate(self.out_dir, plans, self.body_path, log=lambda s: None)
+        for p in plans:
+            d = read_sequence(sequence_path(self.out_dir, p))
+            yield Sequence(p.name, d["pose"], d["rot"], d["disp"], p.outfit, d["info"])
+
+    def meta(self) -> dict:
+        return {"source": self.name, "generator_version": SIM_VERSION, "seed": self.seed}
+
+
 def check_sequence(info: dict) -> str | None:
     """Why a simulated sequence is unusable (exploded, slipped off, holes), or None."""
     if info["max_disp_m"] > 0.15:
@@ -542,7 +566,7 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
     counts = {ph: {"sequences": len(phases[ph]), "frames": int(sum(s.n_frames for s in phases[ph])),
                    "per_outfit": [int(sum(s.n_frames for s in phases[ph] if s.outfit == o)) for o in range(4)]}
               for ph in order}
-    meta = {"source": "blender-cloth-simulation", "generator_version": SIM_VERSION, "seed": plans[0].seed,
+    meta = {**SimulatedSource(body, out_dir, plans[0].seed).meta(),
             "vertex_count": body.n_vertices, "topology_hash": body.topology_hash, "outfits": list(OUTFITS),
             "fps": FPS, "body": "body.npz", "counts": counts, "rejected": rejected, "quasi_static": quasi,
             "settle_frames": SETTLE, "transition_frames": TRANSITION, "dropped_frames_per_end": DROP,
