@@ -11,9 +11,10 @@ from .nn.model import CAPE, MeshAutoencoder
 
 def save_checkpoint(path: str, state: dict) -> None:
     """Atomic write (temp file + rename): an interrupted save never corrupts the last one."""
-    tmp = path + ".tmp"
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    from cape_addon.core.atomic import replaced
+
+    with replaced(path, "checkpoint") as tmp:
+        torch.save(state, tmp)
 
 
 def load_state(path: str) -> dict:

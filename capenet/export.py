@@ -107,11 +107,11 @@ def write_bundle(model: CAPE, body: Body, out_dir: str, name: str, *, outfits=OU
         raise ValueError(f"network has {model.graph.sizes[0]} vertices, body {body.n_vertices}")
     if len(outfits) != model.cfg.n_outfits:
         raise ValueError(f"{len(outfits)} outfit names for a network with {model.cfg.n_outfits} outfits")
-    parent = os.path.dirname(os.path.abspath(out_dir))
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=".bundle-", dir=parent)
-    os.chmod(tmp, 0o755)
-    try:
+    from cape_addon.core.atomic import replaced
+
+    os.makedirs(os.path.dirname(os.path.abspath(out_dir)), exist_ok=True)
+    with replaced(out_dir, "bundle") as tmp:
+        os.makedirs(tmp)
         model = model.eval()
         export_decoder(model, os.path.join(tmp, "decoder.onnx"))
         export_encoder(model, os.path.join(tmp, "encoder.onnx"))
@@ -145,12 +145,6 @@ def write_bundle(model: CAPE, body: Body, out_dir: str, name: str, *, outfits=OU
         with open(os.path.join(tmp, "ATTRIBUTION.md"), "w", encoding="utf-8") as fh:
             fh.write(ATTRIBUTION.format(body="body.npz", licence=licence))
         load_bundle(tmp)  # refuse to publish a bundle the add-on would reject
-        if os.path.isdir(out_dir):
-            shutil.rmtree(out_dir)
-        os.replace(tmp, out_dir)
-    finally:
-        if os.path.isdir(tmp):
-            shutil.rmtree(tmp)
     return out_dir
 
 

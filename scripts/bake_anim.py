@@ -98,8 +98,27 @@ def parse_frames(text, scn):
         raise Fail(f"--frames must look like A-B (e.g. 1-120), got {text!r}") from None
 
 
+def check_outputs(a) -> None:
+    """Refuse outputs that would overwrite an input or each other (before anything runs)."""
+    same = lambda x, y: x and y and os.path.abspath(x) == os.path.abspath(y)  # noqa: E731
+    if same(a.save, a.alembic):
+        raise Fail(f"--save and --alembic are the same file ({a.save}): the .blend would replace the Alembic")
+    for opt in ("alembic", "save"):
+        p = getattr(a, opt)
+        if p and os.path.isdir(p):
+            raise Fail(f"--{opt} {p} is a folder: give a file name")
+        up = os.path.dirname(os.path.abspath(p)) if p else ""
+        while up and not os.path.exists(up):
+            up = os.path.dirname(up)
+        if up and not os.path.isdir(up):
+            raise Fail(f"--{opt} {p} lies under the file {up}, not a folder")
+    if same(a.save, a.blend):
+        print(f"bake_anim: warning: --save overwrites the input file {a.blend}", file=sys.stderr, flush=True)
+
+
 def main(argv) -> int:
     a = parse(argv)
+    check_outputs(a)
     t0 = time.perf_counter()
     import bpy
 
@@ -135,7 +154,11 @@ def main(argv) -> int:
             raise Fail("--seed must be >= 0")
         s.seed = a.seed
     if a.strength is not None:
-        s.strength = a.strength
+        dressing = addon_module(bpy, "core.dressing")
+        try:
+            s.strength = dressing.check_strength(a.strength)  # the panel's own limits
+        except dressing.DressError as exc:
+            raise Fail(f"--{exc}") from None
     if a.allow_inside:
         s.keep_outside = False
     fitting = addon_module(bpy, "blender.fitting")
@@ -158,11 +181,18 @@ def main(argv) -> int:
     if a.alembic:
         os.makedirs(os.path.dirname(os.path.abspath(a.alembic)) or ".", exist_ok=True)
         op(bpy.ops.cape.export_alembic, filepath=os.path.abspath(a.alembic))
-        print(f"bake_anim: wrote {a.alembic}", flush=True)
+        print(f"bake_anim: wrote {os.path.abspath(a.alembic)}", flush=True)
     if a.save:
         os.makedirs(os.path.dirname(os.path.abspath(a.save)) or ".", exist_ok=True)
-        bpy.ops.wm.save_as_mainfile(filepath=os.path.abspath(a.save))
-        print(f"bake_anim: saved {a.save}", flush=True)
+        replaced = addon_module(bpy, "core.atomic").replaced
+        tmp = ""
+        try:
+            with replaced(os.path.abspath(a.save), ".blend file") as tmp:
+                bpy.ops.wm.save_as_mainfile(filepath=tmp, copy=True)  # a copy: the session keeps its own path
+        except (OSError, RuntimeError) as exc:
+            why = str(exc).strip().splitlines()[0].removeprefix("Error: ").replace(tmp + "@", "it").replace(tmp, "it")
+            raise Fail(f"--save {a.save}: could not write the .blend file ({why})") from None
+        print(f"bake_anim: saved {os.path.abspath(a.save)}", flush=True)
     print(f"bake_anim: done in {time.perf_counter() - t0:.1f} s", flush=True)
     return 0
 

@@ -108,12 +108,20 @@ def test_bake_anim_script_demo_writes_a_readable_alembic(blender_env, tmp_path):
     (["--demo", "--demo-frames", "10", "--outfit", "ballgown"], "not one of the bundle's outfits"),
     (["--demo", "--demo-frames", "10", "--frames", "ten-twenty"], "--frames must look like A-B"),
     (["--demo", "--demo-frames", "10", "--bundle", "/nonexistent/bundle"], "no such folder"),
+    (["--demo", "--demo-frames", "10", "--strength", "nan"], "--strength must be a number from 0 to 10"),
+    (["--demo", "--demo-frames", "10", "--strength", "1e30"], "--strength must be a number from 0 to 10"),
+    (["--demo", "--alembic", "/tmp/same.file", "--save", "/tmp/same.file"], "are the same file"),
+    (["--demo", "--alembic", "/tmp"], "is a folder"),
+    (["--demo", "--save", os.path.abspath(__file__) + "/x.blend"], "lies under the file"),
+    (["--demo", "--demo-frames", "4", "--alembic", "/proc/cape.abc"], "Alembic export failed"),  # an unwritable folder
+    (["--demo", "--demo-frames", "4", "--save", "/proc/cape.blend"], "--save /proc/cape.blend"),
 ])
 def test_bake_anim_script_errors_exit_nonzero_with_one_line(blender_env, args, fragment):
     p = run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), *args], blender_env, check=False)
-    assert p.returncode != 0
+    assert p.returncode == 1, (p.returncode, p.stderr[-2000:])  # a user error, not a crash (2)
     lines = [l for l in p.stderr.strip().splitlines() if l.startswith("bake_anim: error:")]
     assert len(lines) == 1 and fragment in lines[0], p.stderr[-2000:]
+    assert "Error:" not in lines[0] and "Exception" not in lines[0]  # no Python class names
 
 
 @pytest.fixture(scope="session")

@@ -4,14 +4,16 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import time
 
 import bpy
 import numpy as np
 
+from ..core.atomic import replaced
 from ..core.bonemap import auto_bone_map, required_joints
 from ..core.bundle import BundleError, RuntimeMissing
-from ..core.dressing import Dresser, DressError, check_bone_map, frame_range, rest_pose_features
+from ..core.dressing import MAX_STRENGTH, Dresser, DressError, check_bone_map, frame_range, rest_pose_features
 from ..core.runtime import bundle_to_zup, encode, outfit_one_hot, sample_z
 from . import scene, state
 
@@ -422,7 +424,7 @@ def encode_from(obj, src) -> tuple[np.ndarray, float]:
     onehot = outfit_vector(obj, d.bundle)
     rec = d.decoder.decode(z, rest_pose_features(len(d.bundle.condition_joints)), onehot)[0]
     denom = float((rec * rec).sum())
-    strength = float(np.clip((rec * disp[0]).sum() / denom, 0.0, 10.0)) if denom > 0 else 1.0
+    strength = float(np.clip((rec * disp[0]).sum() / denom, 0.0, MAX_STRENGTH)) if denom > 0 else 1.0
     set_z(obj, z)
     _MUTED.add(obj.as_pointer())
     try:
@@ -528,6 +530,11 @@ def export_alembic(context, obj, filepath: str) -> tuple[int, int]:
     if not filepath:
         raise DressError("choose an Alembic file path")
     path = bpy.path.abspath(filepath)
+    if os.path.isdir(path):
+        raise DressError(f"the Alembic path {path} is a folder: give a file name")
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise DressError(f"the Alembic file's folder {folder} does not exist")
     view_layer = context.view_layer
     selected = [o for o in view_layer.objects if o.select_get()]
     active = view_layer.objects.active
@@ -536,9 +543,14 @@ def export_alembic(context, obj, filepath: str) -> tuple[int, int]:
             o.select_set(False)
         obj.select_set(True)
         view_layer.objects.active = obj
-        bpy.ops.wm.alembic_export(filepath=path, start=s.baked_start, end=s.baked_end, selected=True, flatten=False, uvs=True, normals=True,
-                                  face_sets=False, apply_subdiv=False, export_hair=False, export_particles=False,
-                                  as_background_job=False, evaluation_mode="RENDER")
+        # written under a temporary name and renamed when complete: a failed or killed export
+        # leaves the previous file as it was (and no partial .abc under the real name)
+        with replaced(path, "Alembic file") as tmp:
+            bpy.ops.wm.alembic_export(filepath=tmp, start=s.baked_start, end=s.baked_end, selected=True, flatten=False,
+                                      uvs=True, normals=True, face_sets=False, apply_subdiv=False, export_hair=False,
+                                      export_particles=False, as_background_job=False, evaluation_mode="RENDER")
+    except OSError as exc:
+        raise DressError(f"Alembic export failed: {exc}") from None
     finally:
         obj.select_set(False)
         for o in selected:

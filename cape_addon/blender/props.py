@@ -3,6 +3,7 @@ import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
                        StringProperty)
 
+from ..core.dressing import MAX_STRENGTH
 from . import state
 
 _ENUM_ITEMS: dict = {}  # keep enum item lists alive (Blender reads them after the callback returns)
@@ -68,7 +69,7 @@ class CAPE_ObjectSettings(bpy.types.PropertyGroup):
     seed: IntProperty(name="Style Seed", default=0, min=0, update=_seed_changed,
                       description="Seed of the style code z ~ N(0, I); the same seed always gives the same clothing")
     z: CollectionProperty(type=CAPE_ZValue)
-    strength: FloatProperty(name="Strength", default=1.0, min=0.0, soft_max=2.0, update=_changed,
+    strength: FloatProperty(name="Strength", default=1.0, min=0.0, max=MAX_STRENGTH, soft_max=2.0, update=_changed,
                             description="Scale of the clothing displacements (1: as generated)")
     keep_outside: BoolProperty(name="Keep Outside Body", default=True, update=_changed,
                                description="Remove the inward part of the displacements so that no cloth vertex goes inside the body")

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .atomic import replaced
 from .body import Body
 
 FORMAT = "cape-bundle"
@@ -234,6 +235,6 @@ def write_manifest(path: str, manifest: dict) -> None:
         if isinstance(o, np.generic):
             return o.item()
         return o
-    with open(os.path.join(path, MANIFEST), "w", encoding="utf-8") as fh:
-        json.dump(_clean(manifest), fh, indent=2, sort_keys=True)
-        fh.write("\n")
+    text = json.dumps(_clean(manifest), indent=2, sort_keys=True) + "\n"
+    with replaced(os.path.join(path, MANIFEST), "bundle manifest") as tmp, open(tmp, "w", encoding="utf-8") as fh:
+        fh.write(text)

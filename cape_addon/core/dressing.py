@@ -20,6 +20,17 @@ from .runtime import Decoder
 from .geometry import vertex_normals
 from .skinning import Skin
 
+#: the largest displacement scale (Strength) accepted: beyond it the clothing leaves the body
+MAX_STRENGTH = 10.0
+
+
+def check_strength(strength: float) -> float:
+    """``strength`` as a float, or DressError where it is not a number in [0, MAX_STRENGTH]."""
+    s = float(strength)
+    if not (np.isfinite(s) and 0.0 <= s <= MAX_STRENGTH):
+        raise DressError(f"strength must be a number from 0 to {MAX_STRENGTH:g}, got {strength!r}")
+    return s
+
 #: Longest bake (frames) accepted in one go: 5,000 frames of the default body's offsets are
 #: 3.3 GB of shape keys in a .blend file.
 MAX_BAKE_FRAMES = 5000
@@ -150,6 +161,7 @@ class Dresser:
         inside the rest body; with a skin and ``posed`` ((B, len(pose_bones), 4, 4), the frames'
         bone matrices), also against the posed skin (:meth:`Skin.keep_outside`).
         """
+        strength = check_strength(strength)
         d = self.decoder.decode(z, features, outfit_one_hot, progress=progress)  # bundle frame, metres
         if keep_outside:
             d = clamp_outside(d, self.bundle.body.normals)

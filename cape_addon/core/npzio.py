@@ -12,6 +12,8 @@ import zipfile
 
 import numpy as np
 
+from .atomic import replaced
+
 _EPOCH = (1980, 1, 1, 0, 0, 0)
 
 
@@ -21,20 +23,17 @@ def save_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> None:
     Object arrays are refused (files must load with ``allow_pickle=False``). The file is written
     to a temporary name first and moved into place, so a crash never leaves a half file.
     """
-    path = os.fspath(path)
-    tmp = path + ".tmp"
-    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+    for name in arrays:
+        if np.asarray(arrays[name]).dtype == object:
+            raise TypeError(f"{name}: object arrays cannot be stored without pickle")
+    with replaced(os.fspath(path), "npz file") as tmp, zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
         for name in sorted(arrays):
-            arr = np.asarray(arrays[name])
-            if arr.dtype == object:
-                raise TypeError(f"{name}: object arrays cannot be stored without pickle")
             buf = io.BytesIO()
-            np.lib.format.write_array(buf, np.ascontiguousarray(arr), allow_pickle=False)
+            np.lib.format.write_array(buf, np.ascontiguousarray(np.asarray(arrays[name])), allow_pickle=False)
             info = zipfile.ZipInfo(name + ".npy", date_time=_EPOCH)
             info.compress_type = zipfile.ZIP_DEFLATED
             info.external_attr = 0o644 << 16
             zf.writestr(info, buf.getvalue(), compresslevel=9)
-    os.replace(tmp, path)
 
 
 def load_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:

@@ -73,8 +73,12 @@ def write_dataset(out_dir: str, phases: dict[str, list], meta: dict, vertex_coun
     layout; returns the full meta written to ``meta.json``.
 
     Displacements go straight into the ``<phase>_disp.npy`` memmap chunk by chunk; the small
-    arrays (pose, rot, labels, ids) are kept in memory (N × 300 floats).
+    arrays (pose, rot, labels, ids) are kept in memory (N × 300 floats). Every file is written
+    under a temporary name and renamed when complete (``meta.json`` last), so a killed run leaves
+    the previous dataset's files, never a partial one.
     """
+    from cape_addon.core.atomic import replaced
+
     if vertex_count is None:
         in_memory = [s for seqs in phases.values() for s in seqs if isinstance(s, Sequence)]
         if not in_memory:
@@ -89,33 +93,35 @@ def write_dataset(out_dir: str, phases: dict[str, list], meta: dict, vertex_coun
     for phase, seqs in phases.items():
         n = sum(s.n_frames for s in seqs)
         V = int(vertex_count)
-        disp = np.lib.format.open_memmap(os.path.join(out_dir, f"{phase}_disp.npy"), "w+", np.float32, (n, V, 3))
-        arrays = {"pose": np.empty((n, 72), np.float32), "rot": np.empty((n, 216), np.float32),
-                  "clo_label": np.zeros((n, len(OUTFITS)), np.float32), "seq": np.empty(n, np.int32)}
-        i = 0
-        for k, s in enumerate(seqs):
-            start = i
-            for pose, rot, d in s.chunks():
-                t = len(pose)
-                if i + t > start + s.n_frames:
-                    raise RuntimeError(f"{s.name}: more frames than the {s.n_frames} announced")
-                disp[i:i + t] = d
-                arrays["pose"][i:i + t] = np.asarray(pose).reshape(t, 72)
-                arrays["rot"][i:i + t] = np.asarray(rot).reshape(t, 216)
-                i += t
-            if i != start + s.n_frames:
-                raise RuntimeError(f"{s.name}: {i - start} frames, {s.n_frames} announced")
-            arrays["clo_label"][start:i, s.outfit] = 1.0
-            arrays["seq"][start:i] = k
-            done += s.n_frames
-            if log:
-                log(f"{phase} {k + 1}/{len(seqs)} sequences, {done}/{total} frames: {s.name}")
-        disp.flush()
-        del disp
+        with replaced(os.path.join(out_dir, f"{phase}_disp.npy"), "dataset file") as disp_path:
+            disp = np.lib.format.open_memmap(disp_path, "w+", np.float32, (n, V, 3))
+            arrays = {"pose": np.empty((n, 72), np.float32), "rot": np.empty((n, 216), np.float32),
+                      "clo_label": np.zeros((n, len(OUTFITS)), np.float32), "seq": np.empty(n, np.int32)}
+            i = 0
+            for k, s in enumerate(seqs):
+                start = i
+                for pose, rot, d in s.chunks():
+                    t = len(pose)
+                    if i + t > start + s.n_frames:
+                        raise RuntimeError(f"{s.name}: more frames than the {s.n_frames} announced")
+                    disp[i:i + t] = d
+                    arrays["pose"][i:i + t] = np.asarray(pose).reshape(t, 72)
+                    arrays["rot"][i:i + t] = np.asarray(rot).reshape(t, 216)
+                    i += t
+                if i != start + s.n_frames:
+                    raise RuntimeError(f"{s.name}: {i - start} frames, {s.n_frames} announced")
+                arrays["clo_label"][start:i, s.outfit] = 1.0
+                arrays["seq"][start:i] = k
+                done += s.n_frames
+                if log:
+                    log(f"{phase} {k + 1}/{len(seqs)} sequences, {done}/{total} frames: {s.name}")
+            disp.flush()
+            del disp
         for name, arr in arrays.items():
-            np.save(os.path.join(out_dir, f"{phase}_{name}.npy"), arr)
+            with replaced(os.path.join(out_dir, f"{phase}_{name}.npy"), "dataset file") as tmp:
+                np.save(tmp, arr)
         meta["phases"][phase] = {"frames": n, "sequences": [s.name for s in seqs], "info": [s.info for s in seqs]}
-    with open(os.path.join(out_dir, "meta.json"), "w") as fh:
+    with replaced(os.path.join(out_dir, "meta.json"), "dataset meta") as tmp, open(tmp, "w") as fh:
         json.dump(meta, fh, indent=1, sort_keys=True)
     return meta
 

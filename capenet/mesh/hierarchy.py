@@ -677,14 +677,10 @@ def cached_hierarchy(vertices, faces, cache_dir, n_down: int = 4) -> MeshHierarc
     if os.path.exists(path):
         return MeshHierarchy.load(path)
     hier = build_hierarchy(vertices, faces, n_down=n_down)
-    fd, tmp = tempfile.mkstemp(dir=cache_dir, suffix=".npz.tmp")
-    os.close(fd)
-    try:
+    from cape_addon.core.atomic import replaced
+
+    with replaced(path, "hierarchy cache") as tmp:
         hier.save(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
     return hier
 
 
