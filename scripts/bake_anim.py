@@ -3,7 +3,7 @@
     blender -b scene.blend --python-exit-code 1 -P scripts/bake_anim.py -- [options]
     python scripts/bake_anim.py [options]          (with the bpy module)
 
-Options:
+Options (``--help`` lists them too):
     --blend PATH        open this .blend first (the python form's way to give a scene)
     --demo              build a demo scene instead: the default body with a built-in motion
     --object NAME       mesh to dress (default: the active mesh, else the only rigged mesh)
@@ -12,7 +12,8 @@ Options:
     --seed N            style seed (z ~ N(0, I) from it)
     --strength X        displacement scale (default 1)
     --allow-inside      keep the inward part of the displacements (default: removed, no cloth inside the body)
-    --frames A-B        frame range (default: the scene's)
+    --frames A-B        frame range, negative frames too (-10-20) (default: the scene's)
+    --bone-map FILE     bone map as JSON {bundle joint: armature bone} (default: detected)
     --alembic PATH      write the dressed object over the range to Alembic
     --save PATH         save the .blend (bake and settings included)
     --refit             fit the bundle's body to the mesh again (a mesh of another topology is
@@ -34,22 +35,34 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from cape_cli import Fail, addon_module, ensure_addon, op, run_main  # noqa: E402
 
 
+#: Blender's frame limits (MAXFRAME) and the largest style seed (a 32-bit property)
+MAX_FRAME = 1048574
+MAX_SEED = 2 ** 31 - 1
+
+
 def parse(argv):
     ap = argparse.ArgumentParser(prog="bake_anim.py", description="Bake CAPE clothing for an animated body")
-    ap.add_argument("--blend")
-    ap.add_argument("--demo", action="store_true")
-    ap.add_argument("--object")
-    ap.add_argument("--bundle")
-    ap.add_argument("--outfit")
-    ap.add_argument("--seed", type=int)
-    ap.add_argument("--strength", type=float)
-    ap.add_argument("--allow-inside", action="store_true")
-    ap.add_argument("--frames")
-    ap.add_argument("--alembic")
-    ap.add_argument("--save")
-    ap.add_argument("--refit", action="store_true")
-    ap.add_argument("--pose-file")
+    ap.add_argument("--blend", metavar="PATH", help="open this .blend first (the python form's way to give a scene)")
+    ap.add_argument("--demo", action="store_true", help="build a demo scene: the default body with a built-in motion")
+    ap.add_argument("--object", metavar="NAME", help="mesh to dress (default: the active mesh, else the only rigged mesh)")
+    ap.add_argument("--bundle", metavar="DIR", help="model bundle folder (default: the add-on's)")
+    ap.add_argument("--outfit", metavar="NAME", help="outfit type, e.g. longlong (default: the object's setting)")
+    ap.add_argument("--seed", type=int, help=f"style seed, 0 to {MAX_SEED} (z ~ N(0, I) from it)")
+    ap.add_argument("--strength", type=float, help="displacement scale, 0 to 10 (default 1)")
+    ap.add_argument("--allow-inside", action="store_true", help="keep the inward part of the displacements (default: removed)")
+    ap.add_argument("--frames", metavar="A-B", help="frame range, e.g. 1-120 or -10-20 (default: the scene's)")
+    ap.add_argument("--bone-map", metavar="FILE.json", help="bone map {joint: bone} (default: detected from bone names)")
+    ap.add_argument("--alembic", metavar="PATH", help="write the dressed object over the range to Alembic")
+    ap.add_argument("--save", metavar="PATH", help="save the .blend (bake and settings included)")
+    ap.add_argument("--refit", action="store_true", help="fit the bundle's body to the mesh again")
+    ap.add_argument("--pose-file", metavar="PATH", help="key an SMPL-style pose sequence (.npz) on the armature first")
     ap.add_argument("--demo-frames", type=int, default=120, help=argparse.SUPPRESS)
+    # "--frames -10-20": a value that starts with a dash is a value here, not an option
+    argv = list(argv)
+    for i, tok in enumerate(argv[:-1]):
+        if tok == "--frames" and argv[i + 1][:2].lstrip("-")[:1].isdigit():
+            argv[i:i + 2] = [f"--frames={argv[i + 1]}"]
+            break
     return ap.parse_args(argv)
 
 
@@ -78,6 +91,8 @@ def find_object(bpy, name):
         obj = bpy.data.objects.get(name)
         if obj is None:
             raise Fail(f"no object named {name!r} in the scene")
+        if obj.type != "MESH":
+            raise Fail(f"--object {name!r} is {'an' if obj.type[0] in 'AEIOU' else 'a'} {obj.type.lower()}, not a mesh: name the body mesh")
         return obj
     obj = bpy.context.view_layer.objects.active
     if obj is not None and obj.type == "MESH":
@@ -93,9 +108,12 @@ def parse_frames(text, scn):
         return scn.frame_start, scn.frame_end
     try:
         a, b = text.split("-", 1) if not text.startswith("-") else ("-" + text[1:].split("-", 1)[0], text[1:].split("-", 1)[1])
-        return int(a), int(b)
+        a, b = int(a), int(b)
     except (ValueError, IndexError):
         raise Fail(f"--frames must look like A-B (e.g. 1-120), got {text!r}") from None
+    if not (-MAX_FRAME <= a <= MAX_FRAME and -MAX_FRAME <= b <= MAX_FRAME):
+        raise Fail(f"--frames {text}: Blender's frames run from {-MAX_FRAME} to {MAX_FRAME}")
+    return a, b
 
 
 def check_outputs(a) -> None:
@@ -116,6 +134,32 @@ def check_outputs(a) -> None:
         print(f"bake_anim: warning: --save overwrites the input file {a.blend}", file=sys.stderr, flush=True)
 
 
+def set_bone_map_file(bpy, obj, path: str) -> None:
+    """The object's bone map from a JSON file {bundle joint: armature bone}, checked against
+    the bundle's joints and the armature's bones; joints it leaves out are detected."""
+    import json
+
+    dress, state = addon_module(bpy, "blender.dress"), addon_module(bpy, "blender.state")
+    try:
+        with open(path, encoding="utf-8") as fh:
+            mapping = json.load(fh)
+    except (OSError, ValueError) as exc:
+        raise Fail(f"--bone-map {path}: not a readable JSON file ({exc.__class__.__name__.lower()}: {exc})") from None
+    if not isinstance(mapping, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in mapping.items()):
+        raise Fail(f"--bone-map {path}: must hold an object {{joint name: bone name}}")
+    bundle = state.bundle_for(obj, networks=False)
+    joints = addon_module(bpy, "core.bonemap").required_joints(bundle.condition_joints)
+    unknown = sorted(set(mapping) - set(joints))
+    if unknown:
+        raise Fail(f"--bone-map {path}: {unknown} are not joints of the bundle (joints: {', '.join(joints)})")
+    arm = addon_module(bpy, "blender.scene").armature_of(obj)
+    absent = sorted(b for b in mapping.values() if b not in arm.data.bones)
+    if absent:
+        raise Fail(f"--bone-map {path}: bones {absent} are not in the armature {arm.name}")
+    dress.detect_bone_map(obj, overwrite=True)  # the joints the file leaves out: detected from bone names
+    dress.set_bone_map(obj.cape, {**dress.bone_map_dict(obj.cape), **mapping}, joints)
+
+
 def main(argv) -> int:
     a = parse(argv)
     check_outputs(a)
@@ -133,7 +177,7 @@ def main(argv) -> int:
     if a.demo:
         obj = build_demo(bpy, a.demo_frames, os.path.abspath(a.bundle) if a.bundle else None)
         print(f"bake_anim: demo scene: {obj.name}, frames {bpy.context.scene.frame_start}-{bpy.context.scene.frame_end}", flush=True)
-    else:
+    if not a.demo or a.object:
         obj = find_object(bpy, a.object)
     view_layer = bpy.context.view_layer
     view_layer.objects.active = obj
@@ -150,9 +194,11 @@ def main(argv) -> int:
                 raise Fail(str(exc)) from None
             raise Fail(f"--outfit {a.outfit!r} is not one of the bundle's outfits {names}") from None
     if a.seed is not None:
-        if a.seed < 0:
-            raise Fail("--seed must be >= 0")
+        if not 0 <= a.seed <= MAX_SEED:
+            raise Fail(f"--seed must be from 0 to {MAX_SEED}, got {a.seed}")
         s.seed = a.seed
+    if a.bone_map:
+        set_bone_map_file(bpy, obj, a.bone_map)
     if a.strength is not None:
         dressing = addon_module(bpy, "core.dressing")
         try:

@@ -60,13 +60,27 @@ def script_args() -> list[str]:
     return sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
 
 
+def _user_error(exc: Exception) -> bool:
+    """Whether ``exc`` is one of the registered add-on's user errors (``blender.dress.USER_ERRORS``)."""
+    try:
+        import bpy
+
+        return isinstance(exc, addon_module(bpy, "blender.dress").USER_ERRORS)
+    except Exception:
+        return False
+
+
 def run_main(main, prog: str) -> None:
     try:
         code = main(script_args())
     except Fail as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr, flush=True)
         code = 1
-    except Exception as exc:  # unexpected: still one line, and a non-zero exit
-        print(f"{prog}: error: {exc.__class__.__name__}: {exc}", file=sys.stderr, flush=True)
-        code = 2
+    except Exception as exc:
+        if _user_error(exc):  # the add-on's own user errors (a bad bundle, a body it cannot dress)
+            print(f"{prog}: error: {exc}", file=sys.stderr, flush=True)
+            code = 1
+        else:  # unexpected: still one line, and a non-zero exit
+            print(f"{prog}: error: {exc.__class__.__name__}: {exc}", file=sys.stderr, flush=True)
+            code = 2
     sys.exit(code)

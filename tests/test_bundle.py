@@ -109,6 +109,8 @@ DEFECTS = {
     "broken json": (lambda p: (p / "bundle.json").write_text("{ not json"), "not valid JSON"),
     "corrupt onnx": (lambda p: (p / "decoder.onnx").write_bytes((p / "decoder.onnx").read_bytes()[:5000]), "decoder.onnx is not a loadable ONNX model"),
     "unknown version": (lambda p: edit_manifest(p, format_version=99), "unknown format version 99"),
+    "path climbs out": (lambda p: edit_manifest(p, body="../../etc/passwd"), "body '../../etc/passwd' is not a file inside the bundle folder"),
+    "absolute path": (lambda p: edit_manifest(p, decoder="/etc/passwd"), "decoder '/etc/passwd' is not a file inside the bundle folder"),
     "vertex count": (lambda p: edit_manifest(p, vertex_count=6890), "vertex count mismatch"),
     "topology hash": (lambda p: edit_manifest(p, topology_hash="sha256:" + "0" * 64), "topology hash mismatch"),
     "missing key": (lambda p: edit_manifest(p, outfits=None) or _drop_key(p, "outfits"), "lacks outfits"),

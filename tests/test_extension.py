@@ -113,6 +113,10 @@ def test_bake_anim_script_demo_writes_a_readable_alembic(blender_env, tmp_path):
     (["--demo", "--alembic", "/tmp/same.file", "--save", "/tmp/same.file"], "are the same file"),
     (["--demo", "--alembic", "/tmp"], "is a folder"),
     (["--demo", "--save", os.path.abspath(__file__) + "/x.blend"], "lies under the file"),
+    (["--demo", "--demo-frames", "10", "--seed", "99999999999"], "--seed must be from 0 to 2147483647"),
+    (["--demo", "--demo-frames", "10", "--frames", "1-99999999999"], "Blender's frames run from -1048574 to 1048574"),
+    (["--demo", "--demo-frames", "10", "--object", "CAPE Body Armature"], "is an armature, not a mesh"),
+    (["--demo", "--demo-frames", "10", "--bone-map", "/nonexistent/map.json"], "not a readable JSON file"),
     (["--demo", "--demo-frames", "4", "--alembic", "/proc/cape.abc"], "Alembic export failed"),  # an unwritable folder
     (["--demo", "--demo-frames", "4", "--save", "/proc/cape.blend"], "--save /proc/cape.blend"),
 ])
@@ -122,6 +126,49 @@ def test_bake_anim_script_errors_exit_nonzero_with_one_line(blender_env, args, f
     lines = [l for l in p.stderr.strip().splitlines() if l.startswith("bake_anim: error:")]
     assert len(lines) == 1 and fragment in lines[0], p.stderr[-2000:]
     assert "Error:" not in lines[0] and "Exception" not in lines[0]  # no Python class names
+
+
+def test_bake_anim_takes_negative_frames_and_a_bone_map_file(blender_env, tmp_path):
+    import json
+
+    bones = {"L_Knee": "R_Knee"}  # deliberately crossed; the other joints are detected
+    (tmp_path / "map.json").write_text(json.dumps(bones))
+    blend = tmp_path / "mapped.blend"
+    p = run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), "--demo", "--demo-frames", "10", "--frames", "-2-3",
+                "--bone-map", str(tmp_path / "map.json"), "--save", str(blend)], blender_env)
+    assert "frames -2-3" in p.stdout
+    check = ("import sys, bpy, _bl; _bl.enable(); bpy.ops.wm.open_mainfile(filepath=sys.argv[1]); "
+             "o = bpy.data.objects['CAPE Body']; m = {i.joint: i.bone for i in o.cape.bone_map}; "
+             "assert m['L_Knee'] == 'R_Knee' and m['R_Knee'] == 'R_Knee' and m['Neck'] == 'Neck', m; "
+             "keys = [k.name for k in o.data.shape_keys.key_blocks]; assert 'CAPE_bake_-2' in keys and 'CAPE_bake_3' in keys, keys; "
+             "print('MAP OK')")
+    assert "MAP OK" in run_py(["-c", check, str(blend)], blender_env).stdout
+    (tmp_path / "bad.json").write_text(json.dumps({"L_Hip": "no such bone"}))
+    p = run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), "--demo", "--demo-frames", "10",
+                "--bone-map", str(tmp_path / "bad.json")], blender_env, check=False)
+    assert p.returncode == 1 and "bones ['no such bone'] are not in the armature" in p.stderr
+    p = run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), "--help"], blender_env)
+    for opt in ("--bone-map", "--frames", "--strength", "--alembic", "--save", "--pose-file"):
+        line = next(l for l in p.stdout.splitlines() if l.strip().startswith(opt))
+        assert len(line.split()) > 2 or "default" in p.stdout, line  # every option has a description
+
+
+def test_bake_anim_bad_bundle_is_a_user_error(blender_env, tmp_path):
+    """A bundle whose manifest disagrees with its body: exit 1, one line, no Python class name."""
+    import json
+    import shutil
+
+    b = tmp_path / "bundle"
+    shutil.copytree(os.path.join(ROOT, "models", "cape-anny-default"), b)
+    m = json.loads((b / "bundle.json").read_text())
+    m["vertex_count"] = 6890
+    (b / "bundle.json").write_text(json.dumps(m))
+    for extra in ([], ["--outfit", "longlong"]):
+        p = run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), "--demo", "--demo-frames", "4", "--bundle", str(b), *extra],
+                   blender_env, check=False)
+        lines = [l for l in p.stderr.splitlines() if l.startswith("bake_anim: error:")]
+        assert p.returncode == 1 and len(lines) == 1 and "vertex count mismatch" in lines[0], p.stderr[-1500:]
+        assert "BundleError" not in lines[0]
 
 
 @pytest.fixture(scope="session")

@@ -157,6 +157,11 @@ def read_manifest(path: str) -> dict:
         raise _err(path, "outfits must be a non-empty list of names")
     if m["latent_size"] < 1 or m["vertex_count"] < 3:
         raise _err(path, "latent_size and vertex_count must be positive")
+    for key in ("body", "decoder", "encoder"):  # files of the bundle, inside its folder
+        f = m[key]
+        inside = os.path.realpath(os.path.join(path, f))
+        if os.path.isabs(f) or not inside.startswith(os.path.realpath(path) + os.sep):
+            raise _err(path, f"{MANIFEST}: {key} {f!r} is not a file inside the bundle folder")
     return m
 
 
