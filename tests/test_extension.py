@@ -72,6 +72,13 @@ def test_workflow_dress_resample_outfit_live_bake_alembic_clear(blender_env, tmp
     assert "RELOAD OK" in p.stdout, p.stdout[-3000:]
 
 
+def test_a_file_saved_with_live_preview_plays_its_bake_without_the_extension(blender_env, tmp_path):
+    assert "SAVED PREVIEW OK" in scenario("saved_preview.py", blender_env, "save", tmp_path).stdout
+    plain = dict(blender_env, BLENDER_USER_RESOURCES=str(tmp_path / "no_extension"))
+    assert "PLAIN PLAYS THE BAKE OK" in scenario("saved_preview.py", plain, "plain", tmp_path).stdout
+    assert "EXT LIVE AGAIN OK" in scenario("saved_preview.py", blender_env, "ext", tmp_path).stdout
+
+
 def test_user_shape_keys_survive_dress_bake_clear(blender_env):
     p = scenario("user_keys.py", blender_env)
     assert "USER KEYS OK" in p.stdout

@@ -225,6 +225,33 @@ def mute_bake(obj, mute: bool) -> None:
             kb.mute = mute
 
 
+def _baked(obj) -> bool:
+    keys = obj.data.shape_keys
+    return keys is not None and any(kb.name.startswith(scene.BAKE_PREFIX) for kb in keys.key_blocks)
+
+
+def store_for_save(objects) -> list[int]:
+    """Before a save: where a live preview hides a bake, store the preview muted and the bake
+    unmuted, so the file plays its bake in a Blender without the extension (a render farm, a
+    colleague); :func:`restore_after_save` undoes it after the save and on load. Returns the
+    pointers of the objects changed."""
+    out = []
+    for obj in objects:
+        if obj.type == "MESH" and has_preview(obj) and _baked(obj):
+            obj.data.shape_keys.key_blocks[scene.PREVIEW_KEY].mute = True
+            mute_bake(obj, False)
+            out.append(obj.as_pointer())
+    return out
+
+
+def restore_after_save(objects) -> None:
+    """The live preview shows again over the bake (after a save, or a load of such a file)."""
+    for obj in objects:
+        if obj.type == "MESH" and has_preview(obj) and obj.cape.live:
+            obj.data.shape_keys.key_blocks[scene.PREVIEW_KEY].mute = False
+            mute_bake(obj, True)
+
+
 def remove_preview(obj) -> None:
     if has_preview(obj):
         scene.remove_keys(obj, obj.cape, [scene.PREVIEW_KEY])

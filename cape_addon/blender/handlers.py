@@ -1,5 +1,7 @@
-"""The persistent handlers: the live preview's frame change, and forgetting cached dressers when
-another file is loaded (their object pointers would be stale)."""
+"""The persistent handlers: the live preview's frame change; forgetting cached dressers when
+another file is loaded (their object pointers would be stale); and saving files that play
+their bake without the extension (the live preview key is stored muted, see
+:func:`dress.store_for_save`)."""
 import bpy
 
 from . import dress
@@ -13,9 +15,23 @@ def cape_frame_change_post(scn, depsgraph=None):
 @bpy.app.handlers.persistent
 def cape_load_post(*_args):
     dress.forget_dressers()
+    dress.restore_after_save(bpy.data.objects)  # a live preview stored muted shows again
 
 
-_HANDLERS = ((bpy.app.handlers.frame_change_post, cape_frame_change_post), (bpy.app.handlers.load_post, cape_load_post))
+@bpy.app.handlers.persistent
+def cape_save_pre(*_args):
+    _SAVING[:] = dress.store_for_save(bpy.data.objects)
+
+
+@bpy.app.handlers.persistent
+def cape_save_post(*_args):
+    dress.restore_after_save([o for o in bpy.data.objects if o.as_pointer() in _SAVING])
+    _SAVING.clear()
+
+
+_SAVING: list[int] = []
+_HANDLERS = ((bpy.app.handlers.frame_change_post, cape_frame_change_post), (bpy.app.handlers.load_post, cape_load_post),
+             (bpy.app.handlers.save_pre, cape_save_pre), (bpy.app.handlers.save_post, cape_save_post))
 
 
 def register():
