@@ -79,6 +79,10 @@ def test_a_file_saved_with_live_preview_plays_its_bake_without_the_extension(ble
     assert "EXT LIVE AGAIN OK" in scenario("saved_preview.py", blender_env, "ext", tmp_path).stdout
 
 
+def test_live_preview_follows_an_edited_bone_map(blender_env):
+    assert "DRESSER CACHE OK" in scenario("dresser_cache.py", blender_env).stdout
+
+
 def test_user_shape_keys_survive_dress_bake_clear(blender_env):
     p = scenario("user_keys.py", blender_env)
     assert "USER KEYS OK" in p.stdout

@@ -137,7 +137,8 @@ def _dresser_signature(obj, arm, bundle) -> tuple:
     return (id(bundle), arm.as_pointer(), me.as_pointer(), len(me.vertices), len(me.polygons), len(me.loops),
             hash(rest.tobytes()), hash(bones.tobytes()), scene.arm_to_mesh(obj, arm).tobytes(),
             tuple(b.name for b in arm.data.bones), tuple(b.use_deform for b in arm.data.bones),
-            tuple(g.name for g in obj.vertex_groups), obj.cape.bone_map, obj.cape.fit_info, state.threads(),
+            tuple(g.name for g in obj.vertex_groups), tuple(sorted(bone_map_dict(obj.cape).items())), obj.cape.fit_info,
+            state.threads(),
             (mod.use_vertex_groups, mod.use_bone_envelopes, mod.use_deform_preserve_volume, mod.use_multi_modifier,
              mod.vertex_group) if mod else None)
 
