@@ -80,7 +80,8 @@ def test_a_file_saved_with_live_preview_plays_its_bake_without_the_extension(ble
 
 
 def test_live_preview_follows_an_edited_bone_map(blender_env):
-    assert "DRESSER CACHE OK" in scenario("dresser_cache.py", blender_env).stdout
+    out = scenario("dresser_cache.py", blender_env).stdout
+    assert "DRESSER CACHE OK" in out and "DROPPED JOB OK" in out
 
 
 def test_user_shape_keys_survive_dress_bake_clear(blender_env):

@@ -6,6 +6,7 @@ import hashlib
 import json
 import os
 import time
+import weakref
 
 import bpy
 import numpy as np
@@ -21,7 +22,10 @@ from . import scene, state
 USER_ERRORS = (DressError, BundleError, RuntimeMissing, ValueError)
 
 _MUTED: set[int] = set()  # objects whose z is being rewritten (one decode per change)
-_SUSPENDED = [0]  # >0 while a bake drives frame changes: the live handler stands aside
+#: the bakes driving frame changes now (the live handler stands aside meanwhile); weak, so a job
+#: dropped without cancel() (an error in a caller, a script that gave up) cannot leave the live
+#: preview suspended
+_BAKING: "weakref.WeakSet[BakeJob]" = weakref.WeakSet()
 
 
 # ------------------------------------------------------------------ settings helpers
@@ -301,7 +305,7 @@ def set_live(obj, value: bool) -> None:
 
 def frame_changed(scn, depsgraph) -> None:
     """frame_change_post: re-dress every live object of the scene for its new pose."""
-    if _SUSPENDED[0]:
+    if any(not job._released for job in list(_BAKING)):
         return
     for obj in scn.objects:
         if obj.type == "MESH" and obj.cape.live and has_preview(obj):
@@ -333,8 +337,8 @@ class BakeJob:
         self.phase = "pose"
         self.timings = {"pose": 0.0, "decode": 0.0, "keep_outside": 0.0, "write": 0.0}
         self.done = False
-        _SUSPENDED[0] += 1
         self._released = False
+        _BAKING.add(self)
 
     @property
     def progress(self) -> float:
@@ -348,7 +352,7 @@ class BakeJob:
     def _release(self):
         if not self._released:
             self._released = True
-            _SUSPENDED[0] -= 1
+            _BAKING.discard(self)
             self.scene.frame_set(self.frame0[0], subframe=self.frame0[1])
 
     def step(self, budget_s: float = 0.1) -> bool:

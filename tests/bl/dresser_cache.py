@@ -24,3 +24,18 @@ scn.frame_set(7)
 scn.frame_set(6)
 assert np.abs(_bl.offsets(obj, "CAPE_preview") - before).max() > 1e-4  # the preview follows the new map
 print("DRESSER CACHE OK")
+
+# a BakeJob dropped without cancel() does not leave the live preview suspended
+import gc  # noqa: E402
+
+job = dress.BakeJob(bpy.context, obj, 1, 12)
+job.step(0.01)
+scn.frame_set(3)
+during = _bl.offsets(obj, "CAPE_preview").copy()
+scn.frame_set(4)
+assert np.array_equal(_bl.offsets(obj, "CAPE_preview"), during)  # a running bake holds the preview still
+del job
+gc.collect()
+scn.frame_set(5)
+assert not np.array_equal(_bl.offsets(obj, "CAPE_preview"), during), "the live preview stayed suspended"
+print("DROPPED JOB OK")
