@@ -554,6 +554,14 @@ def create_rigged_body(context, body, bone_names: list[str], name: str, to_blend
 
 
 # ------------------------------------------------------------------ alembic
+def alembic_target(filepath: str) -> str:
+    """The absolute file an Alembic path means: relative to the .blend (``//``), or, in a file
+    never saved, to the user's home folder (not the process's current folder)."""
+    if filepath.startswith("//") and not bpy.data.filepath:
+        return os.path.join(os.path.expanduser("~"), filepath[2:])
+    return os.path.abspath(bpy.path.abspath(filepath))
+
+
 def export_alembic(context, obj, filepath: str) -> tuple[int, int]:
     """Write the dressed object over its baked range to an Alembic file."""
     s = obj.cape
@@ -561,7 +569,7 @@ def export_alembic(context, obj, filepath: str) -> tuple[int, int]:
         raise DressError(f"{obj.name} has no bake: bake a frame range first")
     if not filepath:
         raise DressError("choose an Alembic file path")
-    path = bpy.path.abspath(filepath)
+    path = alembic_target(filepath)
     if os.path.isdir(path):
         raise DressError(f"the Alembic path {path} is a folder: give a file name")
     folder = os.path.dirname(os.path.abspath(path))

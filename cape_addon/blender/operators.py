@@ -376,7 +376,7 @@ class CAPE_OT_export_alembic(bpy.types.Operator):
             return _report_error(self, exc)
         except RuntimeError as exc:  # the exporter's own errors (unwritable path, ...)
             return _report_error(self, f"Alembic export failed: {exc}")
-        self.report({"INFO"}, f"Wrote {bpy.path.abspath(path)} (frames {a}–{b})")
+        self.report({"INFO"}, f"Wrote {dress.alembic_target(path)} (frames {a}–{b})")
         return {"FINISHED"}
 
 
