@@ -86,3 +86,17 @@ def test_fit_follows_a_taller_heavier_body(body):
     _, _, dist = closest_points_on_mesh(other.vertices, Va, body.faces)
     _, _, dist0 = closest_points_on_mesh(other.vertices, body.vertices, body.faces)
     assert np.median(dist) < 0.01 and np.median(dist) < 0.3 * np.median(dist0)
+
+
+def test_a_mesh_the_body_does_not_fit_is_refused(body):
+    """A rigged box is no body: the fit would dress none of its vertices, so it is refused with
+    the counts of why."""
+    from cape_addon.core.fit import FitError
+
+    lo, hi = body.vertices.min(0), body.vertices.max(0)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    joints = {n: body.joints[i] for i, n in enumerate(SMPL_JOINT_NAMES)}
+    with pytest.raises(FitError, match=r"fits only 0 of the mesh's 8 vertices \(8 farther than"):
+        fit_correspondence(body, body.topology_hash, corners, faces, joints)

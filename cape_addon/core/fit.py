@@ -46,6 +46,10 @@ class FitError(ValueError):
     """The target cannot be fitted; the message says why."""
 
 
+#: a fit that reaches fewer of the target's vertices than this is refused (it would dress nothing)
+MIN_VALID_FRACTION = 0.05
+
+
 @dataclass
 class Fit:
     """Correspondence of a target mesh (Vt vertices) to a bundle body (V vertices)."""
@@ -190,6 +194,11 @@ def fit_correspondence(body: Body, topology_hash: str, target_vertices: np.ndarr
     w_nc = np.einsum("vk,vk->v", bary, body.weights[tv][:, :, nc].sum(-1))
     bare = w_nc > 0.5
     valid = ~(far | bent | bare)
+    if valid.mean() < MIN_VALID_FRACTION:
+        raise FitError(f"the bundle's body fits only {int(valid.sum())} of the mesh's {len(P)} vertices "
+                       f"({int(far.sum())} farther than {100 * max_distance * s:.1f} cm from it, {int((bent & ~far).sum())} "
+                       f"facing another way, {int((bare & ~far & ~bent).sum())} on head, hands or feet): the mesh must be "
+                       "a human body in its rest pose, rigged to the mapped bones")
     info = {"vertices": int(len(P)), "invalid": int((~valid).sum()), "too_far": int(far.sum()),
             "normals_disagree": int((bent & ~far).sum()), "no_clothing_region": int((bare & ~far & ~bent).sum()),
             "max_distance": float(max_distance * s), "max_normal_angle": float(max_normal_angle),
