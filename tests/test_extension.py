@@ -84,6 +84,10 @@ def test_live_preview_follows_an_edited_bone_map(blender_env):
     assert "DRESSER CACHE OK" in out and "DROPPED JOB OK" in out
 
 
+def test_a_quad_mesh_is_fitted_and_dressed_as_it_is(blender_env):
+    assert "QUADS OK" in scenario("quads.py", blender_env).stdout
+
+
 def test_user_shape_keys_survive_dress_bake_clear(blender_env):
     p = scenario("user_keys.py", blender_env)
     assert "USER KEYS OK" in p.stdout

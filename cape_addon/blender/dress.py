@@ -116,7 +116,9 @@ def make_dresser(obj, allow_fit: bool = False) -> tuple[Dresser, object]:
             check_bone_map(mapping, {b.name for b in arm.data.bones}, bundle.condition_joints)
             fit = fitting.fit_mesh(obj, bundle, mapping)
     tails = {b.name: np.array(b.tail_local) for b in arm.data.bones}
-    d = Dresser(bundle, scene.rest_coords(obj), scene.triangles(obj.data), mapping, scene.bone_rest(arm),
+    # the exact triangle list decides the topology; a fitted mesh of any polygons gives its surface
+    tris = scene.surface_triangles(obj.data) if fit is not None else scene.triangles(obj.data)
+    d = Dresser(bundle, scene.rest_coords(obj), tris, mapping, scene.bone_rest(arm),
                 scene.arm_to_mesh(obj, arm), threads=state.threads(), fit=fit, bone_tails=tails,
                 skin=scene.skin_weights(obj, arm))
     if detected:

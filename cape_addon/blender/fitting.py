@@ -40,9 +40,7 @@ def fit_mesh(obj, bundle, bone_map: dict[str, str]) -> Fit:
     missing = [j for j in need if j not in bone_map]
     if missing:
         raise DressError(f"bone map incomplete: {', '.join(missing)} not mapped (CAPE panel ▸ Bone Map)")
-    tri = scene.triangles(obj.data)
-    if tri is None:
-        raise DressError("mesh has faces that are not triangles: triangulate it (Ctrl T in Edit Mode) before fitting")
+    tri = scene.surface_triangles(obj.data)  # quads and n-gons as they are (the mesh keeps its faces)
     A = scene.arm_to_mesh(obj, arm)
     joints = {j: A[:3, :3] @ np.array(arm.data.bones[b].head_local) + A[:3, 3] for j, b in bone_map.items()}
     # skinning weights of the mesh's own vertex groups, per SMPL joint (for the girth ratios)

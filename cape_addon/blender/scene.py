@@ -35,6 +35,18 @@ def triangles(mesh) -> np.ndarray | None:
     return loops.reshape(-1, 3).astype(np.int64)
 
 
+def surface_triangles(mesh) -> np.ndarray:
+    """(T, 3) int64 triangles of any polygon mesh: its faces where all are triangles, else
+    Blender's own triangulation of its polygons (loop triangles); the mesh is not changed."""
+    tri = triangles(mesh)
+    if tri is not None:
+        return tri
+    mesh.calc_loop_triangles()
+    t = np.empty(len(mesh.loop_triangles) * 3, np.int32)
+    mesh.loop_triangles.foreach_get("vertices", t)
+    return t.reshape(-1, 3).astype(np.int64)
+
+
 def vertex_coords(mesh) -> np.ndarray:
     co = np.empty(len(mesh.vertices) * 3, np.float32)
     mesh.vertices.foreach_get("co", co)
