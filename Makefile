@@ -48,7 +48,7 @@ extension: $(STAMP)
 # The demo: default body + built-in motion, baked in two outfits, Alembic, and a picture.
 demo: $(STAMP)
 	@mkdir -p out
-	$(PY) scripts/bake_anim.py --demo --outfit shortlong --seed 3 --alembic out/demo.abc --save out/demo.blend
+	$(PY) scripts/bake_anim.py --demo --outfit shortlong --seed 3 --materials --alembic out/demo.abc --save out/demo.blend
 	$(PY) scripts/render_demo.py --blend out/demo.blend --out out/demo.png --outfits shortshort,longlong
 	@echo "demo: out/demo.abc, out/demo.blend, out/demo.png"
 

@@ -16,6 +16,7 @@ Options (``--help`` lists them too):
     --bone-map FILE     bone map as JSON {bundle joint: armature bone} (default: detected)
     --alembic PATH      write the dressed object over the range to Alembic
     --save PATH         save the .blend (bake and settings included)
+    --materials         split the mesh into skin, top and bottom (vertex groups, material slots)
     --refit             fit the bundle's body to the mesh again (a mesh of another topology is
                         fitted once automatically; the fit is stored on the mesh)
     --pose-file PATH    key an SMPL-style pose sequence (.npz: poses, trans, mocap_framerate)
@@ -55,6 +56,8 @@ def parse(argv):
     ap.add_argument("--alembic", metavar="PATH", help="write the dressed object over the range to Alembic")
     ap.add_argument("--save", metavar="PATH", help="save the .blend (bake and settings included)")
     ap.add_argument("--refit", action="store_true", help="fit the bundle's body to the mesh again")
+    ap.add_argument("--materials", action="store_true",
+                    help="split the mesh into skin, top and bottom (vertex groups CAPE_top/CAPE_bottom, material slots)")
     ap.add_argument("--pose-file", metavar="PATH", help="key an SMPL-style pose sequence (.npz) on the armature first")
     ap.add_argument("--demo-frames", type=int, default=120, help=argparse.SUPPRESS)
     # "--frames -10-20": a value that starts with a dash is a value here, not an option
@@ -224,6 +227,10 @@ def main(argv) -> int:
     start, end = parse_frames(a.frames, bpy.context.scene)
     print(f"bake_anim: baking {obj.name} frames {start}-{end}, outfit {s.outfit}, seed {s.seed}", flush=True)
     op(bpy.ops.cape.bake, frame_start=start, frame_end=end)
+    if a.materials:
+        dress = addon_module(bpy, "blender.dress")
+        dress.split_garments(obj, dress.cached_dresser(obj)[0])
+        print(f"bake_anim: garments as materials: {', '.join(m.name for m in obj.data.materials if m)}", flush=True)
     if a.alembic:
         os.makedirs(os.path.dirname(os.path.abspath(a.alembic)) or ".", exist_ok=True)
         op(bpy.ops.cape.export_alembic, filepath=os.path.abspath(a.alembic))

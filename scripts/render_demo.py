@@ -1,5 +1,5 @@
 """Render the demo picture: a few frames of a baked scene side by side, undressed and in two
-outfit types.
+outfit types, the garments coloured by the materials Dress gives them (skin, top, bottom).
 
     python scripts/render_demo.py --blend out/demo.blend --out out/demo.png [--frames 12,40,70,100]
         [--outfits shortshort,longlong] [--object "CAPE Body"]
@@ -41,7 +41,10 @@ def main(argv) -> int:
     bpy.context.view_layer.objects.active = obj
     faces = np.array([p.vertices[:] for p in obj.data.polygons])
     keys = obj.data.shape_keys
+    materials = addon_module(bpy, "blender.materials")
+    skin = np.array(materials.COLOURS[materials.SKIN][:3])
     rows = {"undressed": [], **{o: [] for o in outfits}}
+    tint = {"undressed": np.tile(skin, (len(obj.data.vertices), 1))}
     for f in frames:  # undressed: the CAPE keys muted
         for kb in keys.key_blocks[1:]:
             kb.mute = True
@@ -49,28 +52,43 @@ def main(argv) -> int:
         rows["undressed"].append(evaluated(obj))
     for kb in keys.key_blocks[1:]:
         kb.mute = False
-    for outfit in outfits:  # each outfit through the live preview, same seed
+    for outfit in outfits:  # each outfit through the live preview, same seed; coloured by its garment materials
         obj.cape.outfit = outfit
         op(bpy.ops.cape.dress)
+        tint[outfit] = garment_tint(obj, materials)
         for f in frames:
             scn.frame_set(f)
             rows[outfit].append(evaluated(obj))
         obj.cape.live = False
     seed = obj.cape.seed
     bundle = addon_module(bpy, "blender.state").bundle_for(obj)
-    meshes, colors, labels = [], [], []
-    palette = {"undressed": (0.80, 0.70, 0.62)}
-    tones = [(0.35, 0.50, 0.75), (0.40, 0.65, 0.45), (0.70, 0.45, 0.40)]
-    for r, (name, verts) in enumerate(rows.items()):
+    meshes, colors, labels, vcols = [], [], [], []
+    for name, verts in rows.items():
         for f, V in zip(frames, verts):
             meshes.append((V, faces))
-            colors.append(palette.get(name, tones[(r - 1) % len(tones)]))
+            colors.append(tuple(skin))
+            vcols.append(tint[name])
             labels.append(f"frame {f} · {name}" + ("" if name == "undressed" else f" (seed {seed})"))
     render = addon_free_render()
     W, H = (int(s) for s in a.size.split("x"))
-    render(meshes, os.path.abspath(a.out), colors, labels, (W, H), "front", 0.3, len(rows))
+    render(meshes, os.path.abspath(a.out), colors, labels, (W, H), "front", 0.3, len(rows), vertex_colors=vcols)
     print(f"render_demo: {bundle.name}{'' if bundle.trained else ' (UNTRAINED placeholder)'}: wrote {a.out}")
     return 0
+
+
+def garment_tint(obj, materials) -> np.ndarray:
+    """(V, 3) vertex colours of the object's garment materials (its CAPE_top / CAPE_bottom groups)."""
+    V = len(obj.data.vertices)
+    out = np.tile(np.array(materials.COLOURS[materials.SKIN][:3]), (V, 1))
+    for name in (materials.TOP, materials.BOTTOM):
+        gi = obj.vertex_groups[name].index
+        w = np.zeros(V)
+        for v in obj.data.vertices:
+            for g in v.groups:
+                if g.group == gi:
+                    w[v.index] = g.weight
+        out[w >= 0.5] = materials.COLOURS[name][:3]
+    return out
 
 
 def addon_free_render():

@@ -168,3 +168,31 @@ def test_dresser_keeps_cloth_outside_the_body_unless_told(bundle):
     assert (np.einsum("bvk,vk->bv", out, n) > -1e-6).all()
     outward = np.einsum("bvk,vk->bv", raw, n) >= 0
     np.testing.assert_allclose(out[outward], raw[outward], atol=1e-6)
+
+
+def test_garment_split_reads_the_decoded_clothing(body):
+    """Top on the arms and the upper torso, bottom on the legs, skin where nothing is displaced;
+    trouser legs from the code give bottom weights whatever the label."""
+    from cape_addon.core.materials import face_garments, garment_weights
+
+    J = {n: i for i, n in enumerate(body.joint_names)}
+    W = body.weights
+    z = body.vertices[:, 2]
+    disp = np.zeros((body.n_vertices, 3))
+    cloth = (W[:, [J["Head"], J["L_Hand"], J["R_Hand"], J["L_Foot"], J["R_Foot"], J["L_Ankle"], J["R_Ankle"]]].sum(1) < 0.5)
+    disp[cloth, 2] = 0.01
+    top, bottom = garment_weights(body, disp)
+    assert np.allclose(top + bottom, np.where(cloth, 1.0, 0.0))
+    chest = (W[:, J["Spine3"]] > 0.6)
+    shin = (W[:, J["L_Knee"]] > 0.8)
+    forearm = (W[:, J["L_Elbow"]] > 0.8)
+    assert (top[chest & cloth] > 0.99).all() and (bottom[shin & cloth] > 0.99).all() and (top[forearm & cloth] > 0.99).all()
+    faces = face_garments(body.faces, top, bottom)
+    assert set(np.unique(faces)) == {0, 1, 2}
+    assert (faces[(W[body.faces, J["Head"]].mean(1) > 0.9)] == 0).all()
+    # polygons of any size
+    quads = [list(f) + [f[0]] for f in body.faces[:50]]
+    np.testing.assert_array_equal(face_garments(quads, top, bottom), faces[:50])
+    # nothing displaced: all skin
+    t0, b0 = garment_weights(body, np.zeros_like(disp))
+    assert t0.max() == 0 and b0.max() == 0

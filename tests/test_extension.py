@@ -88,6 +88,10 @@ def test_a_quad_mesh_is_fitted_and_dressed_as_it_is(blender_env):
     assert "QUADS OK" in scenario("quads.py", blender_env).stdout
 
 
+def test_garments_as_materials(blender_env):
+    assert "MATERIALS OK" in scenario("materials.py", blender_env).stdout
+
+
 def test_user_shape_keys_survive_dress_bake_clear(blender_env):
     p = scenario("user_keys.py", blender_env)
     assert "USER KEYS OK" in p.stdout
@@ -111,7 +115,7 @@ def test_missing_onnxruntime_is_reported_and_changes_nothing(blender_env):
 def test_bake_anim_script_demo_writes_a_readable_alembic(blender_env, tmp_path):
     abc, blend = tmp_path / "demo.abc", tmp_path / "demo.blend"
     p = run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), "--demo", "--demo-frames", "30", "--outfit", "longlong",
-                "--seed", "4", "--alembic", str(abc), "--save", str(blend)], blender_env)
+                "--seed", "4", "--materials", "--alembic", str(abc), "--save", str(blend)], blender_env)
     assert "CAPE add-on from bl_ext.user_default.cape_clothing" in p.stdout  # the installed extension
     assert "100%" in p.stdout and abc.is_file() and blend.is_file()
     p = scenario("check_alembic.py", blender_env, abc, blend)

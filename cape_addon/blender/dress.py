@@ -202,10 +202,20 @@ def dress(obj, depsgraph=None, allow_fit: bool = False) -> Dresser:
         set_z(obj, sample_z(obj.cape.seed, d.bundle.latent_size))
     scene.ensure_basis(obj, obj.cape)
     scene.write_key(obj, scene.PREVIEW_KEY, coords)
+    split_garments(obj, d)
     mute_bake(obj, True)
     obj.cape.status = ""
     set_live(obj, True)
     return d
+
+
+def split_garments(obj, dresser) -> None:
+    """Garments as materials for this dressing (:mod:`.materials`)."""
+    from . import materials
+
+    bundle = dresser.bundle
+    top, bottom = materials.garment_split(obj, dresser, z_vector(obj.cape, bundle.latent_size), outfit_vector(obj, bundle))
+    materials.apply(obj, top, bottom)
 
 
 def refresh_preview(obj, depsgraph=None) -> None:
@@ -429,12 +439,13 @@ def bake(context, obj, start: int, end: int, report=None) -> dict:
 # ------------------------------------------------------------------ clear / encode
 def clear(obj) -> None:
     """Remove every shape key, keyframe and setting-driven effect the extension made."""
-    from . import fitting
+    from . import fitting, materials
 
     s = obj.cape
     set_live(obj, False)
     scene.remove_keys(obj, s, scene.our_keys(obj))
     fitting.clear_fit(obj)
+    materials.clear(obj)
     s.baked, s.baked_start, s.baked_end, s.baked_settings, s.status = False, 0, -1, "", ""
 
 
@@ -589,7 +600,7 @@ def export_alembic(context, obj, filepath: str) -> tuple[int, int]:
         # leaves the previous file as it was (and no partial .abc under the real name)
         with replaced(path, "Alembic file") as tmp:
             bpy.ops.wm.alembic_export(filepath=tmp, start=s.baked_start, end=s.baked_end, selected=True, flatten=False,
-                                      uvs=True, normals=True, face_sets=False, apply_subdiv=False, export_hair=False,
+                                      uvs=True, normals=True, face_sets=True, apply_subdiv=False, export_hair=False,
                                       export_particles=False, as_background_job=False, evaluation_mode="RENDER")
     except OSError as exc:
         raise DressError(f"Alembic export failed: {exc}") from None

@@ -90,6 +90,7 @@ class CAPE_ObjectSettings(bpy.types.PropertyGroup):
                                  description="Alembic file to write")
     status: StringProperty(default="", description="Last problem seen by the live preview")
     fit_info: StringProperty(default="", description="The stored fit to the bundle body (JSON), for meshes of another topology")
+    material_slots: StringProperty(default="", description="Material slots the extension added (JSON list; Clear removes them)")
     pose_file: StringProperty(name="Pose File", subtype="FILE_PATH", default="",
                               description="SMPL-style pose sequence (.npz with poses, trans, mocap_framerate)")
 

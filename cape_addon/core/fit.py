@@ -69,6 +69,14 @@ class Fit:
         out[:, ~self.valid] = 0.0
         return out.astype(np.float32)
 
+    def interpolate(self, field: np.ndarray, faces: np.ndarray) -> np.ndarray:
+        """(V, ...) per-vertex values on the bundle body → (Vt, ...) on the target (0 where the
+        fit is not valid)."""
+        tv = np.asarray(faces)[self.tri]
+        out = np.einsum("vk,vk...->v...", self.bary, np.asarray(field)[tv])
+        out[~self.valid] = 0
+        return out
+
     def arrays(self) -> dict:
         return {"tri": self.tri.astype(np.int32), "bary": self.bary.astype(np.float32),
                 "M": self.M.astype(np.float32).reshape(-1, 9), "valid": self.valid}

@@ -134,6 +134,11 @@ def snapshot(obj) -> dict:
         "actions": sorted(a.name for a in bpy.data.actions), "meshes": len(bpy.data.meshes),
         "objects": sorted(o.name for o in bpy.data.objects),
     }
+    mi = np.zeros(len(me.polygons), np.int32)
+    me.polygons.foreach_get("material_index", mi)
+    snap["materials"] = [m.name if m else None for m in me.materials]
+    snap["material_index"] = _h(mi)
+    snap["attributes"] = sorted(a.name for a in me.attributes)
     keys = me.shape_keys
     if keys is None:
         snap["keys"] = None

@@ -38,7 +38,7 @@ _bl.activate(obj)
 obj.cape.seed = 1  # not dressed yet: no decode, z drawn
 assert len(calls) == 0
 assert bpy.ops.cape.dress() == {"FINISHED"}
-assert len(calls) == 1, calls
+assert len(calls) == 2, calls  # the frame's pose, and the rest pose for the garment split (materials)
 kbs = obj.data.shape_keys.key_blocks
 assert [k.name for k in kbs] == ["Basis", "CAPE_preview"] and obj.cape.live
 A = _bl.offsets(obj, "CAPE_preview")
