@@ -36,8 +36,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from cape_cli import Fail, addon_module, ensure_addon, op, run_main  # noqa: E402
 
 
-#: Blender's frame limits (MAXFRAME) and the largest style seed (a 32-bit property)
-MAX_FRAME = 1048574
+#: the largest style seed (a 32-bit property)
 MAX_SEED = 2 ** 31 - 1
 
 
@@ -106,7 +105,8 @@ def find_object(bpy, name):
     raise Fail(f"say which mesh to dress with --object ({len(rigged)} rigged meshes in the scene)")
 
 
-def parse_frames(text, scn):
+def parse_frames(text, scn, max_frame: int):
+    """(start, end) of ``--frames A-B`` (the scene's range without it), within ±``max_frame``."""
     if not text:
         return scn.frame_start, scn.frame_end
     try:
@@ -114,8 +114,8 @@ def parse_frames(text, scn):
         a, b = int(a), int(b)
     except (ValueError, IndexError):
         raise Fail(f"--frames must look like A-B (e.g. 1-120), got {text!r}") from None
-    if not (-MAX_FRAME <= a <= MAX_FRAME and -MAX_FRAME <= b <= MAX_FRAME):
-        raise Fail(f"--frames {text}: Blender's frames run from {-MAX_FRAME} to {MAX_FRAME}")
+    if not (-max_frame <= a <= max_frame and -max_frame <= b <= max_frame):
+        raise Fail(f"--frames {text}: Blender's frames run from {-max_frame} to {max_frame}")
     return a, b
 
 
@@ -224,7 +224,7 @@ def main(argv) -> int:
         op(bpy.ops.cape.import_pose, filepath=os.path.abspath(a.pose_file), frame_start=scn.frame_start)
         scn.frame_end = int(arm.animation_data.action.frame_range[1])  # the keyed motion's last frame
         view_layer.objects.active = obj
-    start, end = parse_frames(a.frames, bpy.context.scene)
+    start, end = parse_frames(a.frames, bpy.context.scene, addon_module(bpy, "core.dressing").MAX_FRAME)
     print(f"bake_anim: baking {obj.name} frames {start}-{end}, outfit {s.outfit}, seed {s.seed}", flush=True)
     op(bpy.ops.cape.bake, frame_start=start, frame_end=end)
     if a.materials:

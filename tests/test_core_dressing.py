@@ -107,6 +107,8 @@ def test_frame_ranges():
         frame_range(5, 4)
     with pytest.raises(DressError, match=f"at most {MAX_BAKE_FRAMES}"):
         frame_range(1, MAX_BAKE_FRAMES + 1)
+    with pytest.raises(DressError, match="leaves Blender's frames"):
+        frame_range(1048570, 1048580)  # past Blender's last frame every key would hold the same pose
 
 
 @pytest.mark.parametrize("style", ["{}", "m_avg_{}", "f_avg_{}", "smplx:{}"])

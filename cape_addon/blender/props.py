@@ -3,7 +3,7 @@ import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
                        StringProperty)
 
-from ..core.dressing import MAX_STRENGTH
+from ..core.dressing import MAX_FRAME, MAX_STRENGTH
 from . import state
 
 _ENUM_ITEMS: dict = {}  # keep enum item lists alive (Blender reads them after the callback returns)
@@ -75,8 +75,8 @@ class CAPE_ObjectSettings(bpy.types.PropertyGroup):
                                description="Remove the inward part of the displacements so that no cloth vertex goes inside the body")
     live: BoolProperty(name="Live Preview", default=False, update=_live_changed,
                        description="Re-dress the preview shape key for the pose of every frame you go to")
-    bake_start: IntProperty(name="Start", default=1, description="First frame to bake")
-    bake_end: IntProperty(name="End", default=24, description="Last frame to bake")
+    bake_start: IntProperty(name="Start", default=1, min=-MAX_FRAME, max=MAX_FRAME, description="First frame to bake")
+    bake_end: IntProperty(name="End", default=24, min=-MAX_FRAME, max=MAX_FRAME, description="Last frame to bake")
     # bookkeeping of what the extension made (Clear undoes exactly this)
     baked: BoolProperty(default=False)
     baked_start: IntProperty(default=0)

@@ -34,6 +34,9 @@ def check_strength(strength: float) -> float:
 #: Longest bake (frames) accepted in one go: 5,000 frames of the default body's offsets are
 #: 3.3 GB of shape keys in a .blend file.
 MAX_BAKE_FRAMES = 5000
+#: Blender's frame limits (MAXFRAME): frames past them cannot be set, so a bake there would
+#: key the same pose on every frame
+MAX_FRAME = 1048574
 
 
 class DressError(ValueError):
@@ -206,6 +209,8 @@ def rest_pose_features(n_joints: int) -> np.ndarray:
 
 def frame_range(start: int, end: int) -> list[int]:
     """Frames of an inclusive range; raises :class:`DressError` for an empty or huge range."""
+    if not (-MAX_FRAME <= start <= MAX_FRAME and -MAX_FRAME <= end <= MAX_FRAME):
+        raise DressError(f"frame range {start}–{end} leaves Blender's frames ({-MAX_FRAME} to {MAX_FRAME})")
     if end < start:
         raise DressError(f"frame range {start}–{end} is empty (end before start)")
     n = end - start + 1
