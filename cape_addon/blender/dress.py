@@ -7,6 +7,7 @@ import json
 import os
 import time
 import weakref
+from contextlib import contextmanager
 
 import bpy
 import numpy as np
@@ -53,6 +54,15 @@ def detect_bone_map(obj, overwrite: bool = False) -> list[str]:
     return [j for j in joints if not merged[j]]
 
 
+def resolve_bone_map(obj, arm, joints: list[str]) -> tuple[dict[str, str], bool]:
+    """(joint → bone, detected): the object's bone map, or, where it has none yet, one detected
+    from the armature's bone names for ``joints`` (not stored: the caller stores it once the
+    operation succeeded). Dress, Fit and Import Pose all resolve the map here."""
+    if obj.cape.bone_map:
+        return bone_map_dict(obj.cape), False
+    return auto_bone_map([b.name for b in arm.data.bones], joints), True
+
+
 def z_vector(settings, latent_size: int) -> np.ndarray:
     """The object's style code; (latent_size,) float32 (from the seed while z is unset)."""
     if len(settings.z) != latent_size:
@@ -60,19 +70,26 @@ def z_vector(settings, latent_size: int) -> np.ndarray:
     return np.array([it.value for it in settings.z], np.float32)
 
 
-def set_z(obj, values: np.ndarray) -> None:
-    """Write z without one decode per component (the caller refreshes once)."""
-    s = obj.cape
+@contextmanager
+def quietly(obj):
+    """Change ``obj``'s settings without their updates (no decode per change; the caller
+    refreshes once)."""
     _MUTED.add(obj.as_pointer())
     try:
+        yield obj.cape
+    finally:
+        _MUTED.discard(obj.as_pointer())
+
+
+def set_z(obj, values: np.ndarray) -> None:
+    """Write z without one decode per component (the caller refreshes once)."""
+    with quietly(obj) as s:
         while len(s.z) > len(values):
             s.z.remove(len(s.z) - 1)
         while len(s.z) < len(values):
             s.z.add()
         for it, v in zip(s.z, values):
             it.value = float(v)
-    finally:
-        _MUTED.discard(obj.as_pointer())
 
 
 def settings_signature(obj, bundle) -> str:
@@ -95,10 +112,7 @@ def make_dresser(obj, allow_fit: bool = False) -> tuple[Dresser, object]:
     arm = scene.armature_of(obj)
     bundle = state.bundle_for(obj)
     joints = required_joints(bundle.condition_joints)
-    mapping = bone_map_dict(obj.cape)
-    detected = not obj.cape.bone_map
-    if detected:
-        mapping = auto_bone_map([b.name for b in arm.data.bones], joints)
+    mapping, detected = resolve_bone_map(obj, arm, joints)
     fit = None
     if not fitting.same_topology(obj, bundle):
         fit = fitting.stored_fit(obj, bundle)
@@ -308,11 +322,8 @@ def on_live_changed(obj) -> None:
 
 def set_live(obj, value: bool) -> None:
     """Set the live flag without running its update (the caller has done the work)."""
-    _MUTED.add(obj.as_pointer())
-    try:
-        obj.cape.live = value
-    finally:
-        _MUTED.discard(obj.as_pointer())
+    with quietly(obj) as s:
+        s.live = value
 
 
 def frame_changed(scn, depsgraph) -> None:
@@ -471,11 +482,8 @@ def encode_from(obj, src) -> tuple[np.ndarray, float]:
     denom = float((rec * rec).sum())
     strength = float(np.clip((rec * disp[0]).sum() / denom, 0.0, MAX_STRENGTH)) if denom > 0 else 1.0
     set_z(obj, z)
-    _MUTED.add(obj.as_pointer())
-    try:
-        obj.cape.strength = strength
-    finally:
-        _MUTED.discard(obj.as_pointer())
+    with quietly(obj) as s:
+        s.strength = strength
     refresh_preview(obj)
     return z, strength
 
@@ -602,7 +610,7 @@ def export_alembic(context, obj, filepath: str) -> tuple[int, int]:
             bpy.ops.wm.alembic_export(filepath=tmp, start=s.baked_start, end=s.baked_end, selected=True, flatten=False,
                                       uvs=True, normals=True, face_sets=True, apply_subdiv=False, export_hair=False,
                                       export_particles=False, as_background_job=False, evaluation_mode="RENDER")
-    except OSError as exc:
+    except (OSError, RuntimeError) as exc:  # the exporter's own errors (unwritable path, ...) too
         raise DressError(f"Alembic export failed: {exc}") from None
     finally:
         obj.select_set(False)

@@ -9,6 +9,10 @@ from bpy.props import BoolProperty, IntProperty, StringProperty
 from . import dress, scene, state
 
 
+#: "not given" for integer operator properties (frames may be negative, so -1 will not do)
+UNSET = -(2**31)
+
+
 def _mesh(context):
     obj = context.object
     return obj if obj is not None and obj.type == "MESH" else None
@@ -19,7 +23,31 @@ def _report_error(op, exc) -> set:
     return {"CANCELLED"}
 
 
-class CAPE_OT_add_body(bpy.types.Operator):
+class _Runs:
+    """Mixin: ``execute`` calls ``run(context)``, which returns the report (a string, or
+    (level, text), or None), and turns the add-on's user errors into one error report; the
+    operators themselves only gather settings, call the core and say what happened."""
+
+    def execute(self, context):
+        try:
+            said = self.run(context)
+        except dress.USER_ERRORS as exc:
+            return _report_error(self, exc)
+        if said:
+            level, text = ("INFO", said) if isinstance(said, str) else said
+            self.report({level}, text)
+        return {"FINISHED"}
+
+
+class _OnMesh:
+    """Mixin: available for a mesh object in Object Mode."""
+
+    @classmethod
+    def poll(cls, context):
+        return _mesh(context) is not None and context.mode == "OBJECT"
+
+
+class CAPE_OT_add_body(_Runs, bpy.types.Operator):
     """Add the model bundle's body: a T-pose armature and the skinned mesh, ready to pose"""
     bl_idname = "cape.add_body"
     bl_label = "Add Body"
@@ -32,20 +60,16 @@ class CAPE_OT_add_body(bpy.types.Operator):
     def poll(cls, context):
         return context.mode == "OBJECT"
 
-    def execute(self, context):
-        try:
-            path = bpy.path.abspath(self.bundle_path) if self.bundle_path else state.bundle_dir_for(None)
-            bundle = state.get_bundle(path, networks=False)
-            obj, arm = dress.add_body(context, bundle)
-            if self.bundle_path:
-                obj.cape.bundle_path = path
-        except dress.USER_ERRORS as exc:
-            return _report_error(self, exc)
-        self.report({"INFO"}, f"Added {obj.name} rigged to {arm.name} ({bundle.name})")
-        return {"FINISHED"}
+    def run(self, context):
+        path = bpy.path.abspath(self.bundle_path) if self.bundle_path else state.bundle_dir_for(None)
+        bundle = state.get_bundle(path, networks=False)
+        obj, arm = dress.add_body(context, bundle)
+        if self.bundle_path:
+            obj.cape.bundle_path = path
+        return f"Added {obj.name} rigged to {arm.name} ({bundle.name})"
 
 
-class CAPE_OT_detect_bones(bpy.types.Operator):
+class CAPE_OT_detect_bones(_Runs, bpy.types.Operator):
     """Fill the bone map from the armature's bone names (SMPL-style names)"""
     bl_idname = "cape.detect_bones"
     bl_label = "Detect Bones"
@@ -55,19 +79,14 @@ class CAPE_OT_detect_bones(bpy.types.Operator):
     def poll(cls, context):
         return _mesh(context) is not None
 
-    def execute(self, context):
-        try:
-            missing = dress.detect_bone_map(_mesh(context), overwrite=True)
-        except dress.USER_ERRORS as exc:
-            return _report_error(self, exc)
+    def run(self, context):
+        missing = dress.detect_bone_map(_mesh(context), overwrite=True)
         if missing:
-            self.report({"WARNING"}, f"No bone found for {', '.join(missing)}: pick them in the bone map")
-        else:
-            self.report({"INFO"}, "All joints mapped")
-        return {"FINISHED"}
+            return "WARNING", f"No bone found for {', '.join(missing)}: pick them in the bone map"
+        return "All joints mapped"
 
 
-class CAPE_OT_dress(bpy.types.Operator):
+class CAPE_OT_dress(_Runs, _OnMesh, bpy.types.Operator):
     """Dress the mesh: a preview shape key for the current pose, updated live on frame changes"""
     bl_idname = "cape.dress"
     bl_label = "Dress"
@@ -75,10 +94,6 @@ class CAPE_OT_dress(bpy.types.Operator):
 
     fit: BoolProperty(name="Fit First", default=False,
                       description="If the mesh has another topology than the bundle's body and no fit yet, fit it first")
-
-    @classmethod
-    def poll(cls, context):
-        return _mesh(context) is not None and context.mode == "OBJECT"
 
     def invoke(self, context, event):
         from . import fitting
@@ -97,55 +112,42 @@ class CAPE_OT_dress(bpy.types.Operator):
                         "(stored on the mesh), then dresses through that correspondence.", confirm_text="Fit and Dress")
         return self.execute(context)
 
-    def execute(self, context):
+    def run(self, context):
         obj = _mesh(context)
-        try:
-            d = dress.dress(obj, allow_fit=self.fit)
-        except dress.USER_ERRORS as exc:
-            return _report_error(self, exc)
+        d = dress.dress(obj, allow_fit=self.fit)
         note = "" if d.bundle.trained else " (placeholder bundle: untrained network)"
         if d.fit is not None:
             note += f"; through the fit ({d.fit.info['invalid']} of {d.fit.info['vertices']} vertices left bare)"
-        self.report({"INFO"}, f"Dressed {obj.name} with {d.bundle.name}{note}")
-        return {"FINISHED"}
+        return f"Dressed {obj.name} with {d.bundle.name}{note}"
 
 
-class CAPE_OT_fit(bpy.types.Operator):
+class CAPE_OT_fit(_Runs, _OnMesh, bpy.types.Operator):
     """Fit the bundle's body to this mesh (another topology) in its rest pose, once; dressing then goes through it"""
     bl_idname = "cape.fit"
     bl_label = "Fit to Mesh"
     bl_options = {"REGISTER", "UNDO"}
 
-    @classmethod
-    def poll(cls, context):
-        return _mesh(context) is not None and context.mode == "OBJECT"
-
-    def execute(self, context):
+    def run(self, context):
         from . import fitting
 
         obj = _mesh(context)
-        try:
-            bundle = state.bundle_for(obj)
-            if fitting.same_topology(obj, bundle):
-                raise dress.DressError(f"{obj.name} already has the bundle body's topology: no fit needed")
-            arm = scene.armature_of(obj)
-            mapping = dress.bone_map_dict(obj.cape) or dress.auto_bone_map(
-                [b.name for b in arm.data.bones], dress.required_joints(bundle.condition_joints))
-            dress.check_bone_map(mapping, {b.name for b in arm.data.bones}, bundle.condition_joints)
-            fit = fitting.fit_mesh(obj, bundle, mapping)
-            if not obj.cape.bone_map:
-                dress.set_bone_map(obj.cape, mapping, dress.required_joints(bundle.condition_joints))
-        except dress.USER_ERRORS as exc:
-            return _report_error(self, exc)
-        i = fit.info
-        self.report({"INFO"}, f"Fitted {obj.name}: {i['vertices'] - i['invalid']} of {i['vertices']} vertices dressed; "
-                              f"{i['invalid']} left bare ({i['no_clothing_region']} hands/head/feet, {i['too_far']} too far, "
-                              f"{i['normals_disagree']} normals disagree)")
+        bundle = state.bundle_for(obj)
+        if fitting.same_topology(obj, bundle):
+            raise dress.DressError(f"{obj.name} already has the bundle body's topology: no fit needed")
+        arm = scene.armature_of(obj)
+        mapping, detected = dress.resolve_bone_map(obj, arm, dress.required_joints(bundle.condition_joints))
+        dress.check_bone_map(mapping, {b.name for b in arm.data.bones}, bundle.condition_joints)
+        fit = fitting.fit_mesh(obj, bundle, mapping)
+        if detected:
+            dress.set_bone_map(obj.cape, mapping, dress.required_joints(bundle.condition_joints))
         dress.refresh_preview(obj)
-        return {"FINISHED"}
+        i = fit.info
+        return (f"Fitted {obj.name}: {i['vertices'] - i['invalid']} of {i['vertices']} vertices dressed; "
+                f"{i['invalid']} left bare ({i['no_clothing_region']} hands/head/feet, {i['too_far']} too far, "
+                f"{i['normals_disagree']} normals disagree)")
 
 
-class CAPE_OT_import_pose(bpy.types.Operator):
+class CAPE_OT_import_pose(_Runs, bpy.types.Operator):
     """Key an SMPL-style pose sequence (.npz: poses, trans, mocap_framerate, as AMASS stores them) on the armature"""
     bl_idname = "cape.import_pose"
     bl_label = "Import Pose File"
@@ -153,7 +155,7 @@ class CAPE_OT_import_pose(bpy.types.Operator):
 
     filepath: StringProperty(subtype="FILE_PATH", default="")
     filter_glob: StringProperty(default="*.npz", options={"HIDDEN"})
-    frame_start: IntProperty(name="Start Frame", default=-(2**31), description="First frame (default: the scene's start)")
+    frame_start: IntProperty(name="Start Frame", default=UNSET, description="First frame (default: the scene's start)")
     translation: BoolProperty(name="Translation", default=True, description="Key the root translation (relative to the first frame)")
 
     @classmethod
@@ -165,36 +167,33 @@ class CAPE_OT_import_pose(bpy.types.Operator):
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
 
-    def execute(self, context):
+    def run(self, context):
         from ..core.body import SMPL_JOINT_NAMES
-        from ..core.posefile import PoseFileError, read_pose_file, resample
+        from ..core.posefile import read_pose_file, resample
         from . import animate
 
         obj = context.object
-        try:
-            arm = obj if obj.type == "ARMATURE" else scene.armature_of(obj)
-            seq = read_pose_file(bpy.path.abspath(self.filepath))
-            scn = context.scene
-            fps = scn.render.fps / (scn.render.fps_base or 1.0)
-            seq = resample(seq, fps)
-            mapping = dress.auto_bone_map([b.name for b in arm.data.bones], list(SMPL_JOINT_NAMES))
-            if obj.type == "MESH":
-                mapping.update(dress.bone_map_dict(obj.cape))
-            missing = [j for j in ("Pelvis", "L_Hip", "R_Hip", "Spine1", "L_Shoulder", "R_Shoulder") if j not in mapping]
-            if missing:
-                raise dress.DressError(f"{arm.name}: no bones found for {', '.join(missing)} (SMPL, SMPL-X or MakeHuman names)")
-            bundle = state.bundle_for(obj if obj.type == "MESH" else None, networks=False)
-        except (PoseFileError,) + dress.USER_ERRORS as exc:
-            return _report_error(self, exc)
-        start = self.frame_start if self.frame_start != -(2**31) else context.scene.frame_start
+        arm = obj if obj.type == "ARMATURE" else scene.armature_of(obj)
+        seq = read_pose_file(bpy.path.abspath(self.filepath))
+        scn = context.scene
+        fps = scn.render.fps / (scn.render.fps_base or 1.0)
+        seq = resample(seq, fps)
+        # every SMPL joint the rig has (more than the conditioning ones: the whole body moves)
+        mapping = dress.auto_bone_map([b.name for b in arm.data.bones], list(SMPL_JOINT_NAMES))
+        if obj.type == "MESH":
+            mapping.update(dress.resolve_bone_map(obj, arm, list(SMPL_JOINT_NAMES))[0])
+        missing = [j for j in ("Pelvis", "L_Hip", "R_Hip", "Spine1", "L_Shoulder", "R_Shoulder") if j not in mapping]
+        if missing:
+            raise dress.DressError(f"{arm.name}: no bones found for {', '.join(missing)} (SMPL, SMPL-X or MakeHuman names)")
+        bundle = state.bundle_for(obj if obj.type == "MESH" else None, networks=False)
+        start = self.frame_start if self.frame_start != UNSET else context.scene.frame_start
         last = animate.apply_motion(arm, bundle, seq.poses, seq.trans if self.translation else None, mapping,
                                     frame_start=start, relative_translation=True)
-        self.report({"INFO"}, f"Keyed {len(seq.poses)} frames ({start}–{last}) on {arm.name} from {self.filepath} "
-                              f"({len(mapping)} SMPL joints mapped, resampled to {fps:g} fps)")
-        return {"FINISHED"}
+        return (f"Keyed {len(seq.poses)} frames ({start}–{last}) on {arm.name} from {self.filepath} "
+                f"({len(mapping)} SMPL joints mapped, resampled to {fps:g} fps)")
 
 
-class CAPE_OT_resample(bpy.types.Operator):
+class CAPE_OT_resample(_Runs, bpy.types.Operator):
     """New style: pick a new seed and draw z ~ N(0, I) from it"""
     bl_idname = "cape.resample"
     bl_label = "Resample"
@@ -206,69 +205,59 @@ class CAPE_OT_resample(bpy.types.Operator):
     def poll(cls, context):
         return _mesh(context) is not None
 
-    def execute(self, context):
+    def run(self, context):
         obj = _mesh(context)
         seed = self.seed if self.seed >= 0 else random.SystemRandom().randrange(0, 2**31 - 1)
         obj.cape.seed = seed  # its update draws z and refreshes the preview once
-        if obj.cape.status:
-            self.report({"WARNING"}, obj.cape.status)
-        return {"FINISHED"}
+        return ("WARNING", obj.cape.status) if obj.cape.status else None
 
 
-class CAPE_OT_bake(bpy.types.Operator):
+class CAPE_OT_bake(_Runs, _OnMesh, bpy.types.Operator):
     """Bake the frame range to one shape key per frame (Esc cancels and changes nothing)"""
     bl_idname = "cape.bake"
     bl_label = "Bake"
     bl_options = {"REGISTER", "UNDO"}
 
-    frame_start: IntProperty(name="Start", default=-(2**31))
-    frame_end: IntProperty(name="End", default=-(2**31))
+    frame_start: IntProperty(name="Start", default=UNSET)
+    frame_end: IntProperty(name="End", default=UNSET)
 
     _job = None
     _timer = None
 
-    @classmethod
-    def poll(cls, context):
-        return _mesh(context) is not None and context.mode == "OBJECT"
-
     def _range(self, obj):
         s = obj.cape
-        a = self.frame_start if self.frame_start != -(2**31) else s.bake_start
-        b = self.frame_end if self.frame_end != -(2**31) else s.bake_end
+        a = self.frame_start if self.frame_start != UNSET else s.bake_start
+        b = self.frame_end if self.frame_end != UNSET else s.bake_end
         return a, b
 
     def _start(self, context):
         obj = _mesh(context)
         self._job = dress.BakeJob(context, obj, *self._range(obj))
 
-    def execute(self, context):
+    def run(self, context):
+        self._start(context)
+        job = self._job
+        wm = context.window_manager
+        wm.progress_begin(0, 100)
+        last = [-1]
+
+        def report(frac, phase):
+            wm.progress_update(int(frac * 100))
+            pct = int(frac * 100) // 10 * 10
+            if bpy.app.background and pct != last[0]:
+                last[0] = pct
+                print(f"CAPE bake {job.obj.name}: {pct:3d}% ({phase})", flush=True)
         try:
-            self._start(context)
-            job = self._job
-            wm = context.window_manager
-            wm.progress_begin(0, 100)
-            last = [-1]
+            job.run(report)
+        finally:
+            wm.progress_end()
+        return self._finished()
 
-            def report(frac, phase):
-                wm.progress_update(int(frac * 100))
-                pct = int(frac * 100) // 10 * 10
-                if bpy.app.background and pct != last[0]:
-                    last[0] = pct
-                    print(f"CAPE bake {job.obj.name}: {pct:3d}% ({phase})", flush=True)
-            try:
-                job.run(report)
-            finally:
-                wm.progress_end()
-        except dress.USER_ERRORS as exc:
-            return _report_error(self, exc)
-        self._finished()
-        return {"FINISHED"}
-
-    def _finished(self):
+    def _finished(self) -> str:
         j = self._job
         t = j.timings
-        self.report({"INFO"}, f"Baked frames {j.frames[0]}–{j.frames[-1]} of {j.obj.name} "
-                              f"(poses {t['pose']:.1f} s, decoding {t['decode']:.1f} s, keys {t['write']:.1f} s)")
+        return (f"Baked frames {j.frames[0]}–{j.frames[-1]} of {j.obj.name} "
+                f"(poses {t['pose']:.1f} s, decoding {t['decode']:.1f} s, keys {t['write']:.1f} s)")
 
     def invoke(self, context, event):
         try:
@@ -300,7 +289,7 @@ class CAPE_OT_bake(bpy.types.Operator):
             context.area.header_text_set(f"CAPE bake: {int(self._job.progress * 100)}% ({self._job.phase}), Esc to cancel")
         if done:
             self._end(context)
-            self._finished()
+            self.report({"INFO"}, self._finished())
             return {"FINISHED"}
         return {"RUNNING_MODAL"}
 
@@ -314,7 +303,7 @@ class CAPE_OT_bake(bpy.types.Operator):
             context.area.header_text_set(None)
 
 
-class CAPE_OT_encode(bpy.types.Operator):
+class CAPE_OT_encode(_Runs, bpy.types.Operator):
     """Set z and strength from a clothed mesh of the same topology in the rest pose (encoder)"""
     bl_idname = "cape.encode"
     bl_label = "Encode"
@@ -326,36 +315,27 @@ class CAPE_OT_encode(bpy.types.Operator):
     def poll(cls, context):
         return _mesh(context) is not None
 
-    def execute(self, context):
+    def run(self, context):
         obj = _mesh(context)
         src = bpy.data.objects.get(self.source) if self.source else obj.cape.encode_source
-        try:
-            z, strength = dress.encode_from(obj, src)
-        except dress.USER_ERRORS as exc:
-            return _report_error(self, exc)
-        self.report({"INFO"}, f"Encoded {src.name}: strength {strength:.2f}")
-        return {"FINISHED"}
+        z, strength = dress.encode_from(obj, src)
+        return f"Encoded {src.name}: strength {strength:.2f}"
 
 
-class CAPE_OT_clear(bpy.types.Operator):
+class CAPE_OT_clear(_Runs, _OnMesh, bpy.types.Operator):
     """Remove every shape key and keyframe the extension made; the mesh is as before dressing"""
     bl_idname = "cape.clear"
     bl_label = "Clear"
     bl_options = {"REGISTER", "UNDO"}
 
-    @classmethod
-    def poll(cls, context):
-        return _mesh(context) is not None and context.mode == "OBJECT"
-
-    def execute(self, context):
+    def run(self, context):
         obj = _mesh(context)
         n = len(scene.our_keys(obj))
         dress.clear(obj)
-        self.report({"INFO"}, f"Removed {n} CAPE shape keys from {obj.name}")
-        return {"FINISHED"}
+        return f"Removed {n} CAPE shape keys from {obj.name}"
 
 
-class CAPE_OT_export_alembic(bpy.types.Operator):
+class CAPE_OT_export_alembic(_Runs, _OnMesh, bpy.types.Operator):
     """Export the dressed object over its baked range to Alembic"""
     bl_idname = "cape.export_alembic"
     bl_label = "Export Alembic"
@@ -363,21 +343,11 @@ class CAPE_OT_export_alembic(bpy.types.Operator):
 
     filepath: StringProperty(name="File", subtype="FILE_PATH", default="", description="Default: the panel's path")
 
-    @classmethod
-    def poll(cls, context):
-        return _mesh(context) is not None and context.mode == "OBJECT"
-
-    def execute(self, context):
+    def run(self, context):
         obj = _mesh(context)
         path = self.filepath or obj.cape.alembic_path
-        try:
-            a, b = dress.export_alembic(context, obj, path)
-        except dress.USER_ERRORS as exc:
-            return _report_error(self, exc)
-        except RuntimeError as exc:  # the exporter's own errors (unwritable path, ...)
-            return _report_error(self, f"Alembic export failed: {exc}")
-        self.report({"INFO"}, f"Wrote {dress.alembic_target(path)} (frames {a}–{b})")
-        return {"FINISHED"}
+        a, b = dress.export_alembic(context, obj, path)
+        return f"Wrote {dress.alembic_target(path)} (frames {a}–{b})"
 
 
 classes = (CAPE_OT_add_body, CAPE_OT_detect_bones, CAPE_OT_dress, CAPE_OT_fit, CAPE_OT_import_pose, CAPE_OT_resample, CAPE_OT_bake,
