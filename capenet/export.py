@@ -8,10 +8,8 @@ from __future__ import annotations
 import argparse
 import datetime
 import os
-import shutil
 import subprocess
 import sys
-import tempfile
 import warnings
 
 import torch

@@ -70,22 +70,7 @@ def parse(argv):
 
 def build_demo(bpy, n_frames: int, bundle_dir: str | None):
     """An empty scene with the default body walking, raising its arms and squatting."""
-    motion = addon_module(bpy, "core.motion")
-    animate = addon_module(bpy, "blender.animate")
-    state = addon_module(bpy, "blender.state")
-    for o in list(bpy.data.objects):
-        bpy.data.objects.remove(o)
-    scn = bpy.context.scene
-    scn.render.fps = 24
-    op(bpy.ops.cape.add_body, bundle_path=bundle_dir or "")
-    obj = bpy.context.view_layer.objects.active
-    arm = obj.parent
-    bundle = state.bundle_for(obj)
-    poses, transl = motion.demo_motion(n_frames, fps=24)
-    animate.apply_motion(arm, bundle, poses, transl, {n: n for n in bundle.body.joint_names}, frame_start=1)
-    scn.frame_start, scn.frame_end = 1, n_frames
-    scn.frame_set(1)
-    return obj
+    return addon_module(bpy, "blender.dress").demo_scene(bpy.context, n_frames, bundle_dir or "")[0]
 
 
 def find_object(bpy, name):

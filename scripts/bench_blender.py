@@ -27,20 +27,7 @@ from cape_cli import addon_module, ensure_addon, op  # noqa: E402
 
 
 def demo_scene(bpy, frames: int):
-    for o in list(bpy.data.objects):
-        bpy.data.objects.remove(o)
-    scn = bpy.context.scene
-    scn.render.fps = 24
-    op(bpy.ops.cape.add_body)
-    obj = bpy.context.view_layer.objects.active
-    arm = obj.parent
-    motion, animate = addon_module(bpy, "core.motion"), addon_module(bpy, "blender.animate")
-    bundle = addon_module(bpy, "blender.state").bundle_for(obj)
-    poses, transl = motion.demo_motion(frames, fps=24)
-    animate.apply_motion(arm, bundle, poses, transl, {n: n for n in bundle.body.joint_names}, frame_start=1)
-    scn.frame_start, scn.frame_end = 1, frames
-    scn.frame_set(1)
-    return obj, arm, bundle
+    return addon_module(bpy, "blender.dress").demo_scene(bpy.context, frames)
 
 
 def bench_live(bpy, n: int = 100) -> dict:

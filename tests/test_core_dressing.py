@@ -179,7 +179,6 @@ def test_garment_split_reads_the_decoded_clothing(body):
 
     J = {n: i for i, n in enumerate(body.joint_names)}
     W = body.weights
-    z = body.vertices[:, 2]
     disp = np.zeros((body.n_vertices, 3))
     cloth = (W[:, [J["Head"], J["L_Hand"], J["R_Hand"], J["L_Foot"], J["R_Foot"], J["L_Ankle"], J["R_Ankle"]]].sum(1) < 0.5)
     disp[cloth, 2] = 0.01

@@ -2,12 +2,12 @@
 from __future__ import annotations
 
 import numpy as np
-from mathutils import Matrix
 
 from ..core.body import SMPL_JOINT_NAMES, SMPL_PARENTS
 from ..core.fit import CHAIN_CHILD
 from ..core.pose import orthonormalize, rest_offsets, similarity_fit
 from ..core.rotations import axis_angle_to_matrix, change_of_frame, matrix_to_quaternion
+from . import compat
 
 
 def rig_frame(arm, bone_map: dict[str, str], body_joints: dict[str, np.ndarray]):
@@ -74,16 +74,19 @@ def keyframe_smpl_motion(arm, poses: np.ndarray, transl: np.ndarray | None, bone
         # posed = posed_parent · rest_parent⁻¹ · rest · basis  (rotation parts)
         ref = Rb if parent is None else Q[parent] @ rest[parent].T @ Rb
         basis[name] = np.swapaxes(ref, -1, -2) @ Q[name]
+    fcurves, _, _ = compat.key_fcurves(arm, create=True, id_type="OBJECT")
+    frames = np.arange(frame_start, frame_start + F)
     for name, B in basis.items():
         pb = arm.pose.bones[name]
         q = matrix_to_quaternion(B)
+        for k in range(1, F):  # no flips between keys
+            if np.dot(q[k - 1], q[k]) < 0:
+                q[k] = -q[k]
         pb.rotation_mode = "QUATERNION"
-        prev = None
-        for k in range(F):
-            qk = q[k] if prev is None or np.dot(prev, q[k]) >= 0 else -q[k]  # no flips between keys
-            prev = qk
-            pb.rotation_quaternion = qk.tolist()
-            pb.keyframe_insert("rotation_quaternion", frame=frame_start + k, group=name)
+        pb.rotation_quaternion = q[0].tolist()
+        path = f'pose.bones["{name}"].rotation_quaternion'
+        for c in range(4):  # all frames of a channel at once (keyframe_insert per frame is slow)
+            compat.set_keys(compat.new_fcurve(fcurves, path, c, name), frames, q[:, c])
     pelvis = bone_map.get("Pelvis")
     if transl is not None and pelvis in arm.pose.bones:
         t = np.asarray(transl, dtype=np.float64)
@@ -98,15 +101,10 @@ def keyframe_smpl_motion(arm, poses: np.ndarray, transl: np.ndarray | None, bone
             loc = np.einsum("fij,fj->fi", np.swapaxes(Q[par] @ rest[par].T @ Rp, -1, -2), t_arm)
         else:
             loc = t_arm @ Rp
-        for k in range(F):
-            pb.location = loc[k].tolist()
-            pb.keyframe_insert("location", frame=frame_start + k, group=pelvis)
+        pb.location = loc[0].tolist()
+        for c in range(3):
+            compat.set_keys(compat.new_fcurve(fcurves, f'pose.bones["{pelvis}"].location', c, pelvis), frames, loc[:, c])
     return frame_start + F - 1
-
-
-def rest_pose(arm) -> None:
-    for pb in arm.pose.bones:
-        pb.matrix_basis = Matrix.Identity(4)
 
 
 def apply_motion(arm, bundle, poses, transl, bone_map: dict[str, str], frame_start: int = 1,
@@ -115,3 +113,14 @@ def apply_motion(arm, bundle, poses, transl, bone_map: dict[str, str], frame_sta
     body = bundle.body
     joints = {n: body.joints[i] for i, n in enumerate(body.joint_names)}
     return keyframe_smpl_motion(arm, poses, transl, bone_map, joints, body.smpl_to_body, frame_start, relative_translation)
+
+
+def key_demo_motion(obj, arm, bundle, n_frames: int, fps: float = 24.0, frame_start: int = 1) -> np.ndarray:
+    """Key the built-in demo motion (:func:`core.motion.demo_motion`: a walk, an arm raise and a
+    squat) on ``arm``, through ``obj``'s bone map; returns the poses (n_frames, 72)."""
+    from ..core.motion import demo_motion
+
+    poses, transl = demo_motion(n_frames, fps=fps)
+    bone_map = {it.joint: it.bone for it in obj.cape.bone_map if it.bone}
+    apply_motion(arm, bundle, poses, transl, bone_map, frame_start=frame_start)
+    return poses

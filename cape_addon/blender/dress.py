@@ -516,6 +516,25 @@ def add_body(context, bundle):
     return obj, arm
 
 
+def demo_scene(context, n_frames: int, bundle_path: str = "", fps: int = 24):
+    """The demo: a scene holding only the bundle's body (Add Body) with the built-in motion keyed
+    over frames 1..n_frames at ``fps``. Returns (mesh object, armature object, bundle)."""
+    from . import animate
+
+    for o in list(bpy.data.objects):
+        bpy.data.objects.remove(o)
+    scn = context.scene
+    scn.render.fps = fps
+    bundle = state.get_bundle(bundle_path or state.bundle_dir_for(None), networks=False)
+    obj, arm = add_body(context, bundle)
+    if bundle_path:
+        obj.cape.bundle_path = bundle_path
+    animate.key_demo_motion(obj, arm, bundle, n_frames, fps=fps)
+    scn.frame_start, scn.frame_end = 1, n_frames
+    scn.frame_set(1)
+    return obj, arm, bundle
+
+
 def create_rigged_body(context, body, bone_names: list[str], name: str, to_blender=None):
     """A skinned body as Blender objects: an armature with one bone per joint (named
     ``bone_names``, T-pose rest from the body's joints) and the mesh, parented to it, with one

@@ -107,19 +107,3 @@ def similarity_fit(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray,
     var = (a ** 2).sum() / len(src)
     s = float(np.trace(np.diag(S) @ D) / var) if var > 0 else 1.0
     return s, R, mu_d - s * R @ mu_s
-
-
-def basis_rotation_for_local(local_world_axes: np.ndarray, rest_rot: np.ndarray) -> np.ndarray:
-    """Blender pose-bone basis rotation that realises an SMPL-style local rotation.
-
-    For a bone whose armature parent is its SMPL parent, ``posed = parent_posed ·
-    parent_rest^-1 · rest · basis`` gives ``R_local = rot(rest) · basis · rot(rest)^T``.
-
-    Args:
-        local_world_axes: (..., 3, 3) local rotation about armature axes.
-        rest_rot: (3, 3) or (..., 3, 3) the bone's rest matrix (rotation part used).
-    Returns:
-        (..., 3, 3) basis rotation in the bone's own rest frame.
-    """
-    Rr = orthonormalize(rest_rot)
-    return np.swapaxes(Rr, -1, -2) @ local_world_axes @ Rr

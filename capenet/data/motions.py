@@ -125,11 +125,6 @@ def smoothstep(x):
     return x * x * (3 - 2 * x)
 
 
-def pulse(u, a, b, ramp):
-    """Smooth 0→1→0 window: rises over [a, a+ramp], falls over [b-ramp, b] (u in the same units)."""
-    return smoothstep((u - a) / ramp) * (1.0 - smoothstep((u - (b - ramp)) / ramp))
-
-
 def bump(u):
     """0 → 1 → 0 over u ∈ [0, 1], smooth (sin² window)."""
     return np.sin(np.pi * np.clip(u, 0.0, 1.0)) ** 2

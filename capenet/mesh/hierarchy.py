@@ -26,7 +26,6 @@ import hashlib
 import heapq
 import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass
 

@@ -57,10 +57,7 @@ def add_body_with_motion(n_frames: int = 24, start: int = 1, name: str | None = 
 
 def key_motion(obj, arm, n_frames=24, start=1):
     bundle = addon("blender.state").bundle_for(obj, networks=False)
-    poses, transl = addon("core.motion").demo_motion(n_frames, fps=24)
-    bone_map = {it.joint: it.bone for it in obj.cape.bone_map}
-    addon("blender.animate").apply_motion(arm, bundle, poses, transl, bone_map, frame_start=start)
-    return poses
+    return addon("blender.animate").key_demo_motion(obj, arm, bundle, n_frames, fps=24, frame_start=start)
 
 
 def activate(obj):
