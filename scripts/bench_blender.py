@@ -35,16 +35,16 @@ def bench_live(bpy, n: int = 100) -> dict:
     op(bpy.ops.cape.dress)
     scn = bpy.context.scene
     kb = obj.data.shape_keys.key_blocks["CAPE_preview"]
-    dress = addon_module(bpy, "blender.dress")
+    preview = addon_module(bpy, "blender.preview")  # where the frame handler finds refresh_preview
     handler_t = []
-    orig = dress.refresh_preview
+    orig = preview.refresh_preview
 
     def timed(o, depsgraph=None):
         t = time.perf_counter()
         orig(o, depsgraph)
         handler_t.append(time.perf_counter() - t)
 
-    dress.refresh_preview = timed
+    preview.refresh_preview = timed
     times = []
     co = np.empty(len(kb.data) * 3, np.float32)
     for i in range(n + 5):
@@ -58,7 +58,7 @@ def bench_live(bpy, n: int = 100) -> dict:
         assert not np.array_equal(before, co), "preview did not change"
         if i >= 5:
             times.append(dt)
-    dress.refresh_preview = orig
+    preview.refresh_preview = orig
     return {"live_update_ms": 1000 * statistics.median(times), "live_update_p90_ms": 1000 * float(np.percentile(times, 90)),
             "live_handler_ms": 1000 * statistics.median(handler_t[5:]), "frame_changes": n, "bundle": bundle.name}
 

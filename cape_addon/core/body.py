@@ -272,3 +272,21 @@ def mirror_smpl_pose(pose: np.ndarray) -> np.ndarray:
     m = p[..., list(SMPL_MIRROR), :].copy()
     m[..., 1:] *= -1.0
     return m.reshape(pose.shape)
+
+
+def bone_tail(j: int, joints: np.ndarray, parents) -> np.ndarray:
+    """(3,) where the bone of joint ``j`` ends: at its child on the body's midline above it
+    (the spine), else at its only or first child (limbs); a leaf continues its parent's
+    direction by half that bone's length (at least 5 cm). Never shorter than 1 cm."""
+    children = [c for c in range(len(joints)) if parents[c] == j]
+    head = joints[j]
+    if children:
+        c = min(children, key=lambda c: (abs(joints[c][0]) > 1e-3, -joints[c][2] + head[2] if abs(joints[c][0]) < 1e-3 else 0))
+        tail = joints[c]
+    else:
+        p = parents[j]
+        d = head - joints[p]
+        tail = head + d / max(np.linalg.norm(d), 1e-6) * max(0.5 * np.linalg.norm(d), 0.05)
+    if np.linalg.norm(tail - head) < 0.01:
+        tail = head + np.array([0.0, 0.0, 0.05])
+    return tail

@@ -24,6 +24,13 @@ from .skinning import Skin
 MAX_STRENGTH = 10.0
 
 
+def fit_strength(decoded: np.ndarray, target: np.ndarray) -> float:
+    """The strength s (least squares, in [0, MAX_STRENGTH]) for which s · decoded (V, 3) comes
+    closest to the target displacements (V, 3); 1 where nothing was decoded."""
+    denom = float((decoded * decoded).sum())
+    return float(np.clip((decoded * target).sum() / denom, 0.0, MAX_STRENGTH)) if denom > 0 else 1.0
+
+
 def check_strength(strength: float) -> float:
     """``strength`` as a float, or DressError where it is not a number in [0, MAX_STRENGTH]."""
     s = float(strength)
@@ -154,6 +161,14 @@ class Dresser:
         by_joint = {j: deltas[:, k] for k, j in enumerate(self.joints)}
         R = smpl_local_rotations(by_joint, self.bundle.condition_joints, self.arm_to_bundle, self.rest_offsets)
         return R.reshape(R.shape[0], -1).astype(np.float32)
+
+    def coordinates(self, z, outfit_one_hot, posed: np.ndarray, strength: float = 1.0, keep_outside: bool = True,
+                    progress=None) -> np.ndarray:
+        """(B, len(pose_bones), 4, 4) posed bone matrices → (B, V, 3) float32 absolute shape-key
+        coordinates (rest + :meth:`offsets`, mesh data units)."""
+        off = self.offsets(z, outfit_one_hot, self.pose_features(posed), strength, progress, keep_outside=keep_outside,
+                           posed=posed)
+        return self.rest_vertices.astype(np.float32)[None] + off
 
     def offsets(self, z, outfit_one_hot, features, strength: float = 1.0, progress=None,
                 keep_outside: bool = True, posed: np.ndarray | None = None) -> np.ndarray:

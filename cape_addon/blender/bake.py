@@ -1,0 +1,174 @@
+"""Baking a frame range to one shape key per frame (in steps, for a modal operator), and the
+Alembic export of the bake."""
+from __future__ import annotations
+
+import os
+import time
+
+import bpy
+import numpy as np
+
+from ..core.atomic import replaced
+from ..core.dressing import DressError, frame_range
+from . import scene
+from .dresser import _BAKING, decode_frames, make_dresser, outfit_vector, set_z, settings_signature, z_vector
+from .preview import set_live
+
+
+
+# ------------------------------------------------------------------ bake
+class BakeJob:
+    """Bake a frame range to one shape key per frame, in steps (so a modal operator can show
+    progress and cancel). Nothing is written before the last step; :meth:`cancel` (or any error)
+    leaves the object and the current frame exactly as they were.
+
+    Phases: ``pose`` (frame by frame: set the frame, read the mapped bones), ``decode``
+    (batched), ``write`` (shape keys and keyframes, at once). ``timings`` holds seconds per phase
+    (``keep_outside``, the posed-frame Keep Outside done during ``decode``, counted apart).
+    """
+
+    def __init__(self, context, obj, start: int, end: int):
+        self.scene = context.scene
+        self.obj = obj
+        self.frames = frame_range(start, end)
+        self.dresser, self.arm = make_dresser(obj)
+        outfit_vector(obj, self.dresser.bundle)  # fail now, not after posing every frame
+        self.names = self.dresser.pose_bones
+        self.frame0 = (self.scene.frame_current, self.scene.frame_subframe)
+        self.posed = np.empty((len(self.frames), len(self.names), 4, 4))
+        self.coords = None
+        self.i = 0
+        self.phase = "pose"
+        self.timings = {"pose": 0.0, "decode": 0.0, "keep_outside": 0.0, "write": 0.0}
+        self.done = False
+        self._released = False
+        _BAKING.add(self)
+
+    @property
+    def progress(self) -> float:
+        n = len(self.frames)
+        if self.phase == "pose":
+            return 0.45 * self.i / n
+        if self.phase == "decode":
+            return 0.45 + 0.5 * self.i / n
+        return 0.95 if not self.done else 1.0
+
+    def _release(self):
+        if not self._released:
+            self._released = True
+            _BAKING.discard(self)
+            self.scene.frame_set(self.frame0[0], subframe=self.frame0[1])
+
+    def step(self, budget_s: float = 0.1) -> bool:
+        """Work for about ``budget_s`` seconds; returns True when the bake is complete."""
+        t0 = time.perf_counter()
+        try:
+            if self.phase == "pose":
+                while self.i < len(self.frames):  # at least one frame per step
+                    self.scene.frame_set(self.frames[self.i])
+                    dg = bpy.context.evaluated_depsgraph_get()
+                    self.posed[self.i] = scene.posed_bones(self.arm.evaluated_get(dg), self.names)
+                    self.i += 1
+                    if time.perf_counter() - t0 >= budget_s:
+                        break
+                self.timings["pose"] += time.perf_counter() - t0
+                if self.i == len(self.frames):
+                    self.phase, self.i = "decode", 0
+                    self.coords = np.empty((len(self.frames), len(self.dresser.rest_vertices), 3), np.float32)
+            elif self.phase == "decode":
+                B = self.dresser.decoder.max_batch
+                k0 = self.dresser.timings["keep_outside"]
+                while self.i < len(self.frames):  # at least one batch per step
+                    e = min(len(self.frames), self.i + B)
+                    self.coords[self.i:e] = decode_frames(self.obj, self.dresser, self.posed[self.i:e])
+                    self.i = e
+                    if time.perf_counter() - t0 >= budget_s:
+                        break
+                k = self.dresser.timings["keep_outside"] - k0  # posed-frame Keep Outside, apart
+                self.timings["keep_outside"] += k
+                self.timings["decode"] += time.perf_counter() - t0 - k
+                if self.i == len(self.frames):
+                    self.phase = "write"
+            elif self.phase == "write":
+                self._release()
+                self._write()
+                self.timings["write"] += time.perf_counter() - t0
+                self.done = True
+        except BaseException:
+            self._release()
+            raise
+        return self.done
+
+    def _write(self):
+        obj, s = self.obj, self.obj.cape
+        # replace the previous bake and the preview; then the new keys
+        set_live(obj, False)
+        scene.remove_keys(obj, s, scene.our_keys(obj))
+        scene.ensure_basis(obj, s)
+        scene.key_per_frame(obj, s, self.frames, self.coords)
+        s.baked, s.baked_start, s.baked_end = True, self.frames[0], self.frames[-1]
+        s.baked_settings = settings_signature(obj, self.dresser.bundle)
+        if len(s.z) != self.dresser.bundle.latent_size:
+            set_z(obj, z_vector(s, self.dresser.bundle.latent_size))
+
+    def cancel(self):
+        self._release()
+
+    def run(self, report=None) -> dict:
+        """Run to completion (scripts, background mode); ``report(fraction, phase)`` per step."""
+        while not self.step(0.5):
+            if report is not None:
+                report(self.progress, self.phase)
+        if report is not None:
+            report(1.0, "done")
+        return self.timings
+
+
+def bake(context, obj, start: int, end: int, report=None) -> dict:
+    return BakeJob(context, obj, start, end).run(report)
+
+
+# ------------------------------------------------------------------ alembic
+def alembic_target(filepath: str) -> str:
+    """The absolute file an Alembic path means: relative to the .blend (``//``), or, in a file
+    never saved, to the user's home folder (not the process's current folder)."""
+    if filepath.startswith("//") and not bpy.data.filepath:
+        return os.path.join(os.path.expanduser("~"), filepath[2:])
+    return os.path.abspath(bpy.path.abspath(filepath))
+
+
+def export_alembic(context, obj, filepath: str) -> tuple[int, int]:
+    """Write the dressed object over its baked range to an Alembic file."""
+    s = obj.cape
+    if not s.baked:
+        raise DressError(f"{obj.name} has no bake: bake a frame range first")
+    if not filepath:
+        raise DressError("choose an Alembic file path")
+    path = alembic_target(filepath)
+    if os.path.isdir(path):
+        raise DressError(f"the Alembic path {path} is a folder: give a file name")
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise DressError(f"the Alembic file's folder {folder} does not exist")
+    view_layer = context.view_layer
+    selected = [o for o in view_layer.objects if o.select_get()]
+    active = view_layer.objects.active
+    try:
+        for o in selected:
+            o.select_set(False)
+        obj.select_set(True)
+        view_layer.objects.active = obj
+        # written under a temporary name and renamed when complete: a failed or killed export
+        # leaves the previous file as it was (and no partial .abc under the real name)
+        with replaced(path, "Alembic file") as tmp:
+            bpy.ops.wm.alembic_export(filepath=tmp, start=s.baked_start, end=s.baked_end, selected=True, flatten=False,
+                                      uvs=True, normals=True, face_sets=True, apply_subdiv=False, export_hair=False,
+                                      export_particles=False, as_background_job=False, evaluation_mode="RENDER")
+    except (OSError, RuntimeError) as exc:  # the exporter's own errors (unwritable path, ...) too
+        raise DressError(f"Alembic export failed: {exc}") from None
+    finally:
+        obj.select_set(False)
+        for o in selected:
+            o.select_set(True)
+        view_layer.objects.active = active
+    return s.baked_start, s.baked_end

@@ -1,0 +1,196 @@
+"""The Dresser of a Blender mesh and the settings it is built from: bone map, style code,
+outfit; a cache of the last one per object (the live preview reuses it on every frame change)."""
+from __future__ import annotations
+
+import hashlib
+import json
+import weakref
+from contextlib import contextmanager
+
+import bpy
+import numpy as np
+
+from ..core.bonemap import auto_bone_map, required_joints
+from ..core.bundle import BundleError, RuntimeMissing
+from ..core.dressing import Dresser, DressError, check_bone_map
+from ..core.runtime import outfit_one_hot, sample_z
+from . import scene, state
+
+#: errors that operators turn into a status-bar report
+
+USER_ERRORS = (DressError, BundleError, RuntimeMissing, ValueError)
+
+_MUTED: set[int] = set()  # objects whose z is being rewritten (one decode per change)
+#: the bakes driving frame changes now (the live handler stands aside meanwhile); weak, so a job
+#: dropped without cancel() (an error in a caller, a script that gave up) cannot leave the live
+#: preview suspended
+_BAKING: weakref.WeakSet = weakref.WeakSet()  # of bake.BakeJob
+
+
+# ------------------------------------------------------------------ settings helpers
+def bone_map_dict(settings) -> dict[str, str]:
+    return {it.joint: it.bone for it in settings.bone_map if it.bone}
+
+
+def set_bone_map(settings, mapping: dict[str, str], joints: list[str]) -> None:
+    settings.bone_map.clear()
+    for j in joints:
+        it = settings.bone_map.add()
+        it.joint = j
+        it.bone = mapping.get(j, "")
+
+
+def detect_bone_map(obj, overwrite: bool = False) -> list[str]:
+    """Fill the object's bone map from bone names; returns the joints left unmapped."""
+    arm = scene.armature_of(obj)
+    bundle = state.bundle_for(obj, networks=False)
+    joints = required_joints(bundle.condition_joints)
+    current = {} if overwrite else bone_map_dict(obj.cape)
+    found = auto_bone_map([b.name for b in arm.data.bones], joints)
+    merged = {j: current.get(j) or found.get(j, "") for j in joints}
+    set_bone_map(obj.cape, merged, joints)
+    return [j for j in joints if not merged[j]]
+
+
+def resolve_bone_map(obj, arm, joints: list[str]) -> tuple[dict[str, str], bool]:
+    """(joint → bone, detected): the object's bone map, or, where it has none yet, one detected
+    from the armature's bone names for ``joints`` (not stored: the caller stores it once the
+    operation succeeded). Dress, Fit and Import Pose all resolve the map here."""
+    if obj.cape.bone_map:
+        return bone_map_dict(obj.cape), False
+    return auto_bone_map([b.name for b in arm.data.bones], joints), True
+
+
+def z_vector(settings, latent_size: int) -> np.ndarray:
+    """The object's style code; (latent_size,) float32 (from the seed while z is unset)."""
+    if len(settings.z) != latent_size:
+        return sample_z(settings.seed, latent_size)
+    return np.array([it.value for it in settings.z], np.float32)
+
+
+@contextmanager
+def quietly(obj):
+    """Change ``obj``'s settings without their updates (no decode per change; the caller
+    refreshes once)."""
+    _MUTED.add(obj.as_pointer())
+    try:
+        yield obj.cape
+    finally:
+        _MUTED.discard(obj.as_pointer())
+
+
+def set_z(obj, values: np.ndarray) -> None:
+    """Write z without one decode per component (the caller refreshes once)."""
+    with quietly(obj) as s:
+        while len(s.z) > len(values):
+            s.z.remove(len(s.z) - 1)
+        while len(s.z) < len(values):
+            s.z.add()
+        for it, v in zip(s.z, values):
+            it.value = float(v)
+
+
+def settings_signature(obj, bundle) -> str:
+    s = obj.cape
+    d = {"bundle": bundle.path, "outfit": s.outfit, "z": [round(float(v), 6) for v in z_vector(s, bundle.latent_size)],
+         "strength": round(s.strength, 6), "bones": sorted(bone_map_dict(s).items())}
+    return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+# ------------------------------------------------------------------ the dresser
+def make_dresser(obj, allow_fit: bool = False) -> tuple[Dresser, object]:
+    """Check everything needed to dress ``obj`` and build its :class:`Dresser`.
+
+    A mesh of another topology than the bundle's body is dressed through its stored fit; with
+    ``allow_fit`` a missing fit is made now (and stored). Raises a USER_ERRORS exception with
+    the reason, having changed nothing. An empty bone map is detected from bone names and
+    stored only once dressing is possible."""
+    from . import fitting
+
+    arm = scene.armature_of(obj)
+    bundle = state.bundle_for(obj)
+    joints = required_joints(bundle.condition_joints)
+    mapping, detected = resolve_bone_map(obj, arm, joints)
+    fit = None
+    if not fitting.same_topology(obj, bundle):
+        fit = fitting.stored_fit(obj, bundle)
+        if fit is None:
+            if not allow_fit:
+                n = len(obj.data.vertices)
+                if n != bundle.vertex_count:
+                    what = f"{n} vertices, the bundle's body {bundle.vertex_count}"
+                elif scene.triangles(obj.data) is None:
+                    what = f"{n} vertices as the bundle's body but faces that are not triangles"
+                else:
+                    what = f"{n} vertices as the bundle's body but a different triangle list"
+                raise DressError(f"{obj.name} has another topology than the bundle's body ({what}): "
+                                 "fit it first (CAPE ▸ Model ▸ Fit to Mesh)")
+            check_bone_map(mapping, {b.name for b in arm.data.bones}, bundle.condition_joints)
+            fit = fitting.fit_mesh(obj, bundle, mapping)
+    tails = {b.name: np.array(b.tail_local) for b in arm.data.bones}
+    # the exact triangle list decides the topology; a fitted mesh of any polygons gives its surface
+    tris = scene.surface_triangles(obj.data) if fit is not None else scene.triangles(obj.data)
+    d = Dresser(bundle, scene.rest_coords(obj), tris, mapping, scene.bone_rest(arm),
+                scene.arm_to_mesh(obj, arm), threads=state.threads(), fit=fit, bone_tails=tails,
+                skin=scene.skin_weights(obj, arm))
+    if detected:
+        set_bone_map(obj.cape, mapping, joints)
+    _DRESSERS[obj.as_pointer()] = (_dresser_signature(obj, arm, bundle), d)
+    return d, arm
+
+
+#: object pointer → (signature, Dresser) of the last Dresser built for it (the live preview reuses
+#: it on every frame change; reading the vertex-group weights alone takes tens of ms)
+_DRESSERS: dict[int, tuple] = {}
+
+
+def _dresser_signature(obj, arm, bundle) -> tuple:
+    """Everything a Dresser is built from, cheaply: the bundle, settings, armature rest pose,
+    transforms, rest coordinates and topology sizes, vertex-group names, fit (not the weight
+    values: after repainting weights, Dress again)."""
+    me = obj.data
+    rest = np.ascontiguousarray(scene.rest_coords(obj))
+    bones = np.stack([np.array(b.matrix_local) for b in arm.data.bones]) if len(arm.data.bones) else np.zeros(0)
+    mod = scene.armature_modifier(obj)
+    return (id(bundle), arm.as_pointer(), me.as_pointer(), len(me.vertices), len(me.polygons), len(me.loops),
+            hash(rest.tobytes()), hash(bones.tobytes()), scene.arm_to_mesh(obj, arm).tobytes(),
+            tuple(b.name for b in arm.data.bones), tuple(b.use_deform for b in arm.data.bones),
+            tuple(g.name for g in obj.vertex_groups), tuple(sorted(bone_map_dict(obj.cape).items())), obj.cape.fit_info,
+            state.threads(),
+            (mod.use_vertex_groups, mod.use_bone_envelopes, mod.use_deform_preserve_volume, mod.use_multi_modifier,
+             mod.vertex_group) if mod else None)
+
+
+def cached_dresser(obj) -> tuple[Dresser, object]:
+    """:func:`make_dresser`, reusing the last one built for ``obj`` while its signature holds."""
+    arm = scene.armature_of(obj)
+    bundle = state.bundle_for(obj)
+    hit = _DRESSERS.get(obj.as_pointer())
+    if hit is not None and hit[0] == _dresser_signature(obj, arm, bundle):
+        return hit[1], arm
+    return make_dresser(obj)
+
+
+def forget_dressers() -> None:
+    _DRESSERS.clear()
+
+
+def outfit_vector(obj, bundle) -> np.ndarray:
+    name = obj.cape.outfit
+    if name not in bundle.outfits:
+        raise DressError(f"outfit {name!r} is not one of the bundle's outfits {bundle.outfits}")
+    return outfit_one_hot(bundle, name)
+
+
+def decode_frames(obj, dresser, posed: np.ndarray, progress=None) -> np.ndarray:
+    """(B, len(dresser.pose_bones), 4, 4) posed bone matrices → (B, V, 3) absolute shape-key
+    coordinates."""
+    s = obj.cape
+    bundle = dresser.bundle
+    return dresser.coordinates(z_vector(s, bundle.latent_size), outfit_vector(obj, bundle), posed, s.strength,
+                               keep_outside=s.keep_outside, progress=progress)
+
+
+def current_pose(dresser, arm, depsgraph=None) -> np.ndarray:
+    dg = depsgraph or bpy.context.evaluated_depsgraph_get()
+    return scene.posed_bones(arm.evaluated_get(dg), dresser.pose_bones)[None]

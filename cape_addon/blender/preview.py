@@ -1,0 +1,145 @@
+"""The live preview: the ``CAPE_preview`` shape key for the current pose, re-dressed on frame
+changes and setting changes; its bookkeeping around saves; garments as materials per dressing."""
+from __future__ import annotations
+
+from ..core.dressing import Dresser
+from ..core.runtime import sample_z
+from . import scene, state
+from .dresser import (
+    _BAKING, _MUTED, USER_ERRORS, cached_dresser, current_pose, decode_frames, make_dresser, outfit_vector, quietly,
+    set_z, z_vector,
+)
+
+# ------------------------------------------------------------------ preview
+def has_preview(obj) -> bool:
+    keys = obj.data.shape_keys
+    return keys is not None and scene.PREVIEW_KEY in keys.key_blocks
+
+
+def dress(obj, depsgraph=None, allow_fit: bool = False) -> Dresser:
+    """Write the preview shape key for the current pose (creating Basis and key if needed).
+    Validates first: on error nothing is changed (``allow_fit``: fit a mesh of another topology
+    first if it has no fit yet)."""
+    d, arm = make_dresser(obj, allow_fit=allow_fit)
+    coords = decode_frames(obj, d, current_pose(d, arm, depsgraph))
+    if len(obj.cape.z) != d.bundle.latent_size:
+        set_z(obj, sample_z(obj.cape.seed, d.bundle.latent_size))
+    scene.ensure_basis(obj, obj.cape)
+    scene.write_key(obj, scene.PREVIEW_KEY, coords)
+    split_garments(obj, d)
+    mute_bake(obj, True)
+    obj.cape.status = ""
+    set_live(obj, True)
+    return d
+
+
+def split_garments(obj, dresser) -> None:
+    """Garments as materials for this dressing (:mod:`.materials`)."""
+    from . import materials
+
+    bundle = dresser.bundle
+    top, bottom = materials.garment_split(obj, dresser, z_vector(obj.cape, bundle.latent_size), outfit_vector(obj, bundle))
+    materials.apply(obj, top, bottom)
+
+
+def refresh_preview(obj, depsgraph=None) -> None:
+    """Re-decode the preview key if the object has one (one decode)."""
+    if not has_preview(obj):
+        return
+    try:
+        d, arm = cached_dresser(obj)
+        coords = decode_frames(obj, d, current_pose(d, arm, depsgraph))
+        scene.write_key(obj, scene.PREVIEW_KEY, coords)
+        obj.cape.status = ""
+    except USER_ERRORS as exc:
+        if obj.cape.status != str(exc):
+            obj.cape.status = str(exc)
+            print(f"CAPE: {obj.name}: {exc}")
+
+
+def mute_bake(obj, mute: bool) -> None:
+    keys = obj.data.shape_keys
+    if keys is None:
+        return
+    for kb in keys.key_blocks:
+        if kb.name.startswith(scene.BAKE_PREFIX):
+            kb.mute = mute
+
+
+def _baked(obj) -> bool:
+    keys = obj.data.shape_keys
+    return keys is not None and any(kb.name.startswith(scene.BAKE_PREFIX) for kb in keys.key_blocks)
+
+
+def store_for_save(objects) -> list[int]:
+    """Before a save: where a live preview hides a bake, store the preview muted and the bake
+    unmuted, so the file plays its bake in a Blender without the extension (a render farm, a
+    colleague); :func:`restore_after_save` undoes it after the save and on load. Returns the
+    pointers of the objects changed."""
+    out = []
+    for obj in objects:
+        if obj.type == "MESH" and has_preview(obj) and _baked(obj):
+            obj.data.shape_keys.key_blocks[scene.PREVIEW_KEY].mute = True
+            mute_bake(obj, False)
+            out.append(obj.as_pointer())
+    return out
+
+
+def restore_after_save(objects) -> None:
+    """The live preview shows again over the bake (after a save, or a load of such a file)."""
+    for obj in objects:
+        if obj.type == "MESH" and has_preview(obj) and obj.cape.live:
+            obj.data.shape_keys.key_blocks[scene.PREVIEW_KEY].mute = False
+            mute_bake(obj, True)
+
+
+def remove_preview(obj) -> None:
+    if has_preview(obj):
+        scene.remove_keys(obj, obj.cape, [scene.PREVIEW_KEY])
+    mute_bake(obj, False)
+
+
+def on_setting_changed(obj) -> None:
+    if obj.as_pointer() in _MUTED:
+        return
+    refresh_preview(obj)
+
+
+def on_seed_changed(obj) -> None:
+    try:
+        latent = state.bundle_for(obj, networks=False).latent_size
+    except USER_ERRORS:
+        return
+    set_z(obj, sample_z(obj.cape.seed, latent))
+    refresh_preview(obj)
+
+
+def on_live_changed(obj) -> None:
+    """Live on: dress now and follow frame changes (bake keys muted meanwhile). Live off:
+    remove the preview key (the bake, if any, shows again)."""
+    if obj.as_pointer() in _MUTED:
+        return
+    if obj.cape.live:
+        try:
+            dress(obj)
+        except USER_ERRORS as exc:
+            obj.cape.status = str(exc)
+            print(f"CAPE: {obj.name}: {exc}")
+            set_live(obj, False)
+    else:
+        remove_preview(obj)
+
+
+def set_live(obj, value: bool) -> None:
+    """Set the live flag without running its update (the caller has done the work)."""
+    with quietly(obj) as s:
+        s.live = value
+
+
+def frame_changed(scn, depsgraph) -> None:
+    """frame_change_post: re-dress every live object of the scene for its new pose."""
+    if any(not job._released for job in list(_BAKING)):
+        return
+    for obj in scn.objects:
+        if obj.type == "MESH" and obj.cape.live and has_preview(obj):
+            refresh_preview(obj, depsgraph)
