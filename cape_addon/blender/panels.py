@@ -15,6 +15,16 @@ def _target(context):
     return obj if obj is not None and obj.type == "MESH" else None
 
 
+class _Sub(_Base):
+    """A sub-panel of the main one, shown for a mesh object."""
+
+    bl_parent_id = "CAPE_PT_main"
+
+    @classmethod
+    def poll(cls, context):
+        return _target(context) is not None
+
+
 class CAPE_PT_main(_Base, bpy.types.Panel):
     bl_idname = "CAPE_PT_main"
     bl_label = "CAPE Clothing"
@@ -37,14 +47,9 @@ class CAPE_PT_main(_Base, bpy.types.Panel):
             box.label(text=obj.cape.status, icon="ERROR")
 
 
-class CAPE_PT_model(_Base, bpy.types.Panel):
+class CAPE_PT_model(_Sub, bpy.types.Panel):
     bl_idname = "CAPE_PT_model"
     bl_label = "Model"
-    bl_parent_id = "CAPE_PT_main"
-
-    @classmethod
-    def poll(cls, context):
-        return _target(context) is not None
 
     def draw(self, context):
         obj = _target(context)
@@ -97,14 +102,9 @@ class CAPE_PT_bone_map(_Base, bpy.types.Panel):
                 row.prop(it, "bone", text="")
 
 
-class CAPE_PT_clothing(_Base, bpy.types.Panel):
+class CAPE_PT_clothing(_Sub, bpy.types.Panel):
     bl_idname = "CAPE_PT_clothing"
     bl_label = "Clothing"
-    bl_parent_id = "CAPE_PT_main"
-
-    @classmethod
-    def poll(cls, context):
-        return _target(context) is not None
 
     def draw(self, context):
         s = _target(context).cape
@@ -135,14 +135,9 @@ class CAPE_PT_advanced(_Base, bpy.types.Panel):
             col.prop(it, "value", text=f"z[{i}]")
 
 
-class CAPE_PT_bake(_Base, bpy.types.Panel):
+class CAPE_PT_bake(_Sub, bpy.types.Panel):
     bl_idname = "CAPE_PT_bake"
     bl_label = "Bake"
-    bl_parent_id = "CAPE_PT_main"
-
-    @classmethod
-    def poll(cls, context):
-        return _target(context) is not None
 
     def draw(self, context):
         obj = _target(context)
@@ -164,15 +159,10 @@ class CAPE_PT_bake(_Base, bpy.types.Panel):
         col.operator("cape.export_alembic", icon="EXPORT")
 
 
-class CAPE_PT_encode(_Base, bpy.types.Panel):
+class CAPE_PT_encode(_Sub, bpy.types.Panel):
     bl_idname = "CAPE_PT_encode"
     bl_label = "Encode"
-    bl_parent_id = "CAPE_PT_main"
     bl_options = {"DEFAULT_CLOSED"}
-
-    @classmethod
-    def poll(cls, context):
-        return _target(context) is not None
 
     def draw(self, context):
         s = _target(context).cape
@@ -181,15 +171,10 @@ class CAPE_PT_encode(_Base, bpy.types.Panel):
         col.operator("cape.encode", icon="IMPORT")
 
 
-class CAPE_PT_clear(_Base, bpy.types.Panel):
+class CAPE_PT_clear(_Sub, bpy.types.Panel):
     bl_idname = "CAPE_PT_clear"
     bl_label = "Clear"
-    bl_parent_id = "CAPE_PT_main"
     bl_options = {"HIDE_HEADER"}
-
-    @classmethod
-    def poll(cls, context):
-        return _target(context) is not None
 
     def draw(self, context):
         self.layout.operator("cape.clear", icon="TRASH")
