@@ -41,7 +41,7 @@ body: $(STAMP)
 bundle-untrained: $(STAMP)
 	$(PY) -m capenet.export --untrained --config configs/default.toml --body $(BODY) --out $(BUNDLE)
 
-# The extension zip (Blender's extension CLI, default bundle and onnxruntime wheels inside).
+# The extension zips, one per platform (Blender's extension CLI, default bundle and onnxruntime wheels inside).
 extension: $(STAMP)
 	$(PY) scripts/build_extension.py
 

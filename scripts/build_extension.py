@@ -1,9 +1,12 @@
-"""Build the extension zip: ``python scripts/build_extension.py`` (``make extension``).
+"""Build the extension zips: ``python scripts/build_extension.py`` (``make extension``).
 
 Stages ``build/extension/`` (the add-on package, the top-level ``blender_manifest.toml`` beside
 its ``__init__.py``, the default model bundle under ``models/``, the wheels the manifest lists),
-then runs Blender's own extension CLI (``blender_ext.py build`` and ``validate``) from the bpy
-package. Wheels are downloaded once into ``.cache/wheels`` (pip, PyPI) and reused.
+then runs Blender's own extension CLI (``blender_ext.py build --split-platforms`` and
+``validate``) from the bpy package: one zip per platform of the manifest,
+``dist/cape_clothing-<version>-<platform>.zip``, each with only its platform's wheels (the
+CPython 3.11 and 3.13 ones; Blender installs the one of its own Python). Wheels are downloaded
+once into ``.cache/wheels`` (pip, PyPI) and reused.
 """
 from __future__ import annotations
 
@@ -44,8 +47,9 @@ def fetch_wheel(filename: str) -> str:
     os.makedirs(WHEEL_CACHE, exist_ok=True)
     name, version = filename.split("-")[:2]
     m = re.search(r"-(cp\d+)-(cp\d+|abi3|none)-(.+)\.whl$", filename)
+    py = f"{m.group(1)[2]}.{m.group(1)[3:]}" if m else "3.11"  # cp313 -> 3.13
     cmd = [sys.executable, "-m", "pip", "download", "-q", "--no-deps", "--only-binary=:all:", "-d", WHEEL_CACHE,
-           f"{name}=={version}", "--python-version", "3.11"]
+           f"{name}=={version}", "--python-version", py]
     if m:  # platform wheel
         plat = m.group(3).split(".")[-1]
         cmd += ["--platform", plat, "--implementation", "cp"]
@@ -71,19 +75,29 @@ def stage() -> dict:
     return manifest
 
 
+def zip_paths(manifest: dict, out: str) -> dict[str, str]:
+    """{platform: the zip Blender's CLI names for it} (``<id>-<version>-<platform>.zip``)."""
+    return {p: os.path.join(out, f"{manifest['id']}-{manifest['version']}-{p.replace('-', '_')}.zip")
+            for p in manifest["platforms"]}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=os.path.join(ROOT, "dist"))
     a = ap.parse_args(argv)
     m = stage()
     os.makedirs(a.out, exist_ok=True)
-    zip_path = os.path.join(a.out, f"{m['id']}-{m['version']}.zip")
-    if os.path.exists(zip_path):
-        os.remove(zip_path)
+    zips = zip_paths(m, a.out)
+    for z in [*zips.values(), os.path.join(a.out, f"{m['id']}-{m['version']}.zip")]:  # (the one-zip build before)
+        if os.path.exists(z):
+            os.remove(z)
     cli = blender_ext()
-    subprocess.run([sys.executable, cli, "build", "--source-dir", STAGE, "--output-filepath", zip_path], check=True)
-    subprocess.run([sys.executable, cli, "validate", zip_path], check=True)
-    print(f"built {zip_path} ({os.path.getsize(zip_path) / 1e6:.1f} MB)")
+    subprocess.run([sys.executable, cli, "build", "--source-dir", STAGE, "--output-dir", a.out, "--split-platforms"], check=True)
+    for platform, z in zips.items():
+        if not os.path.isfile(z):
+            raise SystemExit(f"Blender's extension CLI did not write {z}")
+        subprocess.run([sys.executable, cli, "validate", z], check=True)
+        print(f"built {z} ({os.path.getsize(z) / 1e6:.1f} MB, {platform})")
     return 0
 
 

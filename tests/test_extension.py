@@ -19,16 +19,27 @@ def run_py(args, env, timeout=900, check=True):
     return p
 
 
+PLATFORM_WHEEL_TAGS = {"linux-x64": "manylinux_2_28_x86_64", "linux-arm64": "manylinux_2_28_aarch64",
+                       "windows-x64": "win_amd64", "windows-arm64": "win_arm64", "macos-arm64": "macosx_14_0_arm64"}
+
+
 @pytest.fixture(scope="session")
-def ext_zip():
+def ext_zips():
+    """{platform: zip} built by `make extension`'s script (Blender's CLI, --split-platforms)."""
     run_py([os.path.join(ROOT, "scripts", "build_extension.py")], dict(os.environ))
     import tomllib
 
     with open(os.path.join(ROOT, "blender_manifest.toml"), "rb") as fh:
         m = tomllib.load(fh)
-    path = os.path.join(ROOT, "dist", f"{m['id']}-{m['version']}.zip")
-    assert os.path.isfile(path)
-    return path
+    zips = {p: os.path.join(ROOT, "dist", f"{m['id']}-{m['version']}-{p.replace('-', '_')}.zip") for p in m["platforms"]}
+    assert all(os.path.isfile(z) for z in zips.values()), zips
+    return zips
+
+
+@pytest.fixture(scope="session")
+def ext_zip(ext_zips):
+    """The zip of this machine's platform (the tests install it)."""
+    return ext_zips["linux-x64"]
 
 
 @pytest.fixture(scope="session")
@@ -44,24 +55,29 @@ def scenario(name, env, *args, **kw):
     return run_py([os.path.join(SCEN, name), *map(str, args)], env, **kw)
 
 
-def test_zip_validates_and_declares_platform_wheels(ext_zip):
+def test_one_zip_per_platform_with_only_its_wheels(ext_zips):
+    """Each zip validates (the build runs Blender's `validate` on it), declares its own platform
+    only and holds onnxruntime for CPython 3.11 and 3.13 of that platform, the pure-Python
+    dependencies, the add-on and the default bundle; nothing of the other platforms."""
     import tomllib
     import zipfile
 
-    with zipfile.ZipFile(ext_zip) as z:
-        names = z.namelist()
-        m = tomllib.loads(z.read("blender_manifest.toml").decode())
-    assert "__init__.py" in names and "blender_manifest.toml" in names
-    assert "models/cape-anny-default/decoder.onnx" in names
-    assert m["blender_version_min"] == "4.2.0"
-    assert set(m["platforms"]) == {"linux-x64", "windows-x64", "macos-arm64"}
-    wheels = [os.path.basename(w) for w in m["wheels"]]
-    for tag in ("manylinux", "win_amd64", "macosx"):
-        assert any(w.startswith("onnxruntime-") and tag in w and "cp311" in w for w in wheels), tag
-    for w in m["wheels"]:
-        assert w.lstrip("./") in names
-    assert "network" not in m.get("permissions", {}) and "files" in m["permissions"]
-    assert not any("__pycache__" in n for n in names)
+    assert set(ext_zips) == set(PLATFORM_WHEEL_TAGS)
+    for platform, path in ext_zips.items():
+        with zipfile.ZipFile(path) as z:
+            names = z.namelist()
+            m = tomllib.loads(z.read("blender_manifest.toml").decode())
+        m.update(m["build"]["generated"])  # what Blender's split build says this zip holds (it overrides the source's)
+        assert m["platforms"] == [platform] and m["blender_version_min"] == "4.2.0"
+        assert "__init__.py" in names and "models/cape-anny-default/decoder.onnx" in names
+        wheels = sorted(os.path.basename(w) for w in m["wheels"])
+        assert sorted(os.path.basename(n) for n in names if n.endswith(".whl")) == wheels
+        ort = [w for w in wheels if w.startswith("onnxruntime-")]
+        tag = PLATFORM_WHEEL_TAGS[platform]
+        assert sorted(ort) == [f"onnxruntime-1.32.0-cp311-cp311-{tag}.whl", f"onnxruntime-1.32.0-cp313-cp313-{tag}.whl"], ort
+        assert all(w.endswith("-none-any.whl") for w in wheels if not w.startswith("onnxruntime-"))
+        assert "network" not in m.get("permissions", {}) and "files" in m["permissions"]
+        assert not any("__pycache__" in n for n in names)
 
 
 def test_workflow_dress_resample_outfit_live_bake_alembic_clear(blender_env, tmp_path):
