@@ -164,6 +164,31 @@ def test_bake_anim_script_errors_exit_nonzero_with_one_line(blender_env, args, f
     assert "Error:" not in lines[0] and "Exception" not in lines[0]  # no Python class names
 
 
+@pytest.mark.parametrize("sig", ["SIGKILL", "SIGTERM"])
+def test_killing_the_alembic_export_leaves_the_previous_file(blender_env, tmp_path, sig):
+    """Killed while the Alembic file is being written (its temporary name exists), the previous
+    .abc is intact and nothing partial sits under its name."""
+    import signal
+    import time
+
+    abc = tmp_path / "shot.abc"
+    abc.write_bytes(b"the previous export")
+    p = subprocess.Popen([sys.executable, os.path.join(ROOT, "scripts", "bake_anim.py"), "--demo", "--demo-frames", "400",
+                          "--alembic", str(abc)], env=blender_env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.time()
+        while not any(f.name.startswith(".shot.") for f in tmp_path.iterdir()):
+            assert p.poll() is None, "the export finished before it could be killed"
+            assert time.time() - t0 < 600
+            time.sleep(0.02)
+        p.send_signal(getattr(signal, sig))
+        p.wait(60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert abc.read_bytes() == b"the previous export"
+
+
 def test_bake_anim_takes_negative_frames_and_a_bone_map_file(blender_env, tmp_path):
     import json
 
