@@ -1,0 +1,61 @@
+"""Pose files at another frame rate (cape_addon.core.posefile.resample): rotations by slerp,
+translation linearly, the same duration, the first and last frames exact."""
+import numpy as np
+import pytest
+
+from cape_addon.core.posefile import PoseSequence, resample
+from cape_addon.core.rotations import axis_angle_to_matrix
+
+
+def _seq(F, fps, seed=0):
+    rng = np.random.default_rng(seed)
+    aa = rng.normal(size=(F, 24, 3))
+    aa *= (rng.uniform(0.1, 2.5, (F, 24)) / np.linalg.norm(aa, axis=-1))[..., None]
+    return PoseSequence(aa.reshape(F, 72), rng.normal(size=(F, 3)), float(fps), "test")
+
+
+def _angle(a, b):
+    """Per joint, the distance between two rotations (Frobenius norm of the difference of their
+    matrices: 2√2 sin(θ/2) for an angle θ between them; exact near 0, unlike arccos)."""
+    Ra, Rb = axis_angle_to_matrix(a.reshape(-1, 24, 3)), axis_angle_to_matrix(b.reshape(-1, 24, 3))
+    return np.linalg.norm(Ra - Rb, axis=(-2, -1))
+
+
+def test_midpoint_is_the_slerp_halfway_rotation():
+    """2 frames at 1 fps into 2 fps: the middle frame is the rotation halfway along the shortest
+    arc between them (hand-computed: R0 · exp(½ log(R0ᵀ R1))), the translation the average."""
+    src = _seq(2, 1.0)
+    out = resample(src, 2.0)
+    assert len(out.poses) == 3 and out.fps == 2.0
+    R0, R1 = axis_angle_to_matrix(src.poses.reshape(2, 24, 3))
+    from cape_addon.core.rotations import matrix_to_axis_angle
+
+    rel = matrix_to_axis_angle(np.swapaxes(R0, -1, -2) @ R1)
+    half = R0 @ axis_angle_to_matrix(0.5 * rel)
+    np.testing.assert_allclose(axis_angle_to_matrix(out.poses[1].reshape(24, 3)), half, atol=1e-9)
+    np.testing.assert_allclose(out.trans[1], src.trans.mean(0), atol=1e-12)
+    # halfway in angle: equal arcs to both ends
+    np.testing.assert_allclose(_angle(out.poses[1], src.poses[0]), _angle(out.poses[1], src.poses[1]), atol=1e-9)
+
+
+@pytest.mark.parametrize("src_fps", [60, 120])
+@pytest.mark.parametrize("dst_fps", [24, 25, 30])
+def test_rates_keep_duration_and_the_end_frames(src_fps, dst_fps):
+    F = src_fps * 2 + 1  # exactly 2 s
+    src = _seq(F, src_fps, seed=src_fps + dst_fps)
+    out = resample(src, dst_fps)
+    assert len(out.poses) == 2 * dst_fps + 1 and out.fps == dst_fps
+    assert _angle(out.poses[0], src.poses[0]).max() < 1e-9 and _angle(out.poses[-1], src.poses[-1]).max() < 1e-9
+    np.testing.assert_allclose(out.trans[[0, -1]], src.trans[[0, -1]], atol=1e-12)
+    # every output frame that falls on a source frame is that source frame
+    for k in range(0, len(out.poses), dst_fps):
+        j = round(k * src_fps / dst_fps)
+        if abs(k * src_fps / dst_fps - j) < 1e-9:
+            assert _angle(out.poses[k], src.poses[j]).max() < 1e-8
+
+
+def test_same_rate_is_a_copy():
+    src = _seq(5, 30)
+    out = resample(src, 30)
+    np.testing.assert_array_equal(out.poses, src.poses)
+    assert out.poses is not src.poses
