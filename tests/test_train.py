@@ -394,3 +394,66 @@ def test_kept_weights_re_export_the_same_bundle(tiny_data, tmp_path):
     np.testing.assert_array_equal(encode(a, x)[0], encode(b, x)[0])
     with pytest.raises(SystemExit, match="vertices"):
         export_main(["--weights", str(w), "--out", str(tmp_path / "c")])  # the default body has 13,718
+
+
+def test_resume_is_exact(tiny_data, tmp_path):
+    """N steps, stop, resume, M more give the same weights and optimiser state as N + M steps
+    without a stop (same seed): model, optimisers and RNG state all come back."""
+    import torch
+
+    data, cfg = tiny_data
+    cfg2 = tmp_path / "c.toml"
+    cfg2.write_text(TINY.replace("[optim]", "[optim]\nencode_other_frame = 0.5"))  # its RNG too
+    run_train(data, cfg2, tmp_path / "a", "--max-steps", "7")
+    run_train(data, cfg2, tmp_path / "a", "--resume", "--max-steps", "30")
+    run_train(data, cfg2, tmp_path / "b", "--max-steps", "30")
+    a = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
+    b = torch.load(tmp_path / "b" / "last.pt", weights_only=False)
+    assert a["progress"]["global_step"] == b["progress"]["global_step"] == 30
+    for k in b["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    for key in ("opt_g", "opt_d", "opt_c"):
+        sa, sb = a[key]["state"], b[key]["state"]
+        assert sa.keys() == sb.keys() and all(torch.equal(sa[i]["exp_avg"], sb[i]["exp_avg"]) for i in sb), key
+    assert torch.equal(a["rng"], b["rng"])
+
+
+def test_training_learns_and_export_carries_the_weights(tiny_data, tmp_path):
+    """On the tiny set a short run brings the validation error far below the untrained one (CAPE
+    and the CoMA-style baseline); the exported decoder is the trained network, not a fresh one."""
+    import torch
+
+    from capenet.checkpoint import load_checkpoint
+    from capenet.export import main as export_main
+    from capenet.mesh import build_hierarchy
+    from capenet.nn.model import CAPE
+    from capenet.config import load_config
+    from capenet.train import Split, validate
+    from cape_addon.core.runtime import Decoder, sample_z
+
+    data, cfg = tiny_data
+    body = Body.load(data / "body.npz")
+    hier = build_hierarchy(body.vertices, body.faces)
+    val = Split(str(data), "val")
+    torch.manual_seed(0)
+    fresh = CAPE(hier, load_config(str(cfg)).network)
+    untrained = validate(fresh, val, "cpu")["ae_mean_mm"]
+    nothing = float(np.linalg.norm(np.asarray(val.disp), axis=-1).mean() * 1000)  # the error of predicting zeros
+    for kind in ("cape", "coma"):
+        run_train(data, cfg, tmp_path / kind, "--model", kind, "--epochs", "3")
+        model, _ = load_checkpoint(str(tmp_path / kind / "best.pt"), hier)
+        trained = validate(model, val, "cpu")["ae_mean_mm"]
+        assert trained < 0.5 * untrained and trained < 0.9 * nothing, (kind, trained, untrained, nothing)
+    model, _ = load_checkpoint(str(tmp_path / "cape" / "best.pt"), hier)
+    export_main(["--checkpoint", str(tmp_path / "cape" / "best.pt"), "--body", str(data / "body.npz"), "--out",
+                 str(tmp_path / "bundle"), "--name", "tiny"])
+    b = load_bundle(tmp_path / "bundle")
+    Z = np.stack([sample_z(s, b.latent_size) for s in range(3)])
+    pose = np.random.default_rng(1).normal(scale=0.3, size=(3, 126)).astype(np.float32)
+    oh = np.eye(4, dtype=np.float32)[[0, 1, 3]]
+    got = Decoder(b).decode(Z, pose, oh)
+    with torch.no_grad():
+        want = model.decoder(torch.from_numpy(Z), torch.from_numpy(pose), torch.from_numpy(oh)).numpy()
+        other = fresh.decoder(torch.from_numpy(Z), torch.from_numpy(pose), torch.from_numpy(oh)).numpy()
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    assert np.abs(got - other).max() > 100 * np.abs(got - want).max()
