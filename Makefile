@@ -11,12 +11,14 @@ export PIP_DISABLE_PIP_VERSION_CHECK := 1
 
 BODY := models/bodies/anny_default.npz
 BUNDLE := models/cape-anny-default
-# training: DATA is a packed dataset folder (make data), or a CAPE release folder (then give
-# SMPL_MODEL=your licensed SMPL .npz/.pkl, optionally FACES=...), converted first into data/cape
-DATA ?= data/synthetic
+# training: DATA is a packed dataset folder (make simdata: Blender cloth, the default; make data:
+# procedural garments, DATA=data/synthetic), or a CAPE release folder (then give SMPL_MODEL=your
+# licensed SMPL .npz/.pkl, optionally FACES=...), converted first into data/cape
+DATA ?= data/simulated
 CONFIG ?= configs/default.toml
 RUN ?= runs/default
 HOURS ?= 0
+THREADS ?= 0
 SMPL_MODEL ?=
 FACES ?=
 
@@ -64,12 +66,12 @@ simdata: $(STAMP)
 
 # Train CAPE with the config's schedule; resumes a stopped run. HOURS=3 stops cleanly after 3 h.
 train: $(STAMP)
-	$(PY) -m capenet.train --config $(CONFIG) --data $(DATA) --run $(RUN) --resume --max-hours $(HOURS) \
+	$(PY) -m capenet.train --config $(CONFIG) --data $(DATA) --run $(RUN) --resume --max-hours $(HOURS) --threads $(THREADS) \
 	  $(if $(SMPL_MODEL),--smpl-model $(SMPL_MODEL)) $(if $(FACES),--faces $(FACES))
 
 # The unconditioned CoMA-style autoencoder baseline of the evaluation, same data and schedule.
 train-baseline: $(STAMP)
-	$(PY) -m capenet.train --model coma --config $(CONFIG) --data $(DATA) --run runs/coma --resume --max-hours $(HOURS)
+	$(PY) -m capenet.train --model coma --config $(CONFIG) --data $(DATA) --run runs/coma --resume --max-hours $(HOURS) --threads $(THREADS)
 
 # Export the best checkpoint of RUN as the default bundle, keeping its network weights in
 # WEIGHTS (in git: checkpoints live in runs/, which a new machine does not have); without a

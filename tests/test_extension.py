@@ -264,15 +264,9 @@ def test_other_topologies_through_the_fit_and_pose_files(blender_env, standins):
                 "--object", "smplx stand-in", "--refit", "--pose-file", str(standins / "motion.npz"), "--frames", "1-8",
                 "--alembic", str(abc)], blender_env)
     assert "fitting the bundle's body to smplx stand-in" in p.stdout and abc.is_file()
-
-
-def test_second_body_dressed_without_cloth_inside_its_skin(standins):
-    """Issue 6: ≤ 0.5 % of the second body's clothed vertices > 1 mm inside its posed skin, every
-    baked frame (Keep Outside in the posed frame, through Blender's own Armature modifier)."""
-    f = standins / "inside.json"
-    if not f.is_file():
-        pytest.skip("needs test_other_topologies_through_the_fit_and_pose_files first")
-    r = json.loads(f.read_text())
-    if not r["trained"]:
-        pytest.skip("an untrained placeholder's offsets are noise")
-    assert r["inside_max"] <= 0.005, r
+    # issue 6: at most 0.5 % of the second body's clothed vertices > 1 mm inside its posed skin, every
+    # baked frame (Keep Outside in the posed frame, through Blender's own Armature modifier); the
+    # scenario above measured it (here, not in another test: each test stands alone)
+    r = json.loads((standins / "inside.json").read_text())
+    if r["trained"]:
+        assert r["inside_max"] <= 0.005, r
