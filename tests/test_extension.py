@@ -108,6 +108,10 @@ def test_garments_as_materials(blender_env):
     assert "MATERIALS OK" in scenario("materials.py", blender_env).stdout
 
 
+def test_every_panel_draws_for_undressed_dressed_and_fitted_objects(blender_env):
+    assert "PANELS OK" in scenario("panels.py", blender_env).stdout
+
+
 def test_user_shape_keys_survive_dress_bake_clear(blender_env):
     p = scenario("user_keys.py", blender_env)
     assert "USER KEYS OK" in p.stdout
