@@ -112,6 +112,10 @@ def test_every_panel_draws_for_undressed_dressed_and_fitted_objects(blender_env)
     assert "PANELS OK" in scenario("panels.py", blender_env).stdout
 
 
+def test_the_bake_operator_steps_modally_and_esc_cancels(blender_env):
+    assert "MODAL BAKE OK" in scenario("modal_bake.py", blender_env).stdout
+
+
 def test_user_shape_keys_survive_dress_bake_clear(blender_env):
     p = scenario("user_keys.py", blender_env)
     assert "USER KEYS OK" in p.stdout
