@@ -172,6 +172,29 @@ def test_bake_anim_script_errors_exit_nonzero_with_one_line(blender_env, args, f
     assert "Error:" not in lines[0] and "Exception" not in lines[0]  # no Python class names
 
 
+def test_bake_anim_writes_the_clothing_strength_inside_and_pose_files(blender_env, tmp_path):
+    """The Alembic holds clothing (not the bare body): --strength 0.5 halves it, --allow-inside
+    adds only inward motion; --pose-file at 120 fps drives a 30 fps scene (rotations, root)."""
+    import numpy as np
+
+    from cape_addon.core.motion import demo_motion
+
+    bake = [os.path.join(ROOT, "scripts", "bake_anim.py"), "--demo", "--demo-frames", "12", "--seed", "4", "--outfit", "longlong"]
+    run_py(bake + ["--alembic", str(tmp_path / "full.abc"), "--save", str(tmp_path / "full.blend")], blender_env)
+    run_py(bake + ["--strength", "0.5", "--alembic", str(tmp_path / "half.abc")], blender_env)
+    run_py(bake + ["--allow-inside", "--alembic", str(tmp_path / "inside.abc")], blender_env)
+    poses, transl = demo_motion(200, fps=120)
+    transl = transl + np.linspace(0, 1, 200)[:, None] * [0.5, 0.0, 0.3]  # the root travels
+    np.savez(tmp_path / "motion120.npz", poses=np.concatenate([poses, np.zeros((200, 84))], 1), trans=transl,
+             mocap_framerate=np.array(120.0))
+    make30 = ("import sys, bpy, _bl; _bl.enable(); _bl.addon('blender.dress').demo_scene(bpy.context, 12, fps=30); "
+              "bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1])")
+    run_py(["-c", make30, str(tmp_path / "scene30.blend")], blender_env)
+    run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), "--blend", str(tmp_path / "scene30.blend"), "--pose-file",
+            str(tmp_path / "motion120.npz"), "--save", str(tmp_path / "posed.blend")], blender_env)
+    assert "BAKE OUTPUTS OK" in scenario("bake_outputs.py", blender_env, tmp_path).stdout
+
+
 @pytest.mark.parametrize("sig", ["SIGKILL", "SIGTERM"])
 def test_killing_the_alembic_export_leaves_the_previous_file(blender_env, tmp_path, sig):
     """Killed while the Alembic file is being written (its temporary name exists), the previous
