@@ -40,6 +40,28 @@ def demo_scene(context, n_frames: int, bundle_path: str = "", fps: int = 24):
     return obj, arm, bundle
 
 
+def skinned_mesh(collection, name: str, V, F, arm, weights, bone_names, min_weight: float = 1e-6, smooth: bool = True):
+    """A mesh object (V (n, 3), F (m, 3)) linked to ``collection``, parented to ``arm``, with one
+    vertex group per bone (weights (n, len(bone_names)) above ``min_weight``) and an Armature
+    modifier."""
+    me = bpy.data.meshes.new(name)
+    me.from_pydata(np.asarray(V).tolist(), [], np.asarray(F).tolist())
+    if smooth:
+        me.polygons.foreach_set("use_smooth", np.ones(len(me.polygons), bool))
+    me.update()
+    obj = bpy.data.objects.new(name, me)
+    collection.objects.link(obj)
+    obj.parent = arm
+    for j, bname in enumerate(bone_names):
+        vg = obj.vertex_groups.new(name=bname)
+        for i in np.flatnonzero(weights[:, j] > min_weight):
+            vg.add([int(i)], float(weights[i, j]), "REPLACE")
+    mod = obj.modifiers.new("Armature", "ARMATURE")
+    mod.object = arm
+    mod.use_vertex_groups = True
+    return obj
+
+
 def create_rigged_body(context, body, bone_names: list[str], name: str, to_blender=None):
     """A skinned body as Blender objects: an armature with one bone per joint (named
     ``bone_names``, T-pose rest from the body's joints) and the mesh, parented to it, with one
@@ -77,21 +99,7 @@ def create_rigged_body(context, body, bone_names: list[str], name: str, to_blend
         if p >= 0:
             ebs[j].parent = ebs[p]
     bpy.ops.object.mode_set(mode="OBJECT")
-    me = bpy.data.meshes.new(name)
-    me.from_pydata(V.tolist(), [], np.asarray(body.faces).tolist())
-    me.polygons.foreach_set("use_smooth", np.ones(len(me.polygons), bool))
-    me.update()
-    obj = bpy.data.objects.new(name, me)
-    coll.objects.link(obj)
-    obj.parent = arm
-    W = body.weights
-    for j, bname in enumerate(bone_names):
-        vg = obj.vertex_groups.new(name=bname)
-        for i in np.flatnonzero(W[:, j] > 1e-6):
-            vg.add([int(i)], float(W[i, j]), "REPLACE")
-    mod = obj.modifiers.new("Armature", "ARMATURE")
-    mod.object = arm
-    mod.use_vertex_groups = True
+    obj = skinned_mesh(coll, name, V, body.faces, arm, body.weights, bone_names)
     arm.select_set(False)
     obj.select_set(True)
     view_layer.objects.active = obj

@@ -266,19 +266,9 @@ class BodyMapper:
 
 # ================================================================================ simulation (bpy)
 def _link_mesh(bpy, name, V, F, arm, weights, joint_names):
-    me = bpy.data.meshes.new(name)
-    me.from_pydata(np.asarray(V).tolist(), [], np.asarray(F).tolist())
-    me.update()
-    ob = bpy.data.objects.new(name, me)
-    bpy.context.scene.collection.objects.link(ob)
-    ob.parent = arm
-    for j, jn in enumerate(joint_names):
-        vg = ob.vertex_groups.new(name=jn)
-        for i in np.flatnonzero(weights[:, j] > 1e-4):
-            vg.add([int(i)], float(weights[i, j]), "REPLACE")
-    mod = ob.modifiers.new("Armature", "ARMATURE")
-    mod.object = arm
-    return ob
+    from cape_addon.blender.body import skinned_mesh
+
+    return skinned_mesh(bpy.context.scene.collection, name, V, F, arm, weights, joint_names, min_weight=1e-4, smooth=False)
 
 
 class Simulator:
