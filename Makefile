@@ -22,7 +22,7 @@ THREADS ?= 0
 SMPL_MODEL ?=
 FACES ?=
 
-.PHONY: venv test demo body bundle-untrained extension data simdata train train-baseline eval bundle bench clean
+.PHONY: venv test demo body bundle-untrained extension data simdata farm-simdata train train-baseline eval bundle bench clean
 
 $(STAMP): requirements.txt
 	@test -x $(PY) || $(PY_SYS) -m venv $(VENV)
@@ -63,6 +63,12 @@ data: $(STAMP)
 JOBS ?= 2
 simdata: $(STAMP)
 	$(PY) -m capenet.data.simulated --out data/simulated --jobs $(JOBS)
+
+# The same through the Open Job Description template a farm runs (farm/simdata.yaml), locally.
+CHUNKS ?= 8
+farm-simdata: $(STAMP)
+	$(VENV)/bin/openjd run farm/simdata.yaml -p ProjectDir=$(CURDIR) -p OutDir=$(CURDIR)/data/simulated \
+	  -p Python=$(CURDIR)/$(PY) -p Chunks=$(CHUNKS) --step Pack --run-dependencies
 
 # Train CAPE with the config's schedule; resumes a stopped run. HOURS=3 stops cleanly after 3 h.
 train: $(STAMP)

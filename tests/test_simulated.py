@@ -220,3 +220,30 @@ def test_simulated_source_serves_the_data_source_interface(tmp_path, body):
     (seq,) = list(src.sequences("val", 1, 6))
     assert seq.name == p.name and seq.outfit == p.outfit and seq.disp.shape == (T, V, 3) and seq.rot.shape == (T, 24, 3, 3)
     np.testing.assert_array_equal(seq.rot, body.smpl_pose_to_rotmats(seq.pose))
+
+
+def test_the_farm_template_simulates_in_chunks_and_packs_the_same_dataset(tmp_path):
+    """farm/simdata.yaml passes `openjd check`; `openjd run` simulates two chunks as separate
+    tasks and packs them; packing the same chunk files elsewhere gives the same dataset."""
+    import shutil
+
+    openjd = os.path.join(os.path.dirname(sys.executable), "openjd")
+    template = os.path.join(ROOT, "farm", "simdata.yaml")
+    p = subprocess.run([openjd, "check", template], capture_output=True, text=True)
+    assert p.returncode == 0 and "passes validation" in p.stdout, p.stdout + p.stderr
+    out = tmp_path / "farm"
+    params = ["-p", f"ProjectDir={ROOT}", "-p", f"OutDir={out}", "-p", f"Python={sys.executable}", "-p", "Chunks=2",
+              "-p", "Sequences=train=2,val=1,test=1", "-p", "Frames=train=6,val=6,test=8"]
+    p = subprocess.run([openjd, "run", template, *params, "--step", "Pack", "--run-dependencies"], capture_output=True,
+                       text=True, timeout=1200, env=dict(os.environ, PYTHONPATH=ROOT))
+    assert p.returncode == 0, p.stdout[-4000:] + p.stderr[-2000:]
+    assert "Chunks run: 3" in p.stdout  # two Simulate tasks and the Pack
+    meta = json.load(open(out / "meta.json"))
+    assert {ph: c["sequences"] for ph, c in meta["counts"].items()} == {"train": 2, "val": 1, "test": 1}
+    other = tmp_path / "one_machine"
+    shutil.copytree(out / "sequences", other / "sequences")
+    _run(["-m", "capenet.data.simulated", "--out", str(other), "--pack", "--sequences", "train=2,val=1,test=1",
+          "--frames", "train=6,val=6,test=8"])
+    for f in sorted(os.listdir(out)):
+        if f.endswith(".npy") or f == "meta.json":
+            assert (out / f).read_bytes() == (other / f).read_bytes(), f

@@ -1,7 +1,7 @@
 """Training data from Blender's own cloth solver on the open body (``make simdata``).
 
     python -m capenet.data.simulated --out data/simulated [--jobs 2]          # simulate + pack
-    python -m capenet.data.simulated --out data/simulated --chunk 3/8          # one chunk only
+    python -m capenet.data.simulated --out data/simulated --chunk 3/8          # chunk 3 of 8 only (a farm task)
     python -m capenet.data.simulated --out data/simulated --pack               # pack the chunks
     python -m capenet.data.simulated --out data/simulated --grid docs/images/simulated_grid.png
 
@@ -453,8 +453,8 @@ def _is_current(out_dir: str, p: Plan) -> bool:
 
 
 def run_parallel(out_dir: str, plans: list[Plan], jobs: int, body_path: str, log=print) -> None:
-    """Simulate in ``jobs`` worker processes (chunk i of jobs: plans i, i + jobs, ...), relaying
-    their progress with a time estimate."""
+    """Simulate in ``jobs`` worker processes (chunk k of jobs: plans k − 1, k − 1 + jobs, ...),
+    relaying their progress with a time estimate."""
     todo = [p for p in plans if not _is_current(out_dir, p)]
     total = len(plans)
     done0 = total - len(todo)
@@ -463,7 +463,7 @@ def run_parallel(out_dir: str, plans: list[Plan], jobs: int, body_path: str, log
         return
     procs = []
     for i in range(jobs):
-        cmd = [sys.executable, "-u", "-m", "capenet.data.simulated", "--out", out_dir, "--chunk", f"{i}/{jobs}",
+        cmd = [sys.executable, "-u", "-m", "capenet.data.simulated", "--out", out_dir, "--chunk", f"{i + 1}/{jobs}",
                "--body", body_path, "--no-pack", "--plan-json", json.dumps(_counts_of(plans)), "--seed", str(plans[0].seed)]
         procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
                                       env=dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))))
@@ -608,7 +608,7 @@ def main(argv=None) -> int:
     ap.add_argument("--body", default=DEFAULT_BODY)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--jobs", type=int, default=2, help="worker processes")
-    ap.add_argument("--chunk", help="i/n: simulate only chunk i of n (plans i, i + n, ...), then stop")
+    ap.add_argument("--chunk", help="k/n: simulate only chunk k of n, k = 1..n (plans k - 1, k - 1 + n, ...), then stop")
     ap.add_argument("--pack", action="store_true", help="only pack the simulated sequences")
     ap.add_argument("--no-pack", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--plan-json", help=argparse.SUPPRESS)
@@ -632,8 +632,13 @@ def main(argv=None) -> int:
         print(f"wrote {a.grid}")
         return 0
     if a.chunk:
-        i, n = (int(x) for x in a.chunk.split("/"))
-        simulate(a.out, plans[i::n], a.body)
+        try:
+            k, n = (int(x) for x in a.chunk.split("/"))
+        except ValueError:
+            ap.error(f"--chunk must be k/n, got {a.chunk!r}")
+        if not 1 <= k <= n:
+            ap.error(f"--chunk {a.chunk}: k must be from 1 to {n}")
+        simulate(a.out, plans[k - 1::n], a.body)
         return 0
     if not a.pack:
         run_parallel(a.out, plans, a.jobs, a.body)
