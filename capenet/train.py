@@ -22,6 +22,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from cape_addon.core.atomic import replaced
 from cape_addon.core.body import Body, pose_features
 
 from .checkpoint import load_state, save_checkpoint
@@ -322,9 +323,28 @@ def resume(r: Run) -> None:
         r.state.update(st["progress"])
         torch.set_rng_state(st["rng"])
         if r.rank == 0:
+            drop_metrics_after(r.metrics_path, r.state["global_step"])
+        if r.rank == 0:
             print(f"resumed {r.last_path}: epoch {r.state['epoch']}, step {r.state['step']}", flush=True)
     elif os.path.isfile(r.last_path) and not a.force:
         raise SystemExit(f"{r.last_path} exists: pass --resume to continue that run or --force to start over")
+
+
+def drop_metrics_after(path: str, global_step: int) -> None:
+    """Forget the ``metrics.jsonl`` rows a killed run wrote after its last checkpoint
+    (from the first training row past ``global_step`` on), so a resumed run's curves and
+    validations are logged once."""
+    if not os.path.isfile(path):
+        return
+    keep = []
+    with open(path) as fh:
+        for line in fh:
+            row = json.loads(line)
+            if row.get("kind") == "train" and row.get("step", 0) > global_step:
+                break
+            keep.append(line)
+    with replaced(path) as tmp, open(tmp, "w") as fh:
+        fh.writelines(keep)
 
 
 def checkpoint(r: Run, path: str, val: dict | None = None) -> None:

@@ -405,6 +405,10 @@ def test_resume_is_exact(tiny_data, tmp_path):
     cfg2 = tmp_path / "c.toml"
     cfg2.write_text(TINY.replace("[optim]", "[optim]\nencode_other_frame = 0.5"))  # its RNG too
     run_train(data, cfg2, tmp_path / "a", "--max-steps", "7")
+    # rows a killed run logged after its last checkpoint are forgotten on resume, not doubled
+    with open(tmp_path / "a" / "metrics.jsonl", "a") as fh:
+        for step in (8, 10):
+            fh.write(json.dumps({"kind": "train", "epoch": step / 24, "step": step, "recon": 1.0}) + "\n")
     run_train(data, cfg2, tmp_path / "a", "--resume", "--max-steps", "30")
     run_train(data, cfg2, tmp_path / "b", "--max-steps", "30")
     a = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
@@ -416,6 +420,8 @@ def test_resume_is_exact(tiny_data, tmp_path):
         sa, sb = a[key]["state"], b[key]["state"]
         assert sa.keys() == sb.keys() and all(torch.equal(sa[i]["exp_avg"], sb[i]["exp_avg"]) for i in sb), key
     assert torch.equal(a["rng"], b["rng"])
+    steps = [[r["step"] for r in map(json.loads, open(tmp_path / run / "metrics.jsonl")) if r["kind"] == "train"] for run in "ab"]
+    assert steps[0] == steps[1] == list(range(2, 31, 2))
 
 
 def test_training_learns_and_export_carries_the_weights(tiny_data, tmp_path):
