@@ -188,3 +188,131 @@ def write_packed(root: str, V: int, seq_lengths: dict[str, list[int]] | None = N
             np.save(os.path.join(root, f"{phase}_seq.npy"), np.concatenate(ids).astype(np.int64))
         out[phase] = dict(d, bounds=bounds, outfits=outfits)
     return out
+
+
+# ----------------------------------------------------------------------------- the official layouts
+# Laid out as the official code reads and writes them (facts about qianlim/CAPE lib/prep_data.py,
+# data/dataset_configs.py and qianlim/cape_utils dataset_utils.py; none of their code or data):
+# sequences/<subject>/<outfit>_<motion>/<outfit>_<motion>.<frame:06d>.npz with pose (72,),
+# v_cano, v_posed (V, 3), transl (3,); minimal_body_shape/<subject>/<subject>_minimal.npy (V, 3);
+# misc/smpl_tris.npy (F, 3); misc/subj_genders.pkl, a pickled dict subject -> "male"/"female"
+# that may name subjects the release does not ship. The mesh is the capsule above, not SMPL's.
+
+#: subjects of the official male (00032, 00122) and female (00159, 00134) protocols, one in
+#: neither (00096); outfits beyond the four types; excluded motions; 00134's two-trial motions
+OFFICIAL_RELEASE = {
+    "00032": ["longlong_ATUsquat", "shortlong_ballerina_spin", "shortshort_jumping_jacks", "poloshort_basketball",
+              "longshort_soccer"],
+    "00122": ["shortlong_hips", "shirtshort_punching", "longlong_running_on_the_spot"],
+    "00096": ["longlong_hips"],
+    "00159": ["longshort_bend_twist", "shortshort_squats"],
+    "00134": ["longlong_athletics_trial1", "longlong_athletics_trial2", "longlong_climb_trial1", "longlong_climb_trial2",
+              "longlong_twist_trial1", "longlong_twist_trial2", "longlong_babysit_trial1", "blazerlong_soccer_trial2"],
+}
+#: the fake gender list: the release's subjects and two it does not ship (made-up ids)
+OFFICIAL_GENDERS = {"00032": "male", "00122": "male", "00096": "male", "00159": "female", "00134": "female",
+                    "09998": "male", "09999": "female"}
+#: what the official protocol makes of OFFICIAL_RELEASE, per gender
+OFFICIAL_SPLIT = {
+    "male": {"train": {"00032/longlong_ATUsquat", "00122/shortlong_hips"},
+             "test": {"00032/shortlong_ballerina_spin", "00032/longshort_soccer"}},
+    "female": {"train": {"00159/shortshort_squats", "00134/longlong_athletics_trial1", "00134/longlong_climb_trial1"},
+               "test": {"00159/longshort_bend_twist", "00134/longlong_climb_trial2", "00134/longlong_twist_trial2"}},
+}
+
+
+def write_official_release(root: str, sequences: dict[str, list[str]] | None = None, n_frames: int = 7, seed: int = 0,
+                           genders: dict[str, str] | None = None):
+    """A raw release as the official code reads it (see above); returns the truth like
+    :func:`write_raw_release` plus ``"smpl_tris"`` (the misc triangle list: the capsule's
+    triangles in another row order than :func:`capsule` gives, so it can be told apart)."""
+    import pickle
+
+    sequences = sequences or OFFICIAL_RELEASE
+    rng = np.random.default_rng(seed)
+    base, faces = capsule()
+    tris = np.roll(faces, 7, axis=0).astype(np.int32)
+    truth = {"verts": base, "faces": faces, "smpl_tris": tris, "minimal": {}, "seqs": {}}
+    os.makedirs(os.path.join(root, "misc"), exist_ok=True)
+    np.save(os.path.join(root, "misc", "smpl_tris.npy"), tris)
+    with open(os.path.join(root, "misc", "subj_genders.pkl"), "wb") as fh:
+        pickle.dump(dict(OFFICIAL_GENDERS if genders is None else genders), fh, protocol=2)
+    for subject, folders in sequences.items():
+        minimal = base * rng.uniform(0.9, 1.1, 3) + rng.normal(scale=1e-3, size=base.shape)
+        mdir = os.path.join(root, "minimal_body_shape", subject)
+        os.makedirs(mdir, exist_ok=True)
+        np.save(os.path.join(mdir, f"{subject}_minimal.npy"), minimal)
+        truth["minimal"][subject] = minimal
+        for folder in folders:
+            fdir = os.path.join(root, "sequences", subject, folder)
+            os.makedirs(fdir, exist_ok=True)
+            poses = rng.normal(scale=0.3, size=(n_frames, 72))
+            v_cano = np.stack([minimal + smooth_disp(minimal, np.random.default_rng(rng.integers(1 << 30)), 0.1 * t)
+                               for t in range(n_frames)])
+            files = []
+            for t in range(n_frames):
+                fn = os.path.join(fdir, f"{folder}.{t + 1:06d}.npz")
+                transl = rng.normal(size=3)
+                np.savez(fn, pose=poses[t], v_cano=v_cano[t], v_posed=v_cano[t] + transl, transl=transl)
+                files.append(fn)
+            prefix = folder.split("_")[0]
+            truth["seqs"][f"{subject}/{folder}"] = {"pose": poses, "v_cano": v_cano, "frames": list(range(1, n_frames + 1)),
+                                                    "files": files, "subject": subject,
+                                                    "outfit": OUTFITS.index(prefix) if prefix in OUTFITS else None}
+    return truth
+
+
+#: the sequences of a fake official packing: (subject, motion, outfit, frames) per phase
+OFFICIAL_PACKED = {
+    "train": [("00032", "ATUsquat", "longlong", 12), ("00032", "hips", "shortlong", 9), ("00122", "hips", "longlong", 0),
+              ("00122", "squats", "shortshort", 15)],
+    "test": [("00032", "soccer", "longshort", 8), ("00122", "bend_twist", "shortlong", 11)],
+}
+
+
+def write_official_packed(root: str, V: int, sequences=None, flat: bool = False, seed: int = 2,
+                          broken: dict[str, list[str]] | None = None):
+    """Packed files as the official lib/prep_data.py writes them under its dataset folder
+    ``root``: ``<phase>/<phase>_disp.npy`` (N, V, 3) float64, ``_pose`` (N, 72) float64, ``_rot``
+    (N, 216) float64 (rodrigues per joint, row-major), ``_clo_label`` (N, 4) int64;
+    ``stats.txt`` (per phase the lines ``<first> - <last>: <subject> <motion> <outfit>, <n>
+    frames``, rows 1-based, then totals) and ``broken_frames.txt``. ``flat`` puts the arrays
+    directly in ``root`` instead. A sequence of 0 frames (all broken) is listed, as the official
+    code lists it. Returns ``{phase: {"disp", "pose", "rot", "clo_label", "bounds", "names"}}``."""
+    sequences = sequences or OFFICIAL_PACKED
+    rng = np.random.default_rng(seed)
+    os.makedirs(root, exist_ok=True)
+    out, stats = {}, []
+    for phase, seqs in sequences.items():
+        folder = root if flat else os.path.join(root, phase)
+        os.makedirs(folder, exist_ok=True)
+        poses, disps, labels, bounds, names, lines = [], [], [], [], [], []
+        n = 0
+        for subj, motion, outfit, T in seqs:
+            start = rng.uniform(-1.2, 1.2, 72)
+            poses.append(start + rng.normal(scale=0.01, size=72) * np.arange(T)[:, None])
+            disps.append(rng.normal(scale=0.01, size=(T, V, 3)))
+            labels.append(np.tile((np.array(OUTFITS) == outfit).astype(np.int64), (T, 1)))
+            lines.append(f"{n + 1} - {n + T}: {subj} {motion} {outfit}, {T} frames\n")
+            if T:
+                bounds.append((n, n + T))
+                names.append(f"{subj}/{outfit}_{motion}")
+            n += T
+        d = {"disp": np.concatenate(disps), "pose": np.concatenate(poses), "clo_label": np.concatenate(labels)}
+        d["rot"] = rodrigues_flat(d["pose"])
+        for name, arr in d.items():
+            np.save(os.path.join(folder, f"{phase}_{name}.npy"), arr)
+        counts = d["clo_label"].sum(0)
+        stats.append(f"-----------{phase.upper()} SET-----------\n" + "".join(lines)
+                     + "\nTotal sequences: {'shortlong': 0, 'shortshort': 0, 'longshort': 0, 'longlong': 0} \n"
+                     + "Total: {} shortlong, {} shortshort, {} longshort, {} longlong\n".format(*counts)
+                     + f"Total: {n} {phase} examples\n\n")
+        out[phase] = dict(d, bounds=bounds, names=names)
+    with open(os.path.join(root, "stats.txt"), "w") as fh:
+        fh.write("".join(stats))
+    with open(os.path.join(root, "broken_frames.txt"), "w") as fh:
+        for phase in sequences:
+            fh.write(f"-----------{phase.upper()} SET-----------\nBroken frames that are not packed:\n")
+            for f in (broken or {}).get(phase, []):
+                fh.write(f"{f}\n")
+    return out

@@ -59,7 +59,7 @@ def test_raw_conversion_values(raw, converted):
     truth = raw["truth"]
     V = len(truth["verts"])
     assert meta["source"] == "cape" and meta["vertex_count"] == V and meta["outfits"] == list(OUTFITS)
-    assert meta["fps"] == 30.0 and meta["subjects"] == ["00032", "00096"]
+    assert meta["fps"] == 60.0 and meta["subjects"] == ["00032", "00096"]
     assert sorted(meta["sequences"]) == sorted(truth["seqs"])
     for phase in ("train", "test"):
         d = read_dataset(out, phase)
@@ -112,10 +112,10 @@ def test_split_is_by_sequence(raw, converted):
 
 def test_seeded_split_conversion(raw, tmp_path):
     meta = cr.convert(raw["data"], str(tmp_path / "o"), faces=raw["faces"], smpl_model=raw["model"],
-                      test_fraction=0.3, seed=5, subjects=["00032"])
+                      split="random", test_fraction=0.3, seed=5, subjects=["00032"])
     tr, te = meta["phases"]["train"]["sequences"], meta["phases"]["test"]["sequences"]
     assert len(te) == 1 and len(tr) == 2 and all(n.startswith("00032/") for n in tr + te)
-    assert meta["split"] == {"method": "seeded", "seed": 5, "test_fraction": 0.3}
+    assert meta["split"] == {"method": "seeded", "seed": 5, "test_fraction": 0.3, "gender": "all"}
 
 
 def test_body_asset(raw, converted):
@@ -156,14 +156,15 @@ def test_streamed_and_in_memory_sequences_write_the_same_files(tmp_path):
 
 def test_reuse_and_atomic_output(raw, tmp_path, capsys):
     out = tmp_path / "o"
-    args = ["--data", raw["data"], "--out", out, "--faces", raw["faces"], "--smpl-model", raw["model"]]
+    base = ["--data", raw["data"], "--out", out, "--faces", raw["faces"], "--smpl-model", raw["model"]]
+    args = base + ["--split", "random", "--gender", "all"]
     assert _cli(args, capsys)[0] == 0
     stamp = os.stat(out / "train_disp.npy").st_mtime_ns
     assert _cli(args, capsys)[0] == 0  # unchanged inputs: skipped
     assert os.stat(out / "train_disp.npy").st_mtime_ns == stamp
     meta_before = (out / "meta.json").read_text()
     # a failing conversion leaves the previous dataset as it was, and no partial folder
-    rc, err = _cli(args + ["--subjects", "00032", "--test-sequences", "nosuch"], capsys)
+    rc, err = _cli(base + ["--subjects", "00032", "--test-sequences", "nosuch"], capsys)
     assert rc == 2 and "nosuch" in err
     data2 = _copy_release(raw, tmp_path)
     bad = sorted((data2 / "sequences" / "00096" / "longlong_hips").iterdir())[5]
@@ -191,7 +192,8 @@ def test_missing_folders(raw, tmp_path, capsys):
     assert rc == 2 and "no sequences found" in err
     data = _copy_release(raw, tmp_path)
     os.remove(data / "minimal_body_shape" / "00096" / "00096_minimal.npy")
-    rc, err = _cli(["--data", data, "--out", tmp_path / "o", "--smpl-model", raw["model"], "--faces", raw["faces"]], capsys)
+    rc, err = _cli(["--data", data, "--out", tmp_path / "o", "--smpl-model", raw["model"], "--faces", raw["faces"],
+                    "--split", "random", "--gender", "all"], capsys)
     assert rc == 2 and "00096_minimal.npy" in err and "missing minimal body" in err
     rc, err = _cli(["--data", raw["data"], "--out", tmp_path / "o", "--smpl-model", raw["model"], "--subjects", "99999"], capsys)
     assert rc == 2 and "99999" in err
@@ -225,12 +227,13 @@ def test_nan_and_missing_key(raw, tmp_path, capsys):
         d = dict(z)
     d["pose"][5] = np.inf
     np.savez(f, **d)
-    rc, err = _cli(["--data", data, "--out", tmp_path / "o", "--smpl-model", raw["model"]], capsys)
+    opts = ["--split", "random", "--gender", "all"]
+    rc, err = _cli(["--data", data, "--out", tmp_path / "o", "--smpl-model", raw["model"]] + opts, capsys)
     assert rc == 2 and str(f) in err and "pose contains NaN or infinity" in err
     d["pose"][5] = 0.0
     del d["v_cano"]
     np.savez(f, **d)
-    rc, err = _cli(["--data", data, "--out", tmp_path / "o", "--smpl-model", raw["model"]], capsys)
+    rc, err = _cli(["--data", data, "--out", tmp_path / "o", "--smpl-model", raw["model"]] + opts, capsys)
     assert rc == 2 and str(f) in err and "missing key v_cano" in err
     m = data / "minimal_body_shape" / "00032" / "00032_minimal.npy"
     a = np.load(m)
@@ -245,8 +248,8 @@ def test_unknown_outfit_and_mapping(raw, tmp_path, capsys):
     src = data / "sequences" / "00032" / "shortshort_hips"
     dst = data / "sequences" / "00032" / "blazerlong_volleyball"
     os.rename(src, dst)
-    rc, err = _cli(["--data", data, "--out", tmp_path / "o", "--smpl-model", raw["model"]], capsys)
-    assert rc == 2 and "unknown outfit 'blazerlong'" in err and "--outfit-map blazerlong=" in err
+    rc, _ = _cli(["--data", data, "--out", tmp_path / "o", "--smpl-model", raw["model"]], capsys)
+    assert rc == 0  # other outfits are left out by default (test_extra_outfit_folders_are_skipped)
     meta = cr.convert(str(data), str(tmp_path / "o"), smpl_model=raw["model"], outfit_map="blazerlong=longlong",
                       test_sequences=["hips"])
     k = meta["phases"]["train"]["sequences"].index("00032/blazerlong_volleyball")
@@ -435,3 +438,226 @@ def test_module_cli_runs(raw, tmp_path):
     r = subprocess.run(cmd[:4] + [str(tmp_path / "missing")] + cmd[5:], cwd=ROOT, env=env, capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no such folder" in r.stderr
+
+
+# ----------------------------------------------------------------------------- the official layouts
+@pytest.fixture(scope="module")
+def official(tmp_path_factory):
+    """A raw release laid out as the official code reads it (fixtures_cape.OFFICIAL_RELEASE), its
+    fake SMPL model (whose f is in another row order than misc/smpl_tris.npy)."""
+    root = tmp_path_factory.mktemp("cape_official")
+    data = root / "cape_release"
+    truth = fx.write_official_release(str(data))
+    np.savez(root / "SMPL_FAKE.npz", **fx.fake_smpl_model(truth["verts"], truth["faces"]))
+    return {"root": root, "data": str(data), "truth": truth, "model": str(root / "SMPL_FAKE.npz")}
+
+
+def _copy(src, tmp_path, name="release"):
+    import shutil
+
+    shutil.copytree(src, tmp_path / name)
+    return tmp_path / name
+
+
+def _phase_sets(meta):
+    return {ph: set(meta["phases"][ph]["sequences"]) for ph in ("train", "test")}
+
+
+def test_official_split_and_gender(official, tmp_path):
+    """The official protocol by default: per gender, the official subjects, test motions, trial
+    rules and excluded motions; male unless --gender says otherwise."""
+    meta = cr.convert(official["data"], str(tmp_path / "m"), smpl_model=official["model"])
+    assert meta["split"]["method"] == "official" and meta["gender"] == "male"
+    assert _phase_sets(meta) == fx.OFFICIAL_SPLIT["male"]
+    reasons = {s["sequence"]: s["reason"] for s in meta["skipped"]}
+    assert "excluded" in reasons["00032/shortshort_jumping_jacks"] and "excluded" in reasons["00122/longlong_running_on_the_spot"]
+    assert "neither official subject list" in reasons["00096/longlong_hips"]  # male, but not an official subject
+    assert reasons["00159/shortshort_squats"] == "subject 00159 is female"
+    meta = cr.convert(official["data"], str(tmp_path / "f"), smpl_model=official["model"], gender="female")
+    assert _phase_sets(meta) == fx.OFFICIAL_SPLIT["female"] and meta["subjects"] == ["00134", "00159"]
+    reasons = {s["sequence"]: s["reason"] for s in meta["skipped"]}
+    assert "trial 1 of an unseen test motion" in reasons["00134/longlong_twist_trial1"]
+    assert "neither official female motion list" in reasons["00134/longlong_athletics_trial2"]
+    assert "neither official female motion list" in reasons["00134/longlong_babysit_trial1"]
+    meta = cr.convert(official["data"], str(tmp_path / "a"), smpl_model=official["model"], gender="all")
+    both = {ph: fx.OFFICIAL_SPLIT["male"][ph] | fx.OFFICIAL_SPLIT["female"][ph] for ph in ("train", "test")}
+    assert _phase_sets(meta) == both
+    assert meta["genders"] == {s: fx.OFFICIAL_GENDERS[s] for s in meta["subjects"]}
+    # the official phases' frames are the folders' frames, first and last 2 dropped
+    d = read_dataset(str(tmp_path / "a"), "test")
+    k = meta["phases"]["test"]["sequences"].index("00134/longlong_climb_trial2")
+    t = official["truth"]["seqs"]["00134/longlong_climb_trial2"]
+    np.testing.assert_allclose(d.disp[d.seq == k], t["v_cano"][2:-2] - official["truth"]["minimal"]["00134"], atol=1e-6)
+
+
+def test_gender_filter_reads_subj_genders(official, tmp_path):
+    """--gender keeps the subjects misc/subj_genders.pkl gives that gender, in any split."""
+    for g, want in (("male", {"00032", "00096", "00122"}), ("female", {"00134", "00159"}),
+                    ("all", {"00032", "00096", "00122", "00134", "00159"})):
+        plan = cr.plan_raw(official["data"], gender=g, split="random", test_fraction=0.3)
+        assert set(plan.subjects) == want, g
+        assert plan.genders_source == "misc/subj_genders.pkl"
+    # 00096 is male only by the pkl: without it its gender is unknown and it is left out
+    data = _copy(official["data"], tmp_path)
+    os.remove(data / "misc" / "subj_genders.pkl")
+    plan = cr.plan_raw(str(data), gender="male", split="random", test_fraction=0.3)
+    assert set(plan.subjects) == {"00032", "00122"} and "official subject lists" in plan.genders_source
+    assert {"sequence": "00096/longlong_hips", "reason": "gender of subject 00096 unknown (not in misc/subj_genders.pkl)"} in plan.skipped
+    # a gender list that contradicts the official lists is not the release's
+    with open(data / "misc" / "subj_genders.pkl", "wb") as fh:
+        pickle.dump(dict(fx.OFFICIAL_GENDERS, **{"00032": "female"}), fh, protocol=2)
+    with pytest.raises(cr.CapeDataError, match="subject 00032 is female, but the official male protocol lists it"):
+        cr.plan_raw(str(data))
+    # restricted unpickling: plain strings only
+    with open(data / "misc" / "subj_genders.pkl", "wb") as fh:
+        pickle.dump({"00032": _Evil()}, fh, protocol=2)
+    with pytest.raises(cr.CapeDataError, match="a gender list holds only strings, not loading it"):
+        cr.plan_raw(str(data))
+    with open(data / "misc" / "subj_genders.pkl", "wb") as fh:
+        pickle.dump({b"00032": b"male", "00122": "Male "}, fh, protocol=2)  # bytes (py2 str), odd case
+    assert cr.load_subject_genders(str(data / "misc" / "subj_genders.pkl")) == {"00032": "male", "00122": "male"}
+
+
+def test_extra_outfit_folders_are_skipped(official, tmp_path, capsys):
+    """Outfits other than the four types are left out with a one-line count per prefix;
+    --outfit-map still maps them."""
+    rc = cr.main(["--data", official["data"], "--out", str(tmp_path / "o"), "--smpl-model", official["model"],
+                  "--gender", "all", "--split", "random", "--quiet"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    meta = json.loads((tmp_path / "o" / "meta.json").read_text())
+    assert meta["skipped_outfits"] == {"blazerlong": 1, "poloshort": 1, "shirtshort": 1}
+    assert not [n for n in meta["sequences"] if n.split("/")[1].split("_")[0] not in OUTFITS]
+    line = [ln for ln in out.splitlines() if "other outfits" in ln]
+    assert line == ["left out 3 sequence folders of other outfits (blazerlong 1, poloshort 1, shirtshort 1); "
+                    "--outfit-map NAME=OUTFIT maps them"]
+    meta = cr.convert(official["data"], str(tmp_path / "p"), smpl_model=official["model"], outfit_map="poloshort=shortshort")
+    assert "00032/poloshort_basketball" in meta["phases"]["train"]["sequences"]  # basketball: an official train motion
+    assert meta["skipped_outfits"] == {"shirtshort": 1}  # (blazerlong is female: not in the male conversion)
+    d = read_dataset(str(tmp_path / "p"), "train")
+    k = meta["phases"]["train"]["sequences"].index("00032/poloshort_basketball")
+    assert (d.clo_label[d.seq == k] == [0, 1, 0, 0]).all()
+
+
+def _truncate(path):
+    blob = open(path, "rb").read()
+    with open(path, "wb") as fh:
+        fh.write(blob[:len(blob) // 3])
+
+
+def test_corrupt_frames_are_skipped_and_counted(official, tmp_path, capsys):
+    """Unreadable frames (a truncated file; a NaN vertex, found only while reading) are skipped
+    and counted in meta.json; past --max-bad-frames the conversion fails and names one."""
+    data = _copy(official["data"], tmp_path)
+    truth = official["truth"]["seqs"]
+    trunc = truth["00032/longlong_ATUsquat"]["files"][3]
+    nan = truth["00159/shortshort_squats"]["files"][2]
+    _truncate(data / os.path.relpath(trunc, official["data"]))
+    f = data / os.path.relpath(nan, official["data"])
+    with np.load(f) as z:
+        d = dict(z)
+    d["v_cano"][5, 2] = np.nan
+    np.savez(f, **d)
+    opts = dict(smpl_model=official["model"], gender="all", split="random", test_fraction=0.0)
+    meta = cr.convert(str(data), str(tmp_path / "o"), max_bad_frames=0.05, **opts)
+    bad = meta["bad_frames"]
+    n = sum(len(t["files"]) - 4 for k, t in truth.items() if t["outfit"] is not None)  # 16 sequences × 3 frames
+    assert bad["count"] == 2 and bad["of_frames"] == n == 48 and bad["max_fraction"] == 0.05
+    assert {b["file"]: b["reason"].split(" (")[0] for b in bad["files"]} == {
+        os.path.relpath(trunc, official["data"]): "not a readable frame file",
+        os.path.relpath(nan, official["data"]): "v_cano contains NaN or infinity"}
+    tr = read_dataset(str(tmp_path / "o"), "train")
+    assert len(tr) == n - 2 and np.isfinite(tr.disp).all()
+    names = meta["phases"]["train"]["sequences"]
+    for name, lost in (("00032/longlong_ATUsquat", 3), ("00159/shortshort_squats", 2)):
+        k = names.index(name)
+        keep = [i for i in range(2, 5) if i != lost]
+        t = truth[name]
+        np.testing.assert_allclose(tr.disp[tr.seq == k], t["v_cano"][keep] - official["truth"]["minimal"][t["subject"]], atol=1e-6)
+        info = meta["phases"]["train"]["info"][k]
+        assert info["bad_frames_skipped"] == 1
+    # past the default 1 %: a clear one-line failure before anything is written (the truncated
+    # file is found by the check ahead of writing), the previous dataset left alone
+    before = (tmp_path / "o" / "meta.json").read_text()
+    rc, err = _cli(["--data", data, "--out", tmp_path / "o", "--smpl-model", official["model"], "--gender", "all",
+                    "--split", "random", "--test-fraction", "0"], capsys)
+    assert rc == 2 and "\n" not in err
+    assert "1 of 48 frames (2.08 %) are unreadable or corrupt, more than --max-bad-frames 0.01 (1 %) skips" in err
+    assert f"the first: {data / os.path.relpath(trunc, official['data'])}: not a readable frame file" in err
+    # the NaN alone (2.08 % too) is found only while writing; it fails the same way
+    np.savez(data / os.path.relpath(trunc, official["data"]), **dict(np.load(trunc)))
+    rc, err = _cli(["--data", data, "--out", tmp_path / "o", "--smpl-model", official["model"], "--gender", "all",
+                    "--split", "random", "--test-fraction", "0"], capsys)
+    assert rc == 2 and "1 of 48 frames" in err and f"{f}: v_cano contains NaN or infinity" in err
+    assert (tmp_path / "o" / "meta.json").read_text() == before
+    # within the threshold given as a percentage, from the command line
+    rc, _ = _cli(["--data", data, "--out", tmp_path / "o2", "--smpl-model", official["model"], "--gender", "all",
+                  "--split", "random", "--test-fraction", "0", "--max-bad-frames", "5%"], capsys)
+    assert rc == 0 and json.loads((tmp_path / "o2" / "meta.json").read_text())["bad_frames"]["count"] == 1
+
+
+def test_release_faces_fps_and_clothing_vertices(official, tmp_path):
+    """misc/smpl_tris.npy gives the faces, meta records 60 fps, a clothing-vertex index file is
+    recorded in the dataset."""
+    V = len(official["truth"]["verts"])
+    idx = np.array([5, 3, 3, 17, 100, V - 1])
+    np.save(tmp_path / "clothing_verts_idx.npy", idx)
+    out = str(tmp_path / "o")
+    meta = cr.convert(official["data"], out, smpl_model=official["model"], clothing_verts=str(tmp_path / "clothing_verts_idx.npy"))
+    body = Body.load(os.path.join(out, meta["body"]))
+    assert np.array_equal(body.faces, official["truth"]["smpl_tris"]) and meta["faces_source"].endswith("misc/smpl_tris.npy")
+    assert meta["topology_hash"] == topology_hash(official["truth"]["smpl_tris"])
+    assert meta["fps"] == 60.0
+    assert meta["clothing_vertices"]["count"] == 5
+    assert np.load(os.path.join(out, "clothing_vertices.npy")).tolist() == [3, 5, 17, 100, V - 1]
+    mask = cr.dataset_clothing_vertices(out)
+    assert mask.shape == (V,) and np.flatnonzero(mask).tolist() == [3, 5, 17, 100, V - 1]
+    # found in the release's misc/ as well; an index outside the mesh is refused
+    data = _copy(official["data"], tmp_path)
+    np.save(data / "misc" / "clothing_verts_idx.npy", np.arange(10))
+    meta = cr.convert(str(data), str(tmp_path / "o2"), smpl_model=official["model"])
+    assert meta["clothing_vertices"]["count"] == 10
+    np.save(data / "misc" / "clothing_verts_idx.npy", np.array([0, V]))
+    with pytest.raises(cr.CapeDataError, match="outside the"):
+        cr.convert(str(data), str(tmp_path / "o3"), smpl_model=official["model"])
+    meta = cr.convert(official["data"], out, smpl_model=official["model"])  # none recorded: none left behind
+    assert meta["clothing_vertices"] is None and cr.dataset_clothing_vertices(out) is None
+    assert not os.path.exists(os.path.join(out, "clothing_vertices.npy"))
+
+
+def test_official_packed_layout(official, tmp_path):
+    """Packed files in the official per-phase folders and flat give the same dataset; the
+    sequences come from stats.txt."""
+    V = len(official["truth"]["verts"])
+    ds = tmp_path / "datasets" / "dataset_male_4clotypes"
+    broken = {"train": ["/x/sequences/00122/longlong_hips/longlong_hips.000004.npz"]}
+    truth = fx.write_official_packed(str(ds), V, broken=broken)
+    assert (ds / "train" / "train_disp.npy").is_file() and not (ds / "train_disp.npy").exists()
+    assert cr.detect_layout(str(ds)) == "packed"
+    meta = cr.convert(str(ds), str(tmp_path / "o"), smpl_model=official["model"], faces=official["data"] + "/misc/smpl_tris.npy")
+    assert meta["cape_layout"] == "packed" and meta["phase_folders"] == {"train": "train", "test": "test"}
+    assert meta["sequence_ids"] == {"train": "stats.txt", "test": "stats.txt"}
+    assert meta["notes"]["train"]["broken_frames_when_packed"] == broken["train"]
+    for phase in ("train", "test"):
+        d = read_dataset(str(tmp_path / "o"), phase)
+        t = truth[phase]
+        assert meta["phases"][phase]["sequences"] == t["names"]
+        got = [tuple(np.flatnonzero(d.seq == k)[[0, -1]] + [0, 1]) for k in range(len(t["names"]))]
+        assert got == [tuple(b) for b in t["bounds"]]
+        np.testing.assert_allclose(d.disp, t["disp"], atol=1e-7)
+        np.testing.assert_allclose(d.pose, t["pose"], atol=1e-6)
+        np.testing.assert_array_equal(d.clo_label, t["clo_label"])
+    flat = tmp_path / "flat"
+    fx.write_official_packed(str(flat), V, flat=True, broken=broken)
+    meta2 = cr.convert(str(flat), str(tmp_path / "o2"), smpl_model=official["model"], faces=official["data"] + "/misc/smpl_tris.npy")
+    assert meta2["phase_folders"] == {"train": ".", "test": "."} and meta2["sequences"] == meta["sequences"]
+    for name in sorted(os.listdir(tmp_path / "o")):
+        if name.endswith(".npy") or name == "body.npz":
+            assert (tmp_path / "o" / name).read_bytes() == (tmp_path / "o2" / name).read_bytes(), name
+    # a stats.txt that does not fit the files is ignored (pseudo-sequences), with a note
+    lines = (ds / "stats.txt").read_text().replace("1 - 12: 00032 ATUsquat", "1 - 11: 00032 ATUsquat")
+    (ds / "stats.txt").write_text(lines)
+    meta3 = cr.convert(str(ds), str(tmp_path / "o3"), smpl_model=official["model"], faces=official["data"] + "/misc/smpl_tris.npy")
+    assert meta3["sequence_ids"]["train"] == "pseudo" and "do not follow" in meta3["notes"]["train"]["stats_txt_ignored"]
+    with pytest.raises(cr.CapeDataError, match="no CAPE data"):
+        cr.detect_layout(str(tmp_path / "datasets"))
