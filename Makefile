@@ -22,7 +22,7 @@ THREADS ?= 0
 SMPL_MODEL ?=
 FACES ?=
 
-.PHONY: venv test demo body bundle-untrained extension data simdata farm-simdata train train-baseline eval bundle bench clean
+.PHONY: venv test demo body bundle-untrained extension data simdata farm-simdata farm-bake train train-baseline eval bundle bench clean
 
 $(STAMP): requirements.txt
 	@test -x $(PY) || $(PY_SYS) -m venv $(VENV)
@@ -69,6 +69,16 @@ CHUNKS ?= 8
 farm-simdata: $(STAMP)
 	$(VENV)/bin/openjd run farm/simdata.yaml -p ProjectDir=$(CURDIR) -p OutDir=$(CURDIR)/data/simulated \
 	  -p Python=$(CURDIR)/$(PY) -p Chunks=$(CHUNKS) --step Pack --run-dependencies
+
+# Bake a shot list (JSON or CSV, docs/farm.md) through farm/bake_shots.yaml, locally: one openjd
+# session per shot (openjd run ends a session at its first failing task; a farm runs the others,
+# and so does this); a rerun skips the shots whose outputs are up to date. FORCE=yes bakes all.
+SHOTS ?=
+FORCE ?= no
+farm-bake: $(STAMP)
+	@test -n "$(SHOTS)" || { echo "farm-bake: give the shot list, e.g. make farm-bake SHOTS=shots.json"; exit 2; }
+	$(PY) scripts/farm_shot.py local $(SHOTS) -- $(VENV)/bin/openjd run farm/bake_shots.yaml -p ProjectDir=$(CURDIR) \
+	  -p Python=$(CURDIR)/$(PY) -p Force=$(FORCE)
 
 # Train CAPE with the config's schedule; resumes a stopped run. HOURS=3 stops cleanly after 3 h.
 train: $(STAMP)
