@@ -26,11 +26,21 @@ def _report_error(op, exc) -> set:
 class _Runs:
     """Mixin: ``execute`` calls ``run(context)``, which returns the report (a string, or
     (level, text), or None), and turns the add-on's user errors into one error report; the
-    operators themselves only gather settings, call the core and say what happened."""
+    operators themselves only gather settings, call the core and say what happened. The
+    operator's ``bl_idname`` comes from its class name (``CAPE_OT_fit`` is ``cape.fit``, the
+    name Blender gives that class anyway); ``bl_options`` default to register and undo."""
+
+    bl_options = {"REGISTER", "UNDO"}
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        prefix, sep, name = cls.__name__.partition("_OT_")
+        if sep and name:
+            cls.bl_idname = f"{prefix.lower()}.{name}"
 
     def execute(self, context):
         try:
-            said = self.run(context)
+            said = self.run(context, *self._targets(context))
         except dress.USER_ERRORS as exc:
             return _report_error(self, exc)
         if said:
@@ -38,20 +48,27 @@ class _Runs:
             self.report({level}, text)
         return {"FINISHED"}
 
+    def _targets(self, context) -> tuple:
+        return ()
 
-class _OnMesh:
-    """Mixin: available for a mesh object in Object Mode."""
+
+class _OnMesh(_Runs):
+    """Mixin: available for the active mesh object, in Object Mode unless ``any_mode``;
+    ``run(context, obj)`` gets that object."""
+
+    any_mode = False
 
     @classmethod
     def poll(cls, context):
-        return _mesh(context) is not None and context.mode == "OBJECT"
+        return _mesh(context) is not None and (cls.any_mode or context.mode == "OBJECT")
+
+    def _targets(self, context) -> tuple:
+        return (_mesh(context),)
 
 
 class CAPE_OT_add_body(_Runs, bpy.types.Operator):
     """Add the model bundle's body: a T-pose armature and the skinned mesh, ready to pose"""
-    bl_idname = "cape.add_body"
     bl_label = "Add Body"
-    bl_options = {"REGISTER", "UNDO"}
 
     bundle_path: StringProperty(name="Bundle", default="", subtype="DIR_PATH",
                                 description="Bundle whose body to add (default: the preferences' bundle)")
@@ -69,28 +86,21 @@ class CAPE_OT_add_body(_Runs, bpy.types.Operator):
         return f"Added {obj.name} rigged to {arm.name} ({bundle.name})"
 
 
-class CAPE_OT_detect_bones(_Runs, bpy.types.Operator):
+class CAPE_OT_detect_bones(_OnMesh, bpy.types.Operator):
     """Fill the bone map from the armature's bone names (SMPL-style names)"""
-    bl_idname = "cape.detect_bones"
     bl_label = "Detect Bones"
-    bl_options = {"REGISTER", "UNDO"}
+    any_mode = True
 
-    @classmethod
-    def poll(cls, context):
-        return _mesh(context) is not None
-
-    def run(self, context):
-        missing = dress.detect_bone_map(_mesh(context), overwrite=True)
+    def run(self, context, obj):
+        missing = dress.detect_bone_map(obj, overwrite=True)
         if missing:
             return "WARNING", f"No bone found for {', '.join(missing)}: pick them in the bone map"
         return "All joints mapped"
 
 
-class CAPE_OT_dress(_Runs, _OnMesh, bpy.types.Operator):
+class CAPE_OT_dress(_OnMesh, bpy.types.Operator):
     """Dress the mesh: a preview shape key for the current pose, updated live on frame changes"""
-    bl_idname = "cape.dress"
     bl_label = "Dress"
-    bl_options = {"REGISTER", "UNDO"}
 
     fit: BoolProperty(name="Fit First", default=False,
                       description="If the mesh has another topology than the bundle's body and no fit yet, fit it first")
@@ -112,8 +122,7 @@ class CAPE_OT_dress(_Runs, _OnMesh, bpy.types.Operator):
                         "(stored on the mesh), then dresses through that correspondence.", confirm_text="Fit and Dress")
         return self.execute(context)
 
-    def run(self, context):
-        obj = _mesh(context)
+    def run(self, context, obj):
         d = dress.dress(obj, allow_fit=self.fit)
         note = "" if d.bundle.trained else " (placeholder bundle: untrained network)"
         if d.fit is not None:
@@ -121,16 +130,13 @@ class CAPE_OT_dress(_Runs, _OnMesh, bpy.types.Operator):
         return f"Dressed {obj.name} with {d.bundle.name}{note}"
 
 
-class CAPE_OT_fit(_Runs, _OnMesh, bpy.types.Operator):
+class CAPE_OT_fit(_OnMesh, bpy.types.Operator):
     """Fit the bundle's body to this mesh (another topology) in its rest pose, once; dressing then goes through it"""
-    bl_idname = "cape.fit"
     bl_label = "Fit to Mesh"
-    bl_options = {"REGISTER", "UNDO"}
 
-    def run(self, context):
+    def run(self, context, obj):
         from . import fitting
 
-        obj = _mesh(context)
         bundle = state.bundle_for(obj)
         if fitting.same_topology(obj, bundle):
             raise dress.DressError(f"{obj.name} already has the bundle body's topology: no fit needed")
@@ -149,9 +155,7 @@ class CAPE_OT_fit(_Runs, _OnMesh, bpy.types.Operator):
 
 class CAPE_OT_import_pose(_Runs, bpy.types.Operator):
     """Key an SMPL-style pose sequence (.npz: poses, trans, mocap_framerate, as AMASS stores them) on the armature"""
-    bl_idname = "cape.import_pose"
     bl_label = "Import Pose File"
-    bl_options = {"REGISTER", "UNDO"}
 
     filepath: StringProperty(subtype="FILE_PATH", default="")
     filter_glob: StringProperty(default="*.npz", options={"HIDDEN"})
@@ -193,30 +197,22 @@ class CAPE_OT_import_pose(_Runs, bpy.types.Operator):
                 f"({len(mapping)} SMPL joints mapped, resampled to {fps:g} fps)")
 
 
-class CAPE_OT_resample(_Runs, bpy.types.Operator):
+class CAPE_OT_resample(_OnMesh, bpy.types.Operator):
     """New style: pick a new seed and draw z ~ N(0, I) from it"""
-    bl_idname = "cape.resample"
     bl_label = "Resample"
-    bl_options = {"REGISTER", "UNDO"}
+    any_mode = True
 
     seed: IntProperty(name="Seed", default=-1, min=-1, description="Seed to use (-1: a new random one)")
 
-    @classmethod
-    def poll(cls, context):
-        return _mesh(context) is not None
-
-    def run(self, context):
-        obj = _mesh(context)
+    def run(self, context, obj):
         seed = self.seed if self.seed >= 0 else random.SystemRandom().randrange(0, 2**31 - 1)
         obj.cape.seed = seed  # its update draws z and refreshes the preview once
         return ("WARNING", obj.cape.status) if obj.cape.status else None
 
 
-class CAPE_OT_bake(_Runs, _OnMesh, bpy.types.Operator):
+class CAPE_OT_bake(_OnMesh, bpy.types.Operator):
     """Bake the frame range to one shape key per frame (Esc cancels and changes nothing)"""
-    bl_idname = "cape.bake"
     bl_label = "Bake"
-    bl_options = {"REGISTER", "UNDO"}
 
     frame_start: IntProperty(name="Start", default=UNSET)
     frame_end: IntProperty(name="End", default=UNSET)
@@ -230,12 +226,11 @@ class CAPE_OT_bake(_Runs, _OnMesh, bpy.types.Operator):
         b = self.frame_end if self.frame_end != UNSET else s.bake_end
         return a, b
 
-    def _start(self, context):
-        obj = _mesh(context)
+    def _start(self, context, obj):
         self._job = dress.BakeJob(context, obj, *self._range(obj))
 
-    def run(self, context):
-        self._start(context)
+    def run(self, context, obj):
+        self._start(context, obj)
         job = self._job
         wm = context.window_manager
         wm.progress_begin(0, 100)
@@ -261,7 +256,7 @@ class CAPE_OT_bake(_Runs, _OnMesh, bpy.types.Operator):
 
     def invoke(self, context, event):
         try:
-            self._start(context)
+            self._start(context, _mesh(context))
         except dress.USER_ERRORS as exc:
             return _report_error(self, exc)
         wm = context.window_manager
@@ -303,48 +298,37 @@ class CAPE_OT_bake(_Runs, _OnMesh, bpy.types.Operator):
             context.area.header_text_set(None)
 
 
-class CAPE_OT_encode(_Runs, bpy.types.Operator):
+class CAPE_OT_encode(_OnMesh, bpy.types.Operator):
     """Set z and strength from a clothed mesh of the same topology in the rest pose (encoder)"""
-    bl_idname = "cape.encode"
     bl_label = "Encode"
-    bl_options = {"REGISTER", "UNDO"}
+    any_mode = True
 
     source: StringProperty(name="Source", default="", description="Source object name (default: the panel's choice)")
 
-    @classmethod
-    def poll(cls, context):
-        return _mesh(context) is not None
-
-    def run(self, context):
-        obj = _mesh(context)
+    def run(self, context, obj):
         src = bpy.data.objects.get(self.source) if self.source else obj.cape.encode_source
         z, strength = dress.encode_from(obj, src)
         return f"Encoded {src.name}: strength {strength:.2f}"
 
 
-class CAPE_OT_clear(_Runs, _OnMesh, bpy.types.Operator):
+class CAPE_OT_clear(_OnMesh, bpy.types.Operator):
     """Remove every shape key and keyframe the extension made; the mesh is as before dressing"""
-    bl_idname = "cape.clear"
     bl_label = "Clear"
-    bl_options = {"REGISTER", "UNDO"}
 
-    def run(self, context):
-        obj = _mesh(context)
+    def run(self, context, obj):
         n = len(scene.our_keys(obj))
         dress.clear(obj)
         return f"Removed {n} CAPE shape keys from {obj.name}"
 
 
-class CAPE_OT_export_alembic(_Runs, _OnMesh, bpy.types.Operator):
+class CAPE_OT_export_alembic(_OnMesh, bpy.types.Operator):
     """Export the dressed object over its baked range to Alembic"""
-    bl_idname = "cape.export_alembic"
     bl_label = "Export Alembic"
     bl_options = {"REGISTER"}
 
     filepath: StringProperty(name="File", subtype="FILE_PATH", default="", description="Default: the panel's path")
 
-    def run(self, context):
-        obj = _mesh(context)
+    def run(self, context, obj):
         path = self.filepath or obj.cape.alembic_path
         a, b = dress.export_alembic(context, obj, path)
         return f"Wrote {dress.alembic_target(path)} (frames {a}–{b})"

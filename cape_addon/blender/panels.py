@@ -26,7 +26,6 @@ class _Sub(_Base):
 
 
 class CAPE_PT_main(_Base, bpy.types.Panel):
-    bl_idname = "CAPE_PT_main"
     bl_label = "CAPE Clothing"
 
     def draw(self, context):
@@ -48,7 +47,6 @@ class CAPE_PT_main(_Base, bpy.types.Panel):
 
 
 class CAPE_PT_model(_Sub, bpy.types.Panel):
-    bl_idname = "CAPE_PT_model"
     bl_label = "Model"
 
     def draw(self, context):
@@ -77,7 +75,6 @@ class CAPE_PT_model(_Sub, bpy.types.Panel):
 
 
 class CAPE_PT_bone_map(_Base, bpy.types.Panel):
-    bl_idname = "CAPE_PT_bone_map"
     bl_label = "Bone Map"
     bl_parent_id = "CAPE_PT_model"
     bl_options = {"DEFAULT_CLOSED"}
@@ -103,7 +100,6 @@ class CAPE_PT_bone_map(_Base, bpy.types.Panel):
 
 
 class CAPE_PT_clothing(_Sub, bpy.types.Panel):
-    bl_idname = "CAPE_PT_clothing"
     bl_label = "Clothing"
 
     def draw(self, context):
@@ -121,7 +117,6 @@ class CAPE_PT_clothing(_Sub, bpy.types.Panel):
 
 
 class CAPE_PT_advanced(_Base, bpy.types.Panel):
-    bl_idname = "CAPE_PT_advanced"
     bl_label = "Advanced"
     bl_parent_id = "CAPE_PT_clothing"
     bl_options = {"DEFAULT_CLOSED"}
@@ -136,7 +131,6 @@ class CAPE_PT_advanced(_Base, bpy.types.Panel):
 
 
 class CAPE_PT_bake(_Sub, bpy.types.Panel):
-    bl_idname = "CAPE_PT_bake"
     bl_label = "Bake"
 
     def draw(self, context):
@@ -160,19 +154,16 @@ class CAPE_PT_bake(_Sub, bpy.types.Panel):
 
 
 class CAPE_PT_encode(_Sub, bpy.types.Panel):
-    bl_idname = "CAPE_PT_encode"
     bl_label = "Encode"
     bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):
-        s = _target(context).cape
         col = self.layout.column()
-        col.prop(s, "encode_source")
+        col.prop(_target(context).cape, "encode_source")
         col.operator("cape.encode", icon="IMPORT")
 
 
 class CAPE_PT_clear(_Sub, bpy.types.Panel):
-    bl_idname = "CAPE_PT_clear"
     bl_label = "Clear"
     bl_options = {"HIDE_HEADER"}
 
