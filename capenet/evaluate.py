@@ -37,7 +37,7 @@ from cape_addon.core.bundle import load_bundle, write_manifest
 from cape_addon.core.geometry import vertex_normals
 from cape_addon.core.runtime import Decoder, encode, sample_z
 
-from .data.layout import coverage, read_dataset
+from .data.layout import coverage, read_dataset, recorded_clothing
 from .pictures import garment_colours, posed, render_coloured
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -54,9 +54,14 @@ CLOTHED_MM = 2.0
 ADHERENCE_SEEDS = 100
 
 
-def clothing_vertices(*phases) -> np.ndarray:
-    """(V,) bool: every vertex some garment of the given packed phases covers."""
-    return np.any([coverage(p.disp, np.asarray(p.clo_label).argmax(1), p.clo_label.shape[1]).any(0) for p in phases], axis=0)
+def clothing_vertices(*phases, data_dir: str | None = None) -> tuple[np.ndarray, str]:
+    """(V,) bool clothing vertices and where they come from: the set the dataset names (e.g. the
+    official CAPE file, :func:`capenet.data.layout.recorded_clothing`), else every vertex some
+    garment of the given packed phases covers."""
+    named = recorded_clothing(data_dir, phases[0].disp.shape[1]) if data_dir else None
+    if named is not None:
+        return named, "dataset"
+    return np.any([coverage(p.disp, np.asarray(p.clo_label).argmax(1), p.clo_label.shape[1]).any(0) for p in phases], axis=0), "coverage"
 
 
 def adherence_regions(train, outfits) -> dict[str, np.ndarray]:
@@ -160,7 +165,7 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
               "splits": splits_of(data_dir)}
     # where the error sits: the clothing vertices (some garment of the data covers them: the
     # headline), vertices some test garment covers vs bare skin (zero displacement)
-    clothing = clothing_vertices(train, test)
+    clothing, report["clothing_source"] = clothing_vertices(train, test, data_dir=data_dir)
     covered = np.zeros(bundle.vertex_count, bool)
     for s in range(0, N, 256):
         covered |= np.abs(np.asarray(test.disp[s:min(N, s + 256)])).max(axis=(0, 2)) > 1e-4
@@ -417,8 +422,10 @@ def write_doc(report: dict, doc_path: str, pictures: list[tuple[str, str]], pose
     split_txt = ", ".join(f"{ph} {v['frames']:,} frames / {v['sequences']} sequences" for ph, v in sp.items())
     lines = [BEGIN, "", f"`make eval` on `{report['data']}` ({split_txt or str(report['test_frames']) + ' test frames'}), "
              f"bundle `{report['bundle']}`; only the test split is evaluated. Per-vertex Euclidean error in millimetres.", "",
-             f"**Clothing vertices** ({report.get('clothing_vertices', 0):,}: every vertex some garment of the data covers, the "
-             "analogue of the official code's 3,627 SMPL vertices) are the headline; all vertices (bare skin included, where "
+             f"**Clothing vertices** ({report.get('clothing_vertices', 0):,}: "
+             + ("the set the dataset names, as the official code measures" if report.get("clothing_source") == "dataset" else
+                "every vertex some garment of the data covers, the analogue of the official code's 3,627 SMPL vertices")
+             + ") are the headline; all vertices (bare skin included, where "
              "every method is near zero) and the split between the vertices the test garments cover and the bare ones come second.", "",
              "| method | clothing vertices | all vertices (mean ± sd) | median | covered | bare |", "|---|---|---|---|---|---|"]
     row = lambda name, x: (f"| {name} | **{num(x.get('ae_clothing_mm'))}** | {x['ae_mean_mm']:.2f} ± {x['ae_sd_mm']:.2f} | "  # noqa: E731

@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from cape_addon.core.body import SMPL_JOINT_NAMES, SMPL_PARENTS, Body, topology_hash
 from capenet.data import cape_reader as cr
-from capenet.data.layout import OUTFITS, Sequence, read_dataset, write_dataset
+from capenet.data.layout import OUTFITS, Sequence, read_dataset, recorded_clothing, write_dataset
 from tests import fixtures_cape as fx
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -610,8 +610,16 @@ def test_release_faces_fps_and_clothing_vertices(official, tmp_path):
     assert meta["fps"] == 60.0
     assert meta["clothing_vertices"]["count"] == 5
     assert np.load(os.path.join(out, "clothing_vertices.npy")).tolist() == [3, 5, 17, 100, V - 1]
-    mask = cr.dataset_clothing_vertices(out)
+    mask = recorded_clothing(out, V)
     assert mask.shape == (V,) and np.flatnonzero(mask).tolist() == [3, 5, 17, 100, V - 1]
+    # evaluation measures on that set (else on every vertex the garments cover)
+    from capenet.evaluate import clothing_vertices
+
+    train = read_dataset(out, "train")
+    named, source = clothing_vertices(train, data_dir=out)
+    assert source == "dataset" and np.array_equal(named, mask)
+    derived, source = clothing_vertices(train)
+    assert source == "coverage" and derived.sum() > 5
     # found in the release's misc/ as well; an index outside the mesh is refused
     data = _copy(official["data"], tmp_path)
     np.save(data / "misc" / "clothing_verts_idx.npy", np.arange(10))
@@ -621,7 +629,7 @@ def test_release_faces_fps_and_clothing_vertices(official, tmp_path):
     with pytest.raises(cr.CapeDataError, match="outside the"):
         cr.convert(str(data), str(tmp_path / "o3"), smpl_model=official["model"])
     meta = cr.convert(official["data"], out, smpl_model=official["model"])  # none recorded: none left behind
-    assert meta["clothing_vertices"] is None and cr.dataset_clothing_vertices(out) is None
+    assert meta["clothing_vertices"] is None and recorded_clothing(out, V) is None
     assert not os.path.exists(os.path.join(out, "clothing_vertices.npy"))
 
 

@@ -88,7 +88,7 @@ conditioning joints (differences at the other joints, e.g. a zeroed root, are on
 Clothing vertices: the official test error is measured on a fixed set of SMPL vertices (its
 ``data/clothing_verts_idx.npy``, in the user's copy of the official code). Given with
 ``clothing_verts`` (or found at ``<data>/misc/clothing_verts_idx.npy``), it is stored as
-``clothing_vertices.npy`` with ``meta.json["clothing_vertices"]``; :func:`dataset_clothing_vertices`
+``clothing_vertices.npy`` with ``meta.json["clothing_vertices"]``; :func:`capenet.data.layout.recorded_clothing`
 reads it back for evaluation.
 
 The body asset
@@ -144,7 +144,7 @@ __all__ = [
     "detect_layout", "scan_raw", "plan_raw", "split_sequences", "official_phase", "official_gender",
     "load_subject_genders", "outfit_of", "parse_outfit_map", "load_minimal_bodies", "read_frame", "probe_frame",
     "read_mesh", "load_faces", "load_smpl_model", "build_body", "pseudo_sequence_ids", "rodrigues_flat",
-    "read_stats_txt", "load_clothing_vertices", "dataset_clothing_vertices", "main",
+    "read_stats_txt", "load_clothing_vertices", "main",
 ]
 
 #: CAPE's capture rate. The official packing (qianlim/CAPE lib/prep_data.py) says "CAPE data are
@@ -1315,25 +1315,6 @@ def load_clothing_vertices(path: str, n_vertices: int) -> np.ndarray:
     return idx.astype(np.int32)
 
 
-def dataset_clothing_vertices(folder: str, n_vertices: int | None = None) -> np.ndarray | None:
-    """(V,) bool: the clothing vertices the dataset records (``meta.json["clothing_vertices"]``,
-    written from the user's index file), or None when it records none (then evaluation derives
-    them from the data)."""
-    mp = os.path.join(folder, "meta.json")
-    if not os.path.isfile(mp):
-        return None
-    with open(mp) as fh:
-        meta = json.load(fh)
-    rec = meta.get("clothing_vertices")
-    if not rec:
-        return None
-    V = int(n_vertices if n_vertices is not None else meta["vertex_count"])
-    idx = np.load(os.path.join(folder, rec["file"]), allow_pickle=False)
-    mask = np.zeros(V, bool)
-    mask[idx] = True
-    return mask
-
-
 def _clothing_source(clothing_verts, data: str):
     if clothing_verts:
         return os.path.abspath(os.fspath(clothing_verts))
@@ -1754,7 +1735,7 @@ def convert(data: str, out: str, *, layout: str = "auto", faces=None, smpl_model
         template: ``"mean-minimal"`` (raw default), ``"smpl"`` (packed default) or a mesh/array path.
         clothing_verts: the official code's clothing-vertex index file (``clothing_verts_idx.npy``,
             default ``<data>/misc/clothing_verts_idx.npy`` when there), recorded as the dataset's
-            clothing vertices (see :func:`dataset_clothing_vertices`).
+            clothing vertices (see :func:`capenet.data.layout.recorded_clothing`).
         pose_jump, check_rot: packed only, see :func:`pseudo_sequence_ids` and the module doc.
         reuse: return the existing ``out/meta.json`` when inputs and options are unchanged.
         log: called with progress lines.

@@ -17,6 +17,9 @@ holds out the last training frames where a dataset has none, see ``capenet.train
 
 and ``meta.json``: ``{"source", "vertex_count", "topology_hash", "outfits", "fps", "phases":
 {phase: {"frames", "sequences": [names]}}, "body": <body asset file name or null>, ...}``.
+A dataset may name its clothing vertices (the vertices its error is measured on, e.g. the
+official CAPE set): ``meta.json["clothing_vertices"] = {"file": <(K,) int .npy>, ...}``
+(:func:`recorded_clothing`); otherwise they are every vertex some garment covers (:func:`coverage`).
 The body's rest mesh (template) the displacements are relative to is ``body.npz`` in the folder
 (a :class:`cape_addon.core.body.Body` asset) when the source has one body, so that training and
 evaluation need nothing else.
@@ -185,3 +188,19 @@ def coverage(disp, labels: np.ndarray, n_outfits: int = len(OUTFITS), threshold:
             counts[k] += moved[lab == k].sum(0)
     frames = np.bincount(labels, minlength=n_outfits)[:, None]
     return counts > frequency * np.maximum(frames, 1) if frequency > 0 else counts > 0
+
+
+def recorded_clothing(folder: str, n_vertices: int) -> np.ndarray | None:
+    """(V,) bool: the clothing vertices the dataset names (``meta.json["clothing_vertices"]``,
+    e.g. written by the CAPE reader from the user's official index file), or None when it names
+    none (then they are derived from the data with :func:`coverage`)."""
+    mp = os.path.join(folder, "meta.json")
+    if not os.path.isfile(mp):
+        return None
+    with open(mp) as fh:
+        rec = json.load(fh).get("clothing_vertices")
+    if not rec:
+        return None
+    mask = np.zeros(int(n_vertices), bool)
+    mask[np.load(os.path.join(folder, rec["file"]), allow_pickle=False)] = True
+    return mask
