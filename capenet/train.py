@@ -1,7 +1,14 @@
 """Train CAPE (``make train``): the VAE-GAN of the paper with the schedule of a config file.
 
     python -m capenet.train --config configs/default.toml --data data/synthetic --run runs/default
-    torchrun --nproc_per_node 4 -m capenet.train ...       (multi-GPU, DistributedDataParallel)
+    torchrun --standalone --nproc_per_node 4 -m capenet.train --config ... --data ... --run-dir runs/default
+                                     (several processes, DistributedDataParallel: NCCL on GPUs, gloo on the CPU)
+
+Under torchrun the run folder is given as ``--run-dir`` (torchrun's own parser takes ``--run`` for an
+abbreviation of its ``--run-path`` and refuses it). ``optim.batch_size`` is the global batch of one
+optimiser step: N processes take batch_size / N frames each (contiguous parts of the same sorted
+batch, with the same random draws), so N processes train the same network as one (to float rounding).
+Validation, checkpoints and ``metrics.jsonl`` are rank 0's; every rank resumes from ``last.pt``.
 
 Checkpoints (``last.pt`` every epoch and every ``--ckpt-every`` steps, ``best.pt`` by validation
 error) let a run resume where it stopped (``--resume``, or ``--max-hours`` to stop cleanly).
@@ -27,7 +34,7 @@ from cape_addon.core.body import Body, pose_features
 
 from .checkpoint import load_state, save_checkpoint
 from .config import Config, load_config
-from .data.layout import coverage, read_dataset
+from .data.layout import coverage, read_dataset, recorded_clothing
 from .losses import mesh_edges
 from .training import train_step
 from .nn.model import CAPE, MeshAutoencoder
@@ -67,17 +74,29 @@ class Split:
     def __len__(self):
         return len(self.pose)
 
-    def batch(self, idx, device, other=None):
+    def batch(self, idx, device, other=None, share=(0, 1)):
         """Frames ``idx`` (sorted) as (disp, pose, outfit); with ``other`` = (p, rng), a fourth
         tensor: for each frame, with probability p another random frame of its sequence
-        (:meth:`same_sequence`), else the frame itself: what the encoder sees."""
+        (:meth:`same_sequence`), else the frame itself: what the encoder sees.
+
+        ``share`` = (rank, world): only this process's part of the batch, the rank-th of
+        ``world`` equal contiguous parts of the sorted frames; the random choices are drawn for
+        the whole batch first, so the parts together are what one process draws."""
         idx = np.sort(np.asarray(idx))
+        if other is not None:
+            p, rng = other
+            enc = np.where(rng.random(len(idx)) < p, self.same_sequence(idx, rng), idx)
+        rank, world = share
+        if world > 1:
+            if len(idx) % world:
+                raise ValueError(f"a batch of {len(idx)} frames does not split into {world} equal parts")
+            part = slice(rank * len(idx) // world, (rank + 1) * len(idx) // world)
+            idx = idx[part]
+            enc = enc[part] if other is not None else None
         out = (torch.from_numpy(np.ascontiguousarray(self.disp[idx], dtype=np.float32)).to(device),
                torch.from_numpy(self.pose[idx]).to(device), torch.from_numpy(self.outfit[idx]).to(device))
         if other is None:
             return out
-        p, rng = other
-        enc = np.where(rng.random(len(idx)) < p, self.same_sequence(idx, rng), idx)
         x_enc = np.asarray(self.disp[np.sort(enc)], dtype=np.float32)[np.argsort(np.argsort(enc))]
         return out + (torch.from_numpy(np.ascontiguousarray(x_enc)).to(device),)
 
@@ -138,27 +157,61 @@ def dataset_body(folder: str) -> Body:
 
 
 # ---------------------------------------------------------------- distributed
-def dist_setup():
+def train_device(device_arg: str = "") -> torch.device:
+    """``--device``, else this process's GPU (``cuda:LOCAL_RANK`` under torchrun) or the CPU."""
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if not device_arg:
+        return torch.device(f"cuda:{local}" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(device_arg)
+    if dev.type == "cuda" and dev.index is None and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        dev = torch.device(f"cuda:{local}")
+    return dev
+
+
+def dist_setup(device: torch.device) -> tuple[int, int]:
+    """(rank, world size): under torchrun (WORLD_SIZE > 1) joins the process group, NCCL where
+    this process trains on a GPU, gloo on the CPU; (0, 1) otherwise."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1 and not dist.is_initialized():
-        backend = "nccl" if torch.cuda.is_available() else "gloo"
-        dist.init_process_group(backend)
+        if device.type == "cuda":
+            torch.cuda.set_device(device)
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     rank = dist.get_rank() if dist.is_initialized() else 0
-    local = int(os.environ.get("LOCAL_RANK", "0"))
-    return rank, world, local
+    return rank, world
 
 
 class _Gen(torch.nn.Module):
-    """Encoder + decoder as one module (what DistributedDataParallel wraps for the G step)."""
+    """Encoder + decoder as one module (what DistributedDataParallel wraps for the G step).
 
-    def __init__(self, cape):
+    With ``world`` > 1 processes each holding the ``rank``-th part of the global batch, the
+    reparameterisation noise is drawn for the whole global batch (every rank's generator is
+    seeded alike) and this rank's rows kept: the same noise per example as one process draws."""
+
+    def __init__(self, cape, rank: int = 0, world: int = 1):
         super().__init__()
         self.encoder, self.decoder = cape.encoder, cape.decoder
+        self.rank, self.world = rank, world
 
     def forward(self, x, pose, outfit):
         mu, logvar = self.encoder(x)
-        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
+        if self.world == 1:
+            eps = torch.randn_like(mu)
+        else:
+            b = mu.shape[0]
+            eps = torch.randn((self.world * b,) + tuple(mu.shape[1:]), dtype=mu.dtype, device=mu.device)
+            eps = eps[self.rank * b:(self.rank + 1) * b]
+        z = mu + eps * torch.exp(0.5 * logvar)
         return self.decoder(z, pose, outfit), mu, logvar
+
+
+def _over_ranks(r, parts: dict, flag: bool) -> tuple[dict, bool]:
+    """The step's logged losses averaged over the ranks (the global batch's: each rank's are
+    means over equal parts) and whether ``flag`` is set on any rank (one all-reduce)."""
+    keys = list(parts)
+    t = torch.tensor([parts[k] for k in keys] + [float(flag)], dtype=torch.float64, device=r.device)
+    dist.all_reduce(t)
+    vals = t.tolist()
+    return {k: v / r.world for k, v in zip(keys, vals)}, vals[-1] > 0
 
 
 # ---------------------------------------------------------------- helpers
@@ -228,9 +281,10 @@ def validate(model, split: Split, device, clothing: np.ndarray | None = None, n_
     ``best.pt``)."""
     model.eval()
     idx = np.linspace(0, len(split) - 1, min(n_max, len(split))).astype(int)
+    dtype = next(model.parameters()).dtype
     errs = []
     for s in range(0, len(idx), batch):
-        x, pose, outfit = split.batch(idx[s:s + batch], device)
+        x, pose, outfit = (t.to(dtype) for t in split.batch(idx[s:s + batch], device))
         mu, _ = model.encoder(x)
         rec = model.decoder(mu, pose, outfit)
         errs.append((rec - x).norm(dim=-1).cpu().numpy())
@@ -266,11 +320,15 @@ class Run:
 
     def __init__(self, args):
         self.args = args
-        self.rank, self.world, local = dist_setup()
+        self.device = train_device(args.device)
+        self.rank, self.world = dist_setup(self.device)
         self.cfg = cfg = load_config(args.config)
         if args.epochs:
             cfg.optim.epochs = args.epochs
-        self.device = torch.device(args.device or (f"cuda:{local}" if torch.cuda.is_available() else "cpu"))
+        if cfg.optim.batch_size % self.world:
+            raise SystemExit(f"optim.batch_size {cfg.optim.batch_size} (the global batch) does not split evenly "
+                             f"over {self.world} processes")
+        self.batch = cfg.optim.batch_size // self.world  # this process's part of each batch
         self.state = {"epoch": 0, "step": 0, "global_step": 0, "best": math.inf, "train_seconds": 0.0, "stale": 0}
         self.t_start = time.time()
         self.last_path = os.path.join(args.run, "last.pt")
@@ -283,7 +341,7 @@ def setup(args) -> Run:
     cfg, o = r.cfg, r.cfg.optim
     if r.device.type == "cpu" and args.threads:
         torch.set_num_threads(args.threads)
-    torch.manual_seed(o.seed + r.rank)
+    torch.manual_seed(o.seed)  # alike on every rank: each draws the global batch's noise (_Gen)
     np.random.seed(o.seed)
     r.body = dataset_body(args.data)
     r.train_split, r.val_split, r.val_rule = training_splits(args.data)
@@ -298,13 +356,20 @@ def setup(args) -> Run:
     else:
         r.model = CAPE(hier, cfg.network).to(r.device)
     cover = r.train_split.coverage()
-    r.clothing = cover.any(0)  # the clothing vertices: what validation measures
+    named = recorded_clothing(args.data, cover.shape[1])
+    # the clothing vertices validation measures: the set the dataset names (the official CAPE
+    # one), else every vertex a training garment covers
+    r.clothing = cover.any(0) if named is None else named
     dec = r.model.decoder
     if dec.masked:
-        mask = cover if (cfg.network.output_mask == "outfit" and dec.conditioned) else np.repeat(r.clothing[None], len(dec.out_mask), 0)
+        mask = cover if (cfg.network.output_mask == "outfit" and dec.conditioned) else np.repeat(cover.any(0)[None], len(dec.out_mask), 0)
         dec.out_mask.copy_(torch.from_numpy(mask.astype(np.float32)))
     r.edges = torch.as_tensor(mesh_edges(r.body.faces), device=r.device)
     r.normals = torch.as_tensor(r.body.normals, device=r.device)
+    r.dtype = getattr(torch, getattr(args, "dtype", "float32"))
+    if r.dtype != torch.float32:  # --dtype float64: (near) exact arithmetic, for comparing runs
+        r.model.to(r.dtype)
+        r.normals = r.normals.to(r.dtype)
     r.opt_g, r.opt_d, r.opt_c = make_optimizers(r.model, cfg)
     os.makedirs(args.run, exist_ok=True)
     return r
@@ -322,6 +387,8 @@ def resume(r: Run) -> None:
                 opt.load_state_dict(st[key])
         r.state.update(st["progress"])
         torch.set_rng_state(st["rng"])
+        if st.get("rng_cuda") is not None and r.device.type == "cuda":
+            torch.cuda.set_rng_state(st["rng_cuda"], r.device)
         if r.rank == 0:
             drop_metrics_after(r.metrics_path, r.state["global_step"])
         if r.rank == 0:
@@ -357,6 +424,7 @@ def checkpoint(r: Run, path: str, val: dict | None = None) -> None:
           "opt_c": r.opt_c.state_dict() if r.opt_c else None, "model_kind": a.model,
           "progress": dict(r.state, train_seconds=r.state["train_seconds"] + time.time() - r.t_start),
           "rng": torch.get_rng_state(), "config": r.cfg.raw, "config_path": a.config,
+          **({"rng_cuda": torch.cuda.get_rng_state(r.device)} if r.device.type == "cuda" else {}),
           "meta": {"provenance": {
               "data": {"path": os.path.relpath(os.path.abspath(a.data), ROOT), **meta_data,
                        "train_frames": len(r.train_split), "val_frames": len(r.val_split), "validation": r.val_rule,
@@ -372,9 +440,17 @@ def checkpoint(r: Run, path: str, val: dict | None = None) -> None:
 
 def validate_and_checkpoint(r: Run, steps_per_epoch: int) -> None:
     """Validate (rank 0), keep ``best.pt`` by the clothing-vertex error, count validations without
-    improvement (``optim.patience``), write ``last.pt`` and the curves."""
-    if r.rank != 0:
-        return
+    improvement (``optim.patience``), write ``last.pt`` and the curves; every rank takes rank 0's
+    count (so all stop early together)."""
+    if r.rank == 0:
+        _validate_and_checkpoint(r, steps_per_epoch)
+    if r.world > 1:
+        t = torch.tensor([r.state["best"], r.state.get("stale", 0)], dtype=torch.float64, device=r.device)
+        dist.broadcast(t, 0)
+        r.state["best"], r.state["stale"] = t[0].item(), int(t[1].item())
+
+
+def _validate_and_checkpoint(r: Run, steps_per_epoch: int) -> None:
     val = validate(r.model, r.val_split, r.device, r.clothing)
     at = r.state["epoch"] + r.state["step"] / steps_per_epoch
     with open(r.metrics_path, "a") as fh:
@@ -394,9 +470,9 @@ def train_epoch(r: Run, gen_ddp, disc_ddp, clf_ddp, steps_per_epoch: int, deadli
     """The rest of the current epoch (from ``state['step']``). Returns True where a time or step
     limit stopped it."""
     a, o, st = r.args, r.cfg.optim, r.state
-    B, epoch = o.batch_size, st["epoch"]
+    B, epoch = o.batch_size, st["epoch"]  # the global batch; this rank trains on its part of each
     perm = np.random.default_rng(o.seed * 1000 + epoch).permutation(len(r.train_split))
-    perm = perm[r.rank::r.world][:steps_per_epoch * B]
+    perm = perm[:steps_per_epoch * B]
     prog = Progress(steps_per_epoch, every=a.log_every, quiet=r.rank != 0, start=st["step"])
     acc, nacc = {}, 0
     disc = getattr(r.model, "discriminator", None)
@@ -410,14 +486,19 @@ def train_epoch(r: Run, gen_ddp, disc_ddp, clf_ddp, steps_per_epoch: int, deadli
                 g["lr"] = lr * scale
         other = None
         if o.encode_other_frame > 0 and a.model == "cape":
-            other = (o.encode_other_frame, np.random.default_rng([o.seed, r.rank, epoch, step]))
-        batch = r.train_split.batch(perm[step * B:(step + 1) * B], r.device, other)
+            # drawn for the global batch alike on every rank (the 0 was once the rank)
+            other = (o.encode_other_frame, np.random.default_rng([o.seed, 0, epoch, step]))
+        batch = r.train_split.batch(perm[step * B:(step + 1) * B], r.device, other, share=(r.rank, r.world))
+        if r.dtype != torch.float32:
+            batch = tuple(t.to(r.dtype) for t in batch)
         try:
             parts = train_step(gen_ddp, disc, batch, r.opt_g, r.opt_d, r.edges, r.cfg.loss, disc_train=disc_ddp,
-                               grad_clip=o.grad_clip, clf=clf_ddp if clf is not None else None, opt_c=r.opt_c,
-                               normals=r.normals)
+                               grad_clip=o.grad_clip, clf=clf, clf_train=clf_ddp, opt_c=r.opt_c, normals=r.normals)
         except FloatingPointError as exc:
             raise SystemExit(f"epoch {epoch + 1} step {step}: {exc}") from None
+        time_up = None
+        if r.world > 1:  # the global batch's losses, and a time limit every rank stops at together
+            parts, time_up = _over_ranks(r, parts, bool(deadline and time.time() > deadline))
         for k, v in parts.items():
             acc[k] = acc.get(k, 0.0) + v
         nacc += 1
@@ -433,7 +514,9 @@ def train_epoch(r: Run, gen_ddp, disc_ddp, clf_ddp, steps_per_epoch: int, deadli
             acc, nacc = {}, 0
         if r.rank == 0 and a.ckpt_every and st["global_step"] % a.ckpt_every == 0:
             checkpoint(r, r.last_path)
-        if (deadline and time.time() > deadline) or (a.max_steps and st["global_step"] >= a.max_steps):
+        if time_up is None:
+            time_up = bool(deadline and time.time() > deadline)
+        if time_up or (a.max_steps and st["global_step"] >= a.max_steps):
             return True
     return False
 
@@ -445,21 +528,32 @@ def train(args) -> dict:
     r = setup(args)
     resume(r)
     o = r.cfg.optim
-    gen = _Gen(r.model) if args.model == "cape" else r.model
+    gen = _Gen(r.model, r.rank, r.world) if args.model == "cape" else r.model
     disc = getattr(r.model, "discriminator", None)
     clf = getattr(r.model, "latent_classifier", None)
     gen_ddp, disc_ddp, clf_ddp = gen, disc, clf
     if r.world > 1:
         from torch.nn.parallel import DistributedDataParallel as DDP
 
-        ids = [r.device.index] if r.device.type == "cuda" else None
-        gen_ddp = DDP(gen, device_ids=ids, broadcast_buffers=False)
-        disc_ddp = DDP(disc, device_ids=ids, broadcast_buffers=False) if disc is not None else None
-        clf_ddp = DDP(clf, device_ids=ids, broadcast_buffers=False) if clf is not None else None
-    steps_per_epoch = len(r.train_split) // (o.batch_size * r.world)
+        # every rank holds the same weights (same seed, or the same last.pt), DDP broadcasts rank
+        # 0's anyway; the gradients of all three networks are averaged over the ranks, which with
+        # equal parts and mean losses is the gradient of the global batch. The baseline's encoder
+        # leaves fc_logvar unused (find_unused_parameters keeps its gradient None, as without DDP).
+        # The buffers (mesh graph, output mask) are alike everywhere: not re-sent every forward.
+        import inspect
+
+        kw = {"device_ids": [r.device.index] if r.device.type == "cuda" else None}
+        kw["forward_sync_buffers" if "forward_sync_buffers" in inspect.signature(DDP).parameters else "broadcast_buffers"] = False
+        gen_ddp = DDP(gen, find_unused_parameters=args.model == "coma", **kw)
+        disc_ddp = DDP(disc, **kw) if disc is not None else None
+        clf_ddp = DDP(clf, **kw) if clf is not None else None
+    steps_per_epoch = len(r.train_split) // o.batch_size
     if r.rank == 0:
         print(f"train {len(r.train_split)} frames, validation {len(r.val_split)} ({r.val_rule}), "
               f"{int(r.clothing.sum())} clothing vertices", flush=True)
+        if r.world > 1:
+            print(f"{r.world} processes ({r.device.type}, {dist.get_backend()}): batch {o.batch_size} = "
+                  f"{r.world} × {r.batch}", flush=True)
     deadline = r.t_start + args.max_hours * 3600 if args.max_hours else None
     st = r.state
     stop = False
@@ -484,6 +578,7 @@ def train(args) -> dict:
         plot_curves(args.run)
         print(f"stopped at epoch {st['epoch']} step {st['step']} ({'done' if st['epoch'] >= o.epochs else 'resume with --resume'})")
     if dist.is_initialized():
+        dist.barrier()
         dist.destroy_process_group()
     return st
 
@@ -492,7 +587,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="train CAPE")
     ap.add_argument("--config", default=os.path.join(ROOT, "configs", "default.toml"))
     ap.add_argument("--data", required=True, help="packed dataset folder (make data, or capenet.data.cape_reader)")
-    ap.add_argument("--run", required=True, help="run folder (checkpoints, metrics, plots)")
+    ap.add_argument("--run", "--run-dir", dest="run", required=True,
+                    help="run folder (checkpoints, metrics, plots); --run-dir under torchrun")
     ap.add_argument("--model", choices=["cape", "coma"], default="cape",
                     help="cape: the VAE-GAN; coma: the unconditioned mesh-autoencoder baseline")
     ap.add_argument("--resume", action="store_true")
@@ -502,6 +598,9 @@ def main(argv=None) -> int:
     ap.add_argument("--max-hours", type=float, default=0.0, help="stop cleanly (checkpoint) after this long")
     ap.add_argument("--device", default="")
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--dtype", choices=["float32", "float64"], default="float32",
+                    help="float64: train in double precision (slow; for comparing runs, e.g. 2 processes with 1, "
+                         "where float32 rounding alone moves this network's gradients by ~1%%)")
     ap.add_argument("--smpl-model", default="", help="with a CAPE release as --data: your licensed SMPL model file")
     ap.add_argument("--faces", default="", help="with a CAPE release as --data: the triangle list (.obj/.ply/.npy)")
     ap.add_argument("--cape-out", default=os.path.join(ROOT, "data", "cape"), help="where a CAPE release is converted to")

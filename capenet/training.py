@@ -47,7 +47,7 @@ def discriminator_loss(disc, x, recon, pose, outfit):
 
 
 def train_step(gen, disc, batch, opt_g, opt_d, edges, w: LossWeights, disc_train=None, grad_clip: float = 0.0,
-               clf=None, opt_c=None, normals=None) -> dict:
+               clf=None, opt_c=None, normals=None, clf_train=None) -> dict:
     """One G step, then one D step and one latent-classifier step, on
     ``batch = (x (B,V,3), pose (B,126), outfit (B,n))``, or ``(x, pose, outfit, x_enc)`` where the
     encoder sees ``x_enc`` (see :func:`generator_losses`).
@@ -56,7 +56,9 @@ def train_step(gen, disc, batch, opt_g, opt_d, edges, w: LossWeights, disc_train
     ``disc_train`` the one trained in the D step (its DistributedDataParallel wrapper when
     training on several devices; default ``disc``). ``opt_d=None`` or ``w.gan == 0`` skips D.
     ``clf`` / ``opt_c``: the latent outfit classifier and its optimiser (skipped when
-    ``w.adv == 0``): the encoder's code is confused against it, then it learns from the code.
+    ``w.adv == 0``): the encoder's code is confused against it, then it learns from the code;
+    ``clf_train``: the classifier trained in that step (its DistributedDataParallel wrapper on
+    several devices, as ``disc_train``; default ``clf``).
     ``normals``: the body's rest normals (V, 3) for the inside penalty.
     """
     x, pose, outfit = batch[:3]
@@ -86,7 +88,7 @@ def train_step(gen, disc, batch, opt_g, opt_d, edges, w: LossWeights, disc_train
         opt_d.step()
         parts["gan_d"] = l_d.item()
     if use_adv:
-        l_c = classifier_loss(clf(mu.detach()), outfit)
+        l_c = classifier_loss((clf if clf_train is None else clf_train)(mu.detach()), outfit)
         opt_c.zero_grad(set_to_none=True)
         l_c.backward()
         opt_c.step()

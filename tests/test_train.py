@@ -463,3 +463,26 @@ def test_training_learns_and_export_carries_the_weights(tiny_data, tmp_path):
         other = fresh.decoder(torch.from_numpy(Z), torch.from_numpy(pose), torch.from_numpy(oh)).numpy()
     np.testing.assert_allclose(got, want, atol=1e-5)
     assert np.abs(got - other).max() > 100 * np.abs(got - want).max()
+
+
+def test_validation_measures_the_clothing_vertices_the_dataset_names(tiny_data, tmp_path):
+    """A dataset that names its clothing vertices (the official CAPE set, kept by the reader) is
+    validated on them; the decoder's output mask still comes from what the garments cover."""
+    import shutil
+
+    import torch
+
+    data, cfg = tiny_data
+    named = tmp_path / "named"
+    shutil.copytree(data, named)
+    np.save(named / "clothing_vertices.npy", np.arange(0, 600, 7, dtype=np.int32))
+    meta = json.loads((named / "meta.json").read_text())
+    meta["clothing_vertices"] = {"file": "clothing_vertices.npy", "count": len(range(0, 600, 7))}
+    (named / "meta.json").write_text(json.dumps(meta))
+    for folder, run, want in ((data, tmp_path / "a", None), (named, tmp_path / "b", len(range(0, 600, 7)))):
+        run_train(folder, cfg, run, "--max-steps", "2")
+        st = torch.load(run / "last.pt", weights_only=False)
+        got = st["meta"]["provenance"]["data"]["clothing_vertices"]
+        assert got == want if want else got > 100, got
+        if want:
+            assert st["model"]["decoder.out_mask"].sum(0).gt(0).sum() != want  # the mask is the garments' cover
