@@ -46,8 +46,42 @@ class _EncoderExport(nn.Module):
         return self.encoder(offsets)
 
 
-def export_decoder(model: CAPE, path: str) -> None:
-    """Write ``decoder.onnx``: z (B, nz), pose (B, 126), outfit (B, n) → offsets (B, V, 3)."""
+#: the largest distance (mm) a vertex of an exported decoder may be from the PyTorch network's
+PARITY_MM = 0.05
+
+
+def export_decoder(model: CAPE, path: str) -> dict:
+    """Write ``decoder.onnx``: z (B, nz), pose (B, 126), outfit (B, n) → offsets (B, V, 3).
+
+    The conditioned CAPE decoder is written as the hand-built graph of
+    :mod:`capenet.onnx_decoder` (faster in onnxruntime than the traced one: docs/performance.md)
+    and checked against the PyTorch network: at most :data:`PARITY_MM` on every vertex. Should
+    that check fail, the traced graph is written instead, with a warning and the reason in the
+    returned record (a bundle export never stops on it). An unconditioned decoder (the
+    CoMA-style baseline) is traced. Returns what the manifest records about the decoder."""
+    if not getattr(model.decoder, "conditioned", False):
+        export_decoder_traced(model, path)
+        return {"decoder_graph": "traced", "decoder_opset": OPSET}
+    from .onnx_decoder import OPSET as FAST_OPSET
+    from .onnx_decoder import export_decoder_fast, max_deviation_mm
+
+    try:
+        export_decoder_fast(model, path)
+        dev = max_deviation_mm(model.decoder, path)
+        why = f"{dev:.3g} mm from the PyTorch network, at most {PARITY_MM} mm allowed"
+    except Exception as exc:  # noqa: BLE001 - reported, and the traced export ships instead
+        dev, why = float("inf"), f"{exc.__class__.__name__}: {exc}"
+    if dev <= PARITY_MM:
+        return {"decoder_graph": "capenet.onnx_decoder", "decoder_opset": FAST_OPSET, "decoder_parity_mm": dev}
+    warnings.warn(f"the hand-built decoder graph failed its check ({why}); exporting the traced decoder instead")
+    export_decoder_traced(model, path)
+    return {"decoder_graph": "traced", "decoder_opset": OPSET, "decoder_fast_failed": why}
+
+
+def export_decoder_traced(model: CAPE, path: str) -> None:
+    """The decoder traced from its PyTorch code by the TorchScript exporter (opset 17): the
+    export of the bundles before 2026-12-16, kept as the bench's reference and for the
+    unconditioned baseline."""
     cfg = model.cfg
     args = (torch.zeros(2, cfg.nz), torch.zeros(2, cfg.pose_dim), torch.zeros(2, cfg.n_outfits))
     with torch.no_grad(), export_mode(model):
@@ -111,7 +145,7 @@ def write_bundle(model: CAPE, body: Body, out_dir: str, name: str, *, outfits=OU
     with replaced(out_dir, "bundle") as tmp:
         os.makedirs(tmp)
         model = model.eval()
-        export_decoder(model, os.path.join(tmp, "decoder.onnx"))
+        dec_info = export_decoder(model, os.path.join(tmp, "decoder.onnx"))
         export_encoder(model, os.path.join(tmp, "encoder.onnx"))
         body.save(os.path.join(tmp, "body.npz"))
         manifest = {
@@ -135,7 +169,7 @@ def write_bundle(model: CAPE, body: Body, out_dir: str, name: str, *, outfits=OU
             "forward_axis": "-Y",
             "network": model.cfg.to_dict(),
             "onnx": {"opset": OPSET, "decoder_inputs": ["z", "pose", "outfit"], "decoder_outputs": ["offsets"],
-                     "encoder_inputs": ["offsets"], "encoder_outputs": ["mean", "logvar"]},
+                     "encoder_inputs": ["offsets"], "encoder_outputs": ["mean", "logvar"], **dec_info},
             "provenance": {"code_revision": git_revision(), "exported": datetime.date.today().isoformat(), **provenance},
             "metrics": metrics,
         }

@@ -10,7 +10,8 @@ import numpy as np
 
 
 ELEMENTWISE = {"Add", "Sub", "Mul", "Div", "Relu", "LeakyRelu", "Sqrt", "Reciprocal", "Pow", "Neg", "Exp", "Tanh",
-               "Sigmoid", "ReduceMean", "ReduceSum", "InstanceNormalization", "Max", "Min", "Clip", "Where"}
+               "Sigmoid", "ReduceMean", "ReduceSum", "ReduceSumSquare", "InstanceNormalization", "BatchNormalization", "Max",
+               "Min", "Clip", "Where"}
 
 
 def _measured_shapes(model, batch: int) -> dict:

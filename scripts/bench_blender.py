@@ -1,6 +1,6 @@
 """Blender-side benchmarks (run by ``capenet.bench`` in a bpy subprocess; prints one JSON line).
 
-    python scripts/bench_blender.py live|bake|cloth [--frames N] [--threads T]
+    python scripts/bench_blender.py live|bake|cloth [--frames N] [--bundle DIR]
 
 live:  median time from ``scene.frame_set`` to the updated preview shape key on the default
        body (100 frame changes, live preview on).
@@ -26,12 +26,12 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from cape_cli import addon_module, ensure_addon, op  # noqa: E402
 
 
-def demo_scene(bpy, frames: int):
-    return addon_module(bpy, "blender.dress").demo_scene(bpy.context, frames)
+def demo_scene(bpy, frames: int, bundle: str = ""):
+    return addon_module(bpy, "blender.dress").demo_scene(bpy.context, frames, bundle)
 
 
-def bench_live(bpy, n: int = 100) -> dict:
-    obj, arm, bundle = demo_scene(bpy, 120)
+def bench_live(bpy, n: int = 100, bundle_dir: str = "") -> dict:
+    obj, arm, bundle = demo_scene(bpy, 120, bundle_dir)
     op(bpy.ops.cape.dress)
     scn = bpy.context.scene
     kb = obj.data.shape_keys.key_blocks["CAPE_preview"]
@@ -145,12 +145,13 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("what", choices=["live", "bake", "cloth"])
     ap.add_argument("--frames", type=int, default=250)
+    ap.add_argument("--bundle", default="", help="live: this bundle folder instead of the default one")
     a = ap.parse_args(argv)
     import bpy
 
     ensure_addon()
     if a.what == "live":
-        r = bench_live(bpy)
+        r = bench_live(bpy, bundle_dir=a.bundle)
     elif a.what == "bake":
         r = bench_bake(bpy, a.frames)
     else:

@@ -94,21 +94,24 @@ class Bundle:
         return os.path.join(self.path, self.manifest[key])
 
     # onnx -----------------------------------------------------------------
-    def session(self, which: str, threads: int = 0):
-        """onnxruntime InferenceSession for ``"decoder"`` or ``"encoder"`` (cached per thread count)."""
-        key = (which, threads)
+    def session(self, which: str, threads: int = 0, spinning: bool = True):
+        """onnxruntime InferenceSession for ``"decoder"`` or ``"encoder"`` (cached per thread
+        count and spinning). ``spinning=False``: the intra-op threads sleep between runs instead
+        of spinning on their cores (for one frame at a time: live preview)."""
+        key = (which, threads, spinning)
         if key not in self._sessions:
-            self._sessions[key] = _make_session(self.file(which), threads, self.path)
+            self._sessions[key] = _make_session(self.file(which), threads, self.path, spinning)
         return self._sessions[key]
 
 
-def _make_session(path: str, threads: int, bundle_path: str):
+def _make_session(path: str, threads: int, bundle_path: str, spinning: bool = True):
     ort = import_onnxruntime()
     opts = ort.SessionOptions()
     if threads:
         opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
     opts.log_severity_level = 3
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
     try:
         return ort.InferenceSession(path, sess_options=opts, providers=["CPUExecutionProvider"])
     except Exception as exc:

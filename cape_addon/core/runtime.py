@@ -41,12 +41,29 @@ class Decoder:
         bundle: a validated :class:`Bundle`.
         threads: onnxruntime intra-op threads (0: onnxruntime's default).
         max_batch: frames per onnxruntime call when decoding a long sequence.
+
+    One frame at a time (live preview) runs in a session whose threads do not spin between
+    calls, so that they leave the cores to Blender between frame changes, and on one thread
+    unless ``threads`` asks for more (measured on the 2-core bench machine: one frame after an
+    idle gap takes 34 ms on 1 thread, 45 ms on 2 threads not spinning, 65 ms spinning:
+    docs/performance.md); batches run on ``threads`` threads that spin (onnxruntime's default).
     """
 
     def __init__(self, bundle: Bundle, threads: int = 0, max_batch: int = 16):
         self.bundle = bundle
-        self.session = bundle.session("decoder", threads)
+        self.threads = threads
         self.max_batch = max_batch
+
+    @property
+    def session(self):
+        """The session of full batches (``max_batch`` frames)."""
+        return self.session_for(self.max_batch)
+
+    def session_for(self, batch: int):
+        """The onnxruntime session that decodes ``batch`` frames per call."""
+        if batch > 1:
+            return self.bundle.session("decoder", self.threads, spinning=True)
+        return self.bundle.session("decoder", self.threads or 1, spinning=False)
 
     def decode(self, z: np.ndarray, pose: np.ndarray, outfit: np.ndarray, progress=None) -> np.ndarray:
         """Clothing displacements in the bundle frame.
@@ -67,9 +84,10 @@ class Decoder:
             if not np.isfinite(arr).all():
                 raise ValueError(f"{name} contains NaN or infinity")
         out = np.empty((B, self.bundle.vertex_count, 3), np.float32)
+        session = self.session_for(min(B, self.max_batch))
         for s in range(0, B, self.max_batch):
             e = min(B, s + self.max_batch)
-            out[s:e] = self.session.run(
+            out[s:e] = session.run(
                 ["offsets"],
                 {"z": np.ascontiguousarray(z[s:e]), "pose": pose[s:e], "outfit": np.ascontiguousarray(outfit[s:e])},
             )[0]
