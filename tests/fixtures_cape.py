@@ -17,6 +17,17 @@ from cape_addon.core.rotations import axis_angle_to_matrix
 OUTFITS = ("shortlong", "shortshort", "longshort", "longlong")
 
 
+
+def _minimal_body(root, subject, base, rng, truth):
+    """A subject's minimal body (a scaled, jittered ``base``), written where the release keeps it
+    (``minimal_body_shape/<subject>/<subject>_minimal.npy``) and kept in ``truth``."""
+    minimal = base * rng.uniform(0.9, 1.1, 3) + rng.normal(scale=1e-3, size=base.shape)
+    mdir = os.path.join(root, "minimal_body_shape", subject)
+    os.makedirs(mdir, exist_ok=True)
+    np.save(os.path.join(mdir, f"{subject}_minimal.npy"), minimal)
+    truth["minimal"][subject] = minimal
+    return minimal
+
 def capsule(n_rings: int = 14, n_seg: int = 18, height: float = 1.7, radius: float = 0.18):
     """A closed UV capsule standing on y = 0 (Y up): (V (2 + (n_rings-1)·n_seg, 3), F (F, 3))."""
     verts = [(0.0, 0.0, 0.0)]
@@ -125,11 +136,7 @@ def write_raw_release(root: str, sequences: dict[str, list[str]] | None = None, 
     base, faces = capsule()
     truth = {"verts": base, "faces": faces, "minimal": {}, "seqs": {}}
     for si, (subject, folders) in enumerate(sequences.items()):
-        minimal = base * rng.uniform(0.9, 1.1, 3) + rng.normal(scale=1e-3, size=base.shape)
-        mdir = os.path.join(root, "minimal_body_shape", subject)
-        os.makedirs(mdir, exist_ok=True)
-        np.save(os.path.join(mdir, f"{subject}_minimal.npy"), minimal)
-        truth["minimal"][subject] = minimal
+        minimal = _minimal_body(root, subject, base, rng, truth)
         for folder in folders:
             fdir = os.path.join(root, "sequences", subject, folder)
             os.makedirs(fdir, exist_ok=True)
@@ -238,11 +245,7 @@ def write_official_release(root: str, sequences: dict[str, list[str]] | None = N
     with open(os.path.join(root, "misc", "subj_genders.pkl"), "wb") as fh:
         pickle.dump(dict(OFFICIAL_GENDERS if genders is None else genders), fh, protocol=2)
     for subject, folders in sequences.items():
-        minimal = base * rng.uniform(0.9, 1.1, 3) + rng.normal(scale=1e-3, size=base.shape)
-        mdir = os.path.join(root, "minimal_body_shape", subject)
-        os.makedirs(mdir, exist_ok=True)
-        np.save(os.path.join(mdir, f"{subject}_minimal.npy"), minimal)
-        truth["minimal"][subject] = minimal
+        minimal = _minimal_body(root, subject, base, rng, truth)
         for folder in folders:
             fdir = os.path.join(root, "sequences", subject, folder)
             os.makedirs(fdir, exist_ok=True)

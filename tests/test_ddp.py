@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.test_train import tiny_data  # noqa: F401  (the fixture: a 600-vertex set of 8 × 24 frames)
+from tests.test_train import TINY_NETWORK, tiny_data  # noqa: F401  (the fixture: a 600-vertex set of 8 × 24 frames)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.dirname(sys.executable)
@@ -28,15 +28,7 @@ BIN = os.path.dirname(sys.executable)
 # every part of the training step that could differ between 2 × 8 and 1 × 16: reparameterisation
 # noise, encode_other_frame draws, the GAN (D step), the latent classifier (C step), the inside
 # penalty, gradient clipping, SGD momentum and weight decay, the lr schedule across the epoch end
-CONFIG = """
-[network]
-nz = 6
-enc_channels = [[8], [8, 8], [8, 16], [16, 16]]
-enc_out = 4
-dec_fc = 4
-dec_channels = [16, 8, 8, 8]
-disc_channels = [4, 4, 8, 8]
-enc_input_scale = 100.0
+CONFIG = TINY_NETWORK + """enc_input_scale = 100.0
 dec_output_scale = 0.01
 output_mask = "outfit"
 [loss]

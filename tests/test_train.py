@@ -10,7 +10,7 @@ from cape_addon.core.body import Body
 from cape_addon.core.bundle import load_bundle
 from capenet.data.layout import Sequence, write_dataset
 
-TINY = """
+TINY_NETWORK = """
 [network]
 nz = 6
 enc_channels = [[8], [8, 8], [8, 16], [16, 16]]
@@ -18,7 +18,8 @@ enc_out = 4
 dec_fc = 4
 dec_channels = [16, 8, 8, 8]
 disc_channels = [4, 4, 8, 8]
-[optim]
+"""
+TINY = TINY_NETWORK + """[optim]
 optimizer = "adam"
 lr = 3e-3
 warmup_epochs = 0

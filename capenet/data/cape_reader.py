@@ -492,10 +492,7 @@ def load_minimal_bodies(data: str, subjects: Iterable[str]) -> dict[str, np.ndar
         p = os.path.join(base, s, f"{s}_minimal.npy")
         if not os.path.isfile(p):
             raise _fail(f"{p}: missing minimal body of subject {s}")
-        try:
-            v = np.load(p, allow_pickle=False)
-        except Exception as exc:
-            raise _fail(f"{p}: not a readable .npy file ({exc})") from exc
+        v = _load_npy(p)
         if v.ndim != 2 or v.shape[1] != 3:
             raise _fail(f"{p}: minimal body has shape {v.shape}, expected (V, 3)")
         _finite(v, p)
@@ -1291,16 +1288,21 @@ def _resolve_faces(faces, tmpl_faces, model: SmplModel, V: int, data: str | None
                 "e.g. the SMPL template; the release's misc/smpl_tris.npy is used when present) or an SMPL model file with f")
 
 
+def _load_npy(path: str) -> np.ndarray:
+    """An .npy file of the user's (no pickle), or a one-line error naming it."""
+    try:
+        return np.load(path, allow_pickle=False)
+    except Exception as exc:
+        raise _fail(f"{path}: not a readable .npy file ({type(exc).__name__}: {exc})") from exc
+
+
 def load_clothing_vertices(path: str, n_vertices: int) -> np.ndarray:
     """(K,) sorted unique int32 vertex indices from a clothing-vertex file: an integer index array
     (the official ``clothing_verts_idx.npy``) or a (V,) boolean mask."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise _fail(f"{path}: no such file (the clothing-vertex index file, e.g. qianlim/CAPE's data/clothing_verts_idx.npy)")
-    try:
-        a = np.load(path, allow_pickle=False)
-    except Exception as exc:
-        raise _fail(f"{path}: not a readable .npy file ({type(exc).__name__}: {exc})") from exc
+    a = _load_npy(path)
     a = np.asarray(a).reshape(-1) if a.ndim == 2 and 1 in a.shape else np.asarray(a)
     if a.dtype == bool:
         if a.shape != (n_vertices,):
