@@ -11,17 +11,19 @@ against the traced export (``capenet.export.export_decoder_traced``; docs/perfor
 * **vertex-major rows**: features are kept as (V, B, C), so that a neighbour gather moves one
   contiguous row of B·C floats per index (a gather's cost is per index: in a batch-major layout
   it would pay B times as many), and every per-vertex linear layer is one ``Gemm`` on the
-  (V·B, C) view with the residual (or the other Chebyshev term) as its ``C`` input.
-* **GroupNorm as BatchNormalization on the (V, B·C) view**, whose columns are the (example,
-  channel) pairs: in training mode it gives every column's mean and variance over the vertices
-  in one pass (onnxruntime's CPU kernel; opset 15); the groups are combined on those (B, C)
-  statistics by one product with a block-averaging matrix (law of total variance, as
-  :class:`capenet.nn.graph.GroupNorm`), and an inference-mode BatchNormalization applies mean,
-  variance and the affine map in one more pass, then the ``Relu``. Where a group is one channel
-  (and no condition channels join it), the training-mode node alone is the whole GroupNorm.
-  (Measured against ``GroupNormalization``-21, which onnxruntime 1.32 expands into
-  ReduceMean/Sub/Div chains, and a reshape around ``InstanceNormalization``, which needs a
-  channels-first layout: docs/performance.md.)
+  (V·B, C) view (a residual or the other Chebyshev term added by an ``Add`` after it: Gemm's
+  own ``C`` input is no faster for large tensors and twice as slow for small ones).
+* **GroupNorm on the (V, B·C) view**, whose columns are the (example, channel) pairs: every
+  column's mean and mean square over the vertices as products of a (1, V) row of 1/V with the
+  view and with its square (parallel kernels); the groups combined on those (B, C) statistics
+  by one product with a block-averaging matrix (law of total variance, as
+  :class:`capenet.nn.graph.GroupNorm`); then one inference-mode BatchNormalization applies
+  mean, variance and the affine map in one pass, and the ``Relu``. (Measured against
+  ``GroupNormalization``-21, which onnxruntime 1.32 expands into ReduceMean/Sub/Div chains, a
+  reshape around ``InstanceNormalization``, which needs a channels-first layout,
+  ReduceSumSquare, which has no fast kernel over the vertex axis, and BatchNormalization in
+  training mode for the statistics, which runs on one thread: docs/performance.md. The other
+  variants stay selectable, :attr:`DecoderGraph.DEFAULTS`.)
 * **neighbour gathers without padding**: every level's vertices are reordered by degree, so
   that the Laplacian's neighbour table splits into a few runs of rows of one width each
   (a gather of exactly the weighted slots, instead of every vertex padded to the largest
