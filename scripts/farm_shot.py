@@ -36,6 +36,10 @@ from pathlib import PurePosixPath, PureWindowsPath
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from cape_cli import ROOT, Fail  # noqa: E402  (pure: no bpy at import)
 
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+from cape_addon.core.atomic import replaced  # noqa: E402  (stdlib only: no numpy, no bpy)
+
 #: shot list fields: name -> kind
 FIELDS = {
     "name": "text", "blend": "path", "object": "text", "outfit": "text", "seed": "int", "frames": "frames",
@@ -297,11 +301,8 @@ def stale_reason(shot: dict, args: list[str]) -> str | None:
 
 def write_record(shot: dict, args: list[str]) -> None:
     """The bake's settings beside its first output, written under a temporary name and renamed."""
-    path = record_path(shot)
-    tmp = os.path.join(os.path.dirname(path), f".{os.path.basename(path)}.{os.getpid()}.tmp")
-    with open(tmp, "w", encoding="utf-8") as fh:
+    with replaced(record_path(shot), "bake record") as tmp, open(tmp, "w", encoding="utf-8") as fh:
         json.dump({"shot": shot.get("name"), "args": args}, fh, indent=1)
-    os.replace(tmp, path)
 
 
 def bake_command(blender: str, blend: str, args: list[str], project: str) -> list[str]:
@@ -318,6 +319,20 @@ def bake_command(blender: str, blend: str, args: list[str], project: str) -> lis
     if re.match(r"python[\d.]*w?(\.exe)?$", os.path.basename(prog).lower()):
         return [*cmd, "-u", script, "--blend", blend, *args]
     return [*cmd, "-b", blend, "--python-exit-code", "1", "-P", script, "--", *args]
+
+
+def run_echoed(cmd: list[str], cannot: str, watch) -> int:
+    """Run ``cmd``, echo its output (stdout and stderr) line by line and hand each line to
+    ``watch``; its exit code. ``cannot``: the start of the one-line error if it cannot start."""
+    try:
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, errors="replace", bufsize=1)
+    except OSError as exc:
+        raise Fail(f"{cannot} {cmd[0]} ({exc.strerror or exc})") from None
+    for line in p.stdout:
+        sys.stdout.write(line)
+        sys.stdout.flush()
+        watch(line)
+    return p.wait()
 
 
 def bake(a) -> int:
@@ -338,18 +353,15 @@ def bake(a) -> int:
     if os.path.exists(record_path(shot)):
         os.remove(record_path(shot))  # a bake that fails half-way leaves no record: the next run bakes again
     t0 = time.perf_counter()
-    try:
-        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, errors="replace", bufsize=1)
-    except OSError as exc:
-        raise Fail(f"{label}: cannot run the Blender command {cmd[0]} ({exc.strerror or exc})") from None
-    reason = None
-    for line in p.stdout:
-        sys.stdout.write(line)
-        sys.stdout.flush()
+    said = []
+
+    def watch(line):
         if line.startswith("bake_anim: error:"):
-            reason = line.split("bake_anim: error:", 1)[1].strip()
-    code = p.wait()
+            said.append(line.split("bake_anim: error:", 1)[1].strip())
+
+    code = run_echoed(cmd, f"{label}: cannot run the Blender command", watch)
     if code != 0:
+        reason = said[-1] if said else None
         if reason is None:
             reason = f"{os.path.basename(cmd[0])} exited {code} without a reason (see the lines above)"
         print(f"farm_shot: error: {label}: {reason}", file=sys.stderr, flush=True)
@@ -376,23 +388,20 @@ def local(a) -> int:
     for i in range(1, n + 1):
         run = [*cmd, "-p", f"ShotList={shots}", "-p", f"ShotCount={n}", "--task-param", f"Shot={i}"]
         print(f"farm_shot: shot {i} of {n}: {shlex.join(run)}", flush=True)
-        try:
-            p = subprocess.Popen(run, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, errors="replace", bufsize=1)
-        except OSError as exc:
-            raise Fail(f"cannot run {run[0]} ({exc.strerror or exc})") from None
-        up_to_date, reason = False, None
-        for line in p.stdout:
-            sys.stdout.write(line)
-            sys.stdout.flush()
+        seen = {"up_to_date": False, "reason": None}
+
+        def watch(line):
             if "farm_shot: " in line:
                 msg = line[line.index("farm_shot: ") + len("farm_shot: "):].strip()
-                up_to_date |= ": up to date, skipped" in msg
+                seen["up_to_date"] |= ": up to date, skipped" in msg
                 if msg.startswith("error: "):
-                    reason = msg[len("error: "):]
-        if p.wait() != 0:
-            failed.append(reason or f"shot {i}: openjd run exited {p.returncode} (see its log above)")
+                    seen["reason"] = msg[len("error: "):]
+
+        code = run_echoed(run, "cannot run", watch)
+        if code != 0:
+            failed.append(seen["reason"] or f"shot {i}: openjd run exited {code} (see its log above)")
         else:
-            (skipped if up_to_date else baked).append(i)
+            (skipped if seen["up_to_date"] else baked).append(i)
     print(f"farm_shot: {n} shots: {len(baked)} baked, {len(skipped)} up to date, {len(failed)} failed", flush=True)
     for r in failed:
         print(f"farm_shot: failed: {r}", flush=True)
