@@ -33,10 +33,19 @@ class OptimConfig:
     encode_other_frame: float = 0.0
     # stop after this many validations (one per epoch) without a better validation error (0: off)
     patience: int = 0
+    # L2 penalty fc_l2 · Σ ½‖W‖² on the generator's FC kernels only (capenet.nn.model.fc_kernels),
+    # added to the generator's loss: the official code's regulariser (0: off; weight_decay is the
+    # other kind, on every parameter through the optimiser)
+    fc_l2: float = 0.0
+    # the discriminator's real examples: "same" (the generator's batch) or "own" (a batch drawn
+    # on its own, from a second permutation of the training frames, as the official code draws it)
+    d_real_batch: str = "same"
 
     def __post_init__(self):
         if not 0.0 <= self.encode_other_frame <= 1.0:
             raise ValueError(f"encode_other_frame is a probability in [0, 1], got {self.encode_other_frame!r}")
+        if self.d_real_batch not in ("same", "own"):
+            raise ValueError(f"d_real_batch must be 'same' or 'own', got {self.d_real_batch!r}")
 
     def lr_at(self, epoch: float) -> float:
         """Generator learning rate at a (fractional) epoch: linear warm-up from ``lr`` by

@@ -20,7 +20,7 @@ class LossWeights:
     edge: float = 1.0
     kl: float = 8e-4
     gan: float = 0.1
-    unit: str = "m"
+    unit: str = "m"  # "m", "mm", or "std": per vertex and coordinate, in units of the training split's std
     # weight of the encoder's confusion loss against the latent outfit classifier (cross-entropy
     # of the classifier's prediction against the uniform distribution over outfits): 0 in the
     # paper. Above 0 the code carries no outfit information, so a code drawn from N(0, I) takes
@@ -30,11 +30,20 @@ class LossWeights:
     # decoded displacements, against the body's rest normals; 0 in the paper. Cloth never lies
     # inside the body, so this costs the fit nothing and keeps the raw output out of the skin
     inside: float = 0.0
+    # the discriminator's targets smoothed: real 1 − s, fake s, and the generator's adversarial
+    # target 1 − s (the official code: 0.1; 0: hard labels)
+    label_smoothing: float = 0.0
+
+    def __post_init__(self):
+        if self.unit not in ("m", "mm", "std"):
+            raise ValueError(f"loss unit must be 'm', 'mm' or 'std', got {self.unit!r}")
+        if not 0.0 <= self.label_smoothing < 0.5:
+            raise ValueError(f"label_smoothing must be in [0, 0.5), got {self.label_smoothing!r}")
 
     @property
     def length_scale(self) -> float:
-        if self.unit not in ("m", "mm"):
-            raise ValueError(f"loss unit must be 'm' or 'mm', got {self.unit!r}")
+        """Metres → the loss unit for "m" and "mm"; 1.0 for "std", whose scale is per vertex
+        (1 / the training std, set by capenet.train)."""
         return 1000.0 if self.unit == "mm" else 1.0
 
 
@@ -67,9 +76,10 @@ def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
     return (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(-1)).mean()
 
 
-def gan_loss(logits: torch.Tensor, real: bool) -> torch.Tensor:
-    """Sigmoid cross-entropy of a patch map (B, P) against all-real or all-fake labels."""
-    target = torch.ones_like(logits) if real else torch.zeros_like(logits)
+def gan_loss(logits: torch.Tensor, real: bool, smoothing: float = 0.0) -> torch.Tensor:
+    """Sigmoid cross-entropy of a patch map (B, P) against all-real (1 − smoothing) or all-fake
+    (smoothing) labels."""
+    target = torch.full_like(logits, 1.0 - smoothing if real else smoothing)
     return F.binary_cross_entropy_with_logits(logits, target)
 
 

@@ -35,7 +35,9 @@ against the traced export (``capenet.export.export_decoder_traced``; docs/perfor
   (a per-channel constant moves a GroupNorm's channel means and nothing else, passes through the
   barycentric up-sampling, whose weights sum to 1, and through linear layers as a bias), so
   they cost nothing per vertex.
-* ``dec_output_scale`` is folded into the output layer's weights.
+* ``dec_output_scale`` is folded into the output layer's weights, a normalised network's
+  per-vertex mean into its bias (the std is one ``Mul`` on 3 channels); a condition tiled into
+  the output layer (``cond_into_output``) is a per-example constant of it, like the offsets.
 """
 from __future__ import annotations
 
@@ -351,20 +353,25 @@ class DecoderGraph:
         off = g.op("Add", [skip_off, g.const(_np(blk.lin2.bias)[None])])
         return self.unflat(out, x.V, blk.lin2.out_features, off)
 
-    def output(self, x: _Feat) -> str:
+    def output(self, x: _Feat, cond: str) -> str:
         """The output Chebyshev layer (output side: products first, recurrence on its few
-        channels), the per-vertex bias and the output scale, → (V, B, 3) name."""
+        channels), the per-vertex bias, the output scale and, for a normalised network, the
+        training statistics (``y · std + mean``), → (V, B, 3) name. With ``cond_into_output``
+        the layer's last input channels are the (B, C) condition ``cond``, added per example."""
         g, dec = self.g, self.dec
         conv = dec.out_conv
         K, ci, co = conv.K, conv.c_in, conv.c_out
+        cx = x.C  # the feature's channels; the others the condition's
         s = float(dec.output_scale)
         W = _np(conv.lin.weight) * s
-        Wk = [W[:, k * ci:(k + 1) * ci] for k in range(K)]
+        Wk = [W[:, k * ci:k * ci + cx] for k in range(K)]
+        Wc = [W[:, k * ci + cx:(k + 1) * ci] for k in range(K)] if ci > cx else None
 
-        def term(k, C=None):  # x W_kᵀ as (V, B, co), the offset's share added (few channels)
+        def term(k, C=None):  # x W_kᵀ as (V, B, co), the offset's and condition's shares added (few channels)
             y = self.unflat(self.gemm(x, Wk[k], C), x.V, co)
-            if x.offset is not None:
-                y = _Feat(g.op("Add", [y.name, self.tiny_linear(x.offset, Wk[k])]), x.V, co)
+            for const, Wt in ((x.offset, Wk[k]), (cond if Wc else None, Wc[k] if Wc else None)):
+                if const is not None:
+                    y = _Feat(g.op("Add", [y.name, self.tiny_linear(const, Wt)]), x.V, co)
             return y
 
         lap = lambda t: self.laplacian(t, 0)  # noqa: E731
@@ -384,7 +391,12 @@ class DecoderGraph:
         bias = _np(dec.out_bias)[self.perm[0]] * s
         if conv.lin.bias is not None:
             bias = bias + _np(conv.lin.bias) * s
-        return g.op("Add", [y.name, g.const(bias[:, None, :])])
+        out = y.name
+        if dec.normalized:  # (y + b) · std + mean = y · std + (b · std + mean)
+            std, mean = _np(dec.norm_std)[self.perm[0]], _np(dec.norm_mean)[self.perm[0]]
+            out = g.op("Mul", [out, g.const(std[:, None, :])])
+            bias = bias * std + mean
+        return g.op("Add", [out, g.const(bias[:, None, :])])
 
     def build(self):
         """The ONNX model (``onnx.ModelProto``)."""
@@ -406,12 +418,14 @@ class DecoderGraph:
         Wfc = _np(dec.fc.weight).reshape(V3, F, -1)[p3].reshape(V3 * F, -1)
         bfc = _np(dec.fc.bias).reshape(V3, F)[p3].reshape(-1)
         h = self.tiny_linear(g.op("Concat", ["z", cond], axis=1), Wfc, bfc)
+        if dec.fc_act is not None:
+            h = g.op("LeakyRelu", [h], alpha=float(dec.fc_act.negative_slope))
         x = g.op("Transpose", [g.op("Reshape", [h, g.shape(-1, V3, F)])], perm=[1, 0, 2])  # (V3, B, F)
         x = _Feat(x, V3, F)
         x = self.unflat(self.gemm(x, dec.conv1x1.weight), V3, dec.conv1x1.out_features, g.const(_np(dec.conv1x1.bias)[None]))
         for blk in dec.blocks:
             x = self.block(x, blk, cond)
-        y = self.output(x)  # (V, B, 3), the graph's vertex order
+        y = self.output(x, cond)  # (V, B, 3), the graph's vertex order
         if not np.array_equal(self.perm[0], np.arange(self.sizes[0])):  # back to the body's order
             rows = g.op("Reshape", [y, g.shape(self.sizes[0], -1)])
             y = g.op("Reshape", [g.op("Gather", [rows, self._index(np.argsort(self.perm[0]))], axis=0), g.shape(self.sizes[0], -1, 3)])

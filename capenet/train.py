@@ -37,7 +37,7 @@ from .config import Config, load_config
 from .data.layout import coverage, read_dataset, recorded_clothing
 from .losses import mesh_edges
 from .training import train_step
-from .nn.model import CAPE, MeshAutoencoder
+from .nn.model import CAPE, MeshAutoencoder, displacement_stats, fc_kernels, set_normalization
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -362,14 +362,25 @@ def setup(args) -> Run:
     r.clothing = cover.any(0) if named is None else named
     dec = r.model.decoder
     if dec.masked:
-        mask = cover if (cfg.network.output_mask == "outfit" and dec.conditioned) else np.repeat(cover.any(0)[None], len(dec.out_mask), 0)
+        mode = cfg.network.output_mask
+        where = r.clothing if mode == "clothing" else cover.any(0)
+        mask = cover if (mode == "outfit" and dec.conditioned) else np.repeat(where[None], len(dec.out_mask), 0)
         dec.out_mask.copy_(torch.from_numpy(mask.astype(np.float32)))
+    r.loss_scale = cfg.loss.length_scale  # metres → the loss unit: a number, or 1 / std (V, 3)
+    if cfg.network.normalize == "vertex" or cfg.loss.unit == "std":
+        mean, std = displacement_stats(r.train_split.disp)  # the training frames only
+        if cfg.network.normalize == "vertex":
+            set_normalization(r.model, mean, std)
+        if cfg.loss.unit == "std":
+            r.loss_scale = torch.from_numpy(1.0 / std).to(r.device)
     r.edges = torch.as_tensor(mesh_edges(r.body.faces), device=r.device)
     r.normals = torch.as_tensor(r.body.normals, device=r.device)
     r.dtype = getattr(torch, getattr(args, "dtype", "float32"))
     if r.dtype != torch.float32:  # --dtype float64: (near) exact arithmetic, for comparing runs
         r.model.to(r.dtype)
         r.normals = r.normals.to(r.dtype)
+        if isinstance(r.loss_scale, torch.Tensor):
+            r.loss_scale = r.loss_scale.to(r.dtype)
     r.opt_g, r.opt_d, r.opt_c = make_optimizers(r.model, cfg)
     os.makedirs(args.run, exist_ok=True)
     return r
@@ -473,6 +484,9 @@ def train_epoch(r: Run, gen_ddp, disc_ddp, clf_ddp, steps_per_epoch: int, deadli
     B, epoch = o.batch_size, st["epoch"]  # the global batch; this rank trains on its part of each
     perm = np.random.default_rng(o.seed * 1000 + epoch).permutation(len(r.train_split))
     perm = perm[:steps_per_epoch * B]
+    perm_d = None
+    if o.d_real_batch == "own" and getattr(r.model, "discriminator", None) is not None and r.cfg.loss.gan > 0:
+        perm_d = np.random.default_rng([o.seed, 1, epoch]).permutation(len(r.train_split))[:steps_per_epoch * B]
     prog = Progress(steps_per_epoch, every=a.log_every, quiet=r.rank != 0, start=st["step"])
     acc, nacc = {}, 0
     disc = getattr(r.model, "discriminator", None)
@@ -489,11 +503,16 @@ def train_epoch(r: Run, gen_ddp, disc_ddp, clf_ddp, steps_per_epoch: int, deadli
             # drawn for the global batch alike on every rank (the 0 was once the rank)
             other = (o.encode_other_frame, np.random.default_rng([o.seed, 0, epoch, step]))
         batch = r.train_split.batch(perm[step * B:(step + 1) * B], r.device, other, share=(r.rank, r.world))
+        real = None
+        if perm_d is not None:  # the discriminator's real examples, drawn on their own
+            real = r.train_split.batch(perm_d[step * B:(step + 1) * B], r.device, share=(r.rank, r.world))
         if r.dtype != torch.float32:
             batch = tuple(t.to(r.dtype) for t in batch)
+            real = tuple(t.to(r.dtype) for t in real) if real is not None else None
         try:
             parts = train_step(gen_ddp, disc, batch, r.opt_g, r.opt_d, r.edges, r.cfg.loss, disc_train=disc_ddp,
-                               grad_clip=o.grad_clip, clf=clf, clf_train=clf_ddp, opt_c=r.opt_c, normals=r.normals)
+                               grad_clip=o.grad_clip, clf=clf, clf_train=clf_ddp, opt_c=r.opt_c, normals=r.normals,
+                               scale=r.loss_scale, real=real, fc_l2=o.fc_l2, fc=fc_kernels(r.model) if o.fc_l2 else None)
         except FloatingPointError as exc:
             raise SystemExit(f"epoch {epoch + 1} step {step}: {exc}") from None
         time_up = None

@@ -9,30 +9,37 @@ from .losses import (
 )
 
 
-def generator_losses(gen, disc, x, pose, outfit, edges, w: LossWeights, x_enc=None, clf=None, normals=None):
+def generator_losses(gen, disc, x, pose, outfit, edges, w: LossWeights, x_enc=None, clf=None, normals=None, scale=None):
     """Losses of the generator on a batch; ``gen(x, pose, outfit) -> (recon, mu, logvar)``.
 
     ``x_enc`` (B, V, 3) metres, optional: what the encoder sees instead of ``x`` (another frame
     of the same garment instance, see ``OptimConfig.encode_other_frame``); the decoder's output
     is still compared with ``x``, decoded with ``x``'s pose and outfit. ``clf``: the latent
     outfit classifier (frozen here) the encoder is to confuse (weight ``w.adv``). ``normals``
-    (V, 3): the body's rest normals, for the inside penalty (weight ``w.inside``).
+    (V, 3): the body's rest normals, for the inside penalty (weight ``w.inside``). ``scale``:
+    metres → the loss unit, a number (default ``w.length_scale``) or a (V, 3) tensor (1 / the
+    training std, for ``w.unit == "std"``: the losses of the official code's normalised data,
+    whose mean cancels in every difference). Logged losses are in metres.
     Returns (total, dict of floats, reconstruction, mu)."""
     recon, mu, logvar = gen(x if x_enc is None else x_enc, pose, outfit)
-    k = w.length_scale
-    l_rec = k * recon_l1(recon, x)
-    l_edge = k * edge_loss(recon, x, edges)
+    k = w.length_scale if scale is None else scale
+    if isinstance(k, torch.Tensor):
+        l_rec, l_edge = recon_l1(recon * k, x * k), edge_loss(recon * k, x * k, edges)
+        m_rec, m_edge = recon_l1(recon, x).item(), edge_loss(recon, x, edges).item()
+    else:
+        l_rec, l_edge = k * recon_l1(recon, x), k * edge_loss(recon, x, edges)
+        m_rec, m_edge = l_rec.item() / k, l_edge.item() / k
     l_kl = kl_divergence(mu, logvar)
     total = w.recon * l_rec + w.edge * l_edge + w.kl * l_kl
-    parts = {"recon": l_rec.item() / k, "edge": l_edge.item() / k, "kl": l_kl.item()}  # metres, for logs
+    parts = {"recon": m_rec, "edge": m_edge, "kl": l_kl.item()}  # metres, for logs
     if disc is not None and w.gan > 0:
-        l_g = gan_loss(disc(recon, pose, outfit), real=True)
+        l_g = gan_loss(disc(recon, pose, outfit), real=True, smoothing=w.label_smoothing)
         total = total + w.gan * l_g
         parts["gan_g"] = l_g.item()
     if normals is not None and w.inside > 0:
-        l_in = k * inside_penalty(recon, normals)
+        l_in = inside_penalty(recon * k, normals)
         total = total + w.inside * l_in
-        parts["inside"] = l_in.item() / k
+        parts["inside"] = inside_penalty(recon, normals).item()
     if clf is not None and w.adv > 0:
         l_a = confusion_loss(clf(mu))
         total = total + w.adv * l_a
@@ -41,13 +48,22 @@ def generator_losses(gen, disc, x, pose, outfit, edges, w: LossWeights, x_enc=No
     return total, parts, recon, mu
 
 
-def discriminator_loss(disc, x, recon, pose, outfit):
-    """Sigmoid cross-entropy of real vs reconstructed displacements (unweighted)."""
-    return 0.5 * (gan_loss(disc(x, pose, outfit), True) + gan_loss(disc(recon.detach(), pose, outfit), False))
+def discriminator_loss(disc, x, recon, pose, outfit, smoothing: float = 0.0, real=None):
+    """Sigmoid cross-entropy of real vs reconstructed displacements (unweighted; targets smoothed
+    by ``smoothing``). ``real`` = (x, pose, outfit): the real examples and their conditions,
+    when drawn on their own (default: the generator's batch ``x``, ``pose``, ``outfit``)."""
+    xr, pr, orr = real if real is not None else (x, pose, outfit)
+    return 0.5 * (gan_loss(disc(xr, pr, orr), True, smoothing) + gan_loss(disc(recon.detach(), pose, outfit), False, smoothing))
+
+
+def fc_penalty(kernels) -> torch.Tensor:
+    """Σ ½‖W‖² over the given kernels (the official code's L2 regulariser, before its weight)."""
+    return 0.5 * sum(W.pow(2).sum() for W in kernels)
 
 
 def train_step(gen, disc, batch, opt_g, opt_d, edges, w: LossWeights, disc_train=None, grad_clip: float = 0.0,
-               clf=None, opt_c=None, normals=None, clf_train=None) -> dict:
+               clf=None, opt_c=None, normals=None, clf_train=None, scale=None, real=None, fc_l2: float = 0.0,
+               fc=None) -> dict:
     """One G step, then one D step and one latent-classifier step, on
     ``batch = (x (B,V,3), pose (B,126), outfit (B,n))``, or ``(x, pose, outfit, x_enc)`` where the
     encoder sees ``x_enc`` (see :func:`generator_losses`).
@@ -59,7 +75,11 @@ def train_step(gen, disc, batch, opt_g, opt_d, edges, w: LossWeights, disc_train
     ``w.adv == 0``): the encoder's code is confused against it, then it learns from the code;
     ``clf_train``: the classifier trained in that step (its DistributedDataParallel wrapper on
     several devices, as ``disc_train``; default ``clf``).
-    ``normals``: the body's rest normals (V, 3) for the inside penalty.
+    ``normals``: the body's rest normals (V, 3) for the inside penalty. ``scale``: metres → the
+    loss unit (see :func:`generator_losses`). ``real``: the discriminator's own real examples
+    (x, pose, outfit), else it sees the generator's batch. ``fc_l2`` · :func:`fc_penalty` of the
+    kernels ``fc`` is added to the generator's loss. ``grad_clip`` clips the generator's and the
+    discriminator's gradient norms.
     """
     x, pose, outfit = batch[:3]
     x_enc = batch[3] if len(batch) > 3 else None
@@ -70,7 +90,11 @@ def train_step(gen, disc, batch, opt_g, opt_d, edges, w: LossWeights, disc_train
         p.requires_grad_(False)
     try:
         total, parts, recon, mu = generator_losses(gen, disc if use_gan else None, x, pose, outfit, edges, w, x_enc=x_enc,
-                                                   clf=clf if use_adv else None, normals=normals)
+                                                   clf=clf if use_adv else None, normals=normals, scale=scale)
+        if fc_l2 and fc:
+            l_fc = fc_penalty(fc)
+            total = total + fc_l2 * l_fc
+            parts["fc_l2"] = l_fc.item()
         if not torch.isfinite(total):
             raise FloatingPointError(f"non-finite generator loss {parts}")
         opt_g.zero_grad(set_to_none=True)
@@ -82,9 +106,11 @@ def train_step(gen, disc, batch, opt_g, opt_d, edges, w: LossWeights, disc_train
         for p in d_params:
             p.requires_grad_(True)
     if use_gan:
-        l_d = discriminator_loss(disc_train or disc, x, recon, pose, outfit)
+        l_d = discriminator_loss(disc_train or disc, x, recon, pose, outfit, w.label_smoothing, real)
         opt_d.zero_grad(set_to_none=True)
         (w.gan * l_d).backward()
+        if grad_clip:
+            torch.nn.utils.clip_grad_norm_([p for g in opt_d.param_groups for p in g["params"]], grad_clip)
         opt_d.step()
         parts["gan_d"] = l_d.item()
     if use_adv:

@@ -191,3 +191,52 @@ def test_roofline_arithmetic(net):
     assert roofline2_fps(F, W, A, 1e15, 10e9, 1) == pytest.approx(10e9 / (W + A))  # memory-bound
     assert roofline2_fps(F, W, A, 1e12, 1e15, 32) == pytest.approx(1e3)  # GEMM-bound
     assert roofline2_fps(F, W, A, 1e15, 10e9, 32) > roofline2_fps(F, W, A, 1e15, 10e9, 1)  # weights shared by a batch
+
+
+def test_the_official_codes_decoder_options_export_within_0_05_mm(body_hier, tmp_path):
+    """configs/paper.toml's decoder: normalised per vertex (random statistics), a LeakyReLU (0.2)
+    after its FC, the condition tiled into the output layer and the dataset's clothing-vertex
+    mask; the hand-built graph of it is within 0.05 mm, and each option changes the output
+    (so the graph is checked against each)."""
+    from capenet.config import load_config
+    from capenet.nn.model import CAPE, set_normalization
+    from capenet.onnx_decoder import parity_inputs
+
+    cfg = load_config(os.path.join(ROOT, "configs", "default.toml")).network
+    cfg.normalize, cfg.dec_fc_act, cfg.cond_into_output, cfg.leaky_slope, cfg.output_mask = "vertex", True, True, 0.2, "clothing"
+    torch.manual_seed(7)
+    model = _randomised(CAPE(body_hier, cfg), seed=3)
+    V = model.graph.sizes[0]
+    g = torch.Generator().manual_seed(1)
+    set_normalization(model, 0.01 * torch.randn(V, 3, generator=g), 0.002 + 0.01 * torch.rand(V, 3, generator=g))
+    with torch.no_grad():  # the condition's share of the output layer as large as the features'
+        model.decoder.out_conv.lin.weight.view(3, cfg.K, -1)[:, :, cfg.dec_channels[-1]:] *= 5
+    f = str(tmp_path / "decoder.onnx")
+    export_decoder_fast(model, f)
+    assert max_deviation_mm(model.decoder, f, batches=(1, 4)) <= 0.05
+    dec = model.decoder
+    assert dec.out_conv.c_in == cfg.dec_channels[-1] + cfg.cond_dim and dec.fc_act.negative_slope == 0.2
+    z, p, o = (torch.from_numpy(a) for a in parity_inputs(cfg, 3))
+    with torch.no_grad():
+        ref = dec(z, p, o)
+        # the output layer's share of the condition acts; the statistics act
+        w = dec.out_conv.lin.weight.clone()
+        dec.out_conv.lin.weight.view(3, cfg.K, -1)[:, :, cfg.dec_channels[-1]:] = 0
+        assert (dec(z, p, o) - ref).norm(dim=-1).max() > 1e-3
+        dec.out_conv.lin.weight.copy_(w)
+        dec.norm_mean.zero_()
+        assert (dec(z, p, o) - ref).norm(dim=-1).max() > 1e-3
+
+
+def test_a_tiled_constant_given_once_equals_its_concatenation(body_hier):
+    """ChebConv's ``const``: channels the same on every vertex, given per example, give what the
+    literal tiled concatenation gives (output-side recurrence, and the input-side fallback)."""
+    from capenet.nn.graph import ChebConv, MeshGraph
+
+    graph = MeshGraph(body_hier)
+    torch.manual_seed(0)
+    for c_in, c_out in ((40, 3), (4, 16)):
+        conv = ChebConv(graph, 1, c_in + 8, c_out, 3)
+        x, c = torch.randn(graph.sizes[1], 2, c_in), torch.randn(2, 8)
+        lit = conv(torch.cat([x, c[None].expand(graph.sizes[1], -1, -1)], -1))
+        assert torch.allclose(conv(x, c), lit, atol=1e-5), (c_in, c_out)

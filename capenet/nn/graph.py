@@ -164,8 +164,13 @@ class ChebConv(nn.Module):
         self.lin = VertexLinear(K * c_in, c_out, bias=bias)
         self.input_side = c_in <= c_out
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, const: torch.Tensor | None = None) -> torch.Tensor:
+        """x (V, B, C_in) → (V, B, C_out). ``const`` (B, C_c), optional: per-example channels
+        the same on every vertex, the input's last C_c of C_in channels (a tiled condition),
+        given once instead of tiled."""
         lap = lambda t: self.graph.laplacian(t, self.level)  # noqa: E731
+        if const is not None and (self.input_side or self.K == 1):
+            x, const = torch.cat([x, const[None].expand(x.shape[0], -1, -1)], dim=-1), None
         if self.K == 1:
             return self.lin(x)
         if self.input_side:
@@ -175,7 +180,12 @@ class ChebConv(nn.Module):
             return self.lin(torch.cat(terms, dim=-1))
         # output side: y_k = x W_k for every k, then Σ_k T_k(L̃) y_k by Clenshaw
         W = self.lin.weight.reshape(self.c_out, self.K, self.c_in).transpose(0, 1).reshape(self.K * self.c_out, self.c_in)
-        ys = linear(x, W).split(self.c_out, dim=-1)
+        if const is None:
+            ys = linear(x, W)
+        else:
+            cx = self.c_in - const.shape[-1]
+            ys = linear(x, W[:, :cx]) + torch.nn.functional.linear(const, W[:, cx:])[None]
+        ys = ys.split(self.c_out, dim=-1)
         b1 = ys[-1]
         b2 = None
         for k in range(self.K - 2, 0, -1):

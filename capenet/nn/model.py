@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -54,16 +55,32 @@ class CapeConfig:
     # "clothed" (vertices some training garment covers; the others, head, hands and feet, are
     # fixed to zero, as the official demo zeroes them); "outfit" (per outfit type, the vertices
     # some training garment of that type covers: the outfit label alone decides where there can
-    # be cloth, e.g. no sleeve on the forearm of a short-sleeved outfit). The mask itself is
+    # be cloth, e.g. no sleeve on the forearm of a short-sleeved outfit); "clothing" (the
+    # vertices the dataset names as clothing vertices, CAPE's clothing_verts_idx: head, fingers
+    # and toes fixed to zero as the official demo zeroes them; "clothed" where the dataset names
+    # none). The mask itself is
     # data (the decoder's ``out_mask`` buffer, set from the training split by capenet.train).
     output_mask: str = "none"
     # the hidden width of the latent outfit classifier (CAPE.latent_classifier), the adversary
     # that keeps the outfit out of the code when LossWeights.adv > 0
     classifier_hidden: int = 64
+    # "vertex": the network works on displacements normalised per vertex and coordinate by the
+    # training split's mean and std (the official CAPE code's data normalisation): the encoder
+    # and the discriminator see (x − mean) / std, the decoder produces that and returns
+    # y · std + mean (metres, before the output mask). The statistics are data (buffers
+    # ``norm_mean``/``norm_std`` (V, 3) of the three networks, set by capenet.train). "none": raw.
+    normalize: str = "none"
+    # a LeakyReLU after the decoder's FC layer (the official code; the supplementary is silent)
+    dec_fc_act: bool = False
+    # the condition tiled into the decoder's output Chebyshev layer as well (the official code
+    # concatenates it after every decoder block, the last one included)
+    cond_into_output: bool = False
 
     def __post_init__(self):
-        if self.output_mask not in ("none", "clothed", "outfit"):
-            raise ValueError(f"output_mask must be 'none', 'clothed' or 'outfit', got {self.output_mask!r}")
+        if self.output_mask not in ("none", "clothed", "outfit", "clothing"):
+            raise ValueError(f"output_mask must be 'none', 'clothed', 'outfit' or 'clothing', got {self.output_mask!r}")
+        if self.normalize not in ("none", "vertex"):
+            raise ValueError(f"normalize must be 'none' or 'vertex', got {self.normalize!r}")
 
     @property
     def cond_dim(self) -> int:
@@ -75,6 +92,42 @@ class CapeConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "CapeConfig":
         return cls(**d)
+
+
+#: the smallest per-vertex std a normalised network divides by (metres): vertices that (nearly)
+#: never move, e.g. bare vertices of a masked dataset, would otherwise blow up the loss
+NORM_STD_FLOOR = 1e-4
+
+
+def _add_norm_buffers(module: nn.Module, cfg: CapeConfig, n_vertices: int) -> None:
+    module.normalized = cfg.normalize == "vertex"
+    if module.normalized:
+        module.register_buffer("norm_mean", torch.zeros(n_vertices, 3))
+        module.register_buffer("norm_std", torch.ones(n_vertices, 3))
+
+
+def displacement_stats(disp, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+    """Per-vertex, per-coordinate mean and std (V, 3) metres of displacements (N, V, 3) (a
+    memory-mapped array is read in chunks; float64 sums), the std floored at
+    :data:`NORM_STD_FLOOR`."""
+    n = len(disp)
+    s = np.zeros(disp.shape[1:], np.float64)
+    for i in range(0, n, chunk):
+        s += np.asarray(disp[i:i + chunk], np.float64).sum(0)
+    mean = s / n
+    ss = np.zeros_like(s)
+    for i in range(0, n, chunk):
+        ss += ((np.asarray(disp[i:i + chunk], np.float64) - mean) ** 2).sum(0)
+    std = np.sqrt(ss / n)
+    return mean.astype(np.float32), np.maximum(std, NORM_STD_FLOOR).astype(np.float32)
+
+
+def set_normalization(model: nn.Module, mean, std) -> None:
+    """Copy the training split's statistics (V, 3) into every normalised network of ``model``."""
+    for m in model.modules():
+        if getattr(m, "normalized", False):
+            m.norm_mean.copy_(torch.as_tensor(mean, dtype=m.norm_mean.dtype))
+            m.norm_std.copy_(torch.as_tensor(std, dtype=m.norm_std.dtype))
 
 
 class ConditionModule(nn.Module):
@@ -183,9 +236,12 @@ class Encoder(nn.Module):
         self.fc_mu = nn.Linear(n, cfg.nz)
         self.fc_logvar = nn.Linear(n, cfg.nz)
         self.input_scale = float(cfg.enc_input_scale)
+        _add_norm_buffers(self, cfg, graph.sizes[0])
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """x: (B, V, 3) displacements, metres → mean, log-variance (B, nz) each."""
+        if self.normalized:
+            x = (x - self.norm_mean) / self.norm_std
         x = x.transpose(0, 1)  # (B, V, 3) -> (V, B, 3)
         if self.input_scale != 1.0:
             x = x * self.input_scale
@@ -222,9 +278,12 @@ class Decoder(nn.Module):
                 blocks.append(CResBlock(graph, level, c, w, cond_dim, cfg.K, upsample_from=up))
                 c = w
         self.blocks = nn.ModuleList(blocks)
-        self.out_conv = ChebConv(graph, 0, c, 3, cfg.K, bias=False)
+        self.cond_into_output = bool(cfg.cond_into_output and conditioned)
+        self.out_conv = ChebConv(graph, 0, c + (cond_dim if self.cond_into_output else 0), 3, cfg.K, bias=False)
         self.out_bias = nn.Parameter(torch.zeros(graph.sizes[0], 3))
         self.output_scale = float(cfg.dec_output_scale)
+        self.fc_act = nn.LeakyReLU(cfg.leaky_slope) if cfg.dec_fc_act else None
+        _add_norm_buffers(self, cfg, graph.sizes[0])
         # (n_outfits, V) 0/1: where each outfit type may have cloth (cfg.output_mask; row 0 for
         # the unconditioned decoder); all ones until set from data
         self.masked = cfg.output_mask != "none"
@@ -233,14 +292,19 @@ class Decoder(nn.Module):
     def forward(self, z: torch.Tensor, pose: torch.Tensor | None = None, outfit: torch.Tensor | None = None) -> torch.Tensor:
         cond = self.cond(pose, outfit) if self.conditioned else None
         h = torch.cat([z, cond], dim=-1) if cond is not None else z
-        x = self.fc(h).reshape(z.shape[0], self.graph.sizes[self.top], self.cfg.dec_fc)
+        x = self.fc(h)
+        if self.fc_act is not None:
+            x = self.fc_act(x)
+        x = x.reshape(z.shape[0], self.graph.sizes[self.top], self.cfg.dec_fc)
         x = self.conv1x1(x.transpose(0, 1))  # (V_3, B, 512)
         for blk in self.blocks:
             x = blk(x, cond)
-        out = self.out_conv(x) + self.out_bias[:, None, :]
+        out = self.out_conv(x, cond if self.cond_into_output else None) + self.out_bias[:, None, :]
         if self.output_scale != 1.0:
             out = out * self.output_scale
         out = out.transpose(0, 1)
+        if self.normalized:
+            out = out * self.norm_std + self.norm_mean
         if self.masked:
             m = outfit @ self.out_mask if self.conditioned else self.out_mask
             out = out * m[..., None]
@@ -261,13 +325,23 @@ class Discriminator(nn.Module):
         self.blocks = nn.ModuleList(blocks)
         self.out_level = len(cfg.disc_channels)
         self.out_conv = ChebConv(graph, self.out_level, c, 1, cfg.Kd)
+        _add_norm_buffers(self, cfg, graph.sizes[0])
 
     def forward(self, x: torch.Tensor, pose: torch.Tensor, outfit: torch.Tensor) -> torch.Tensor:
         cond = self.cond(pose, outfit)
+        if self.normalized:
+            x = (x - self.norm_mean) / self.norm_std
         x = torch.cat([x.transpose(0, 1), tile(cond, x.shape[1])], dim=-1)
         for level, blk in enumerate(self.blocks):
             x = self.graph.downsample(blk(x), level)
         return self.out_conv(x)[..., 0].transpose(0, 1)
+
+
+def fc_kernels(model) -> list:
+    """The generator's FC kernels (the encoder's mean and log-variance heads, the decoder's FC)
+    of a :class:`CAPE` or :class:`MeshAutoencoder`: what the official code's L2 regulariser
+    covers (``OptimConfig.fc_l2``; its condition networks' FCs lie outside its generator scope)."""
+    return [model.encoder.fc_mu.weight, model.encoder.fc_logvar.weight, model.decoder.fc.weight]
 
 
 class MeshAutoencoder(nn.Module):
