@@ -7,6 +7,11 @@ then runs Blender's own extension CLI (``blender_ext.py build --split-platforms`
 ``dist/cape_clothing-<version>-<platform>.zip``, each with only its platform's wheels (the
 CPython 3.11 and 3.13 ones; Blender installs the one of its own Python). Wheels are downloaded
 once into ``.cache/wheels`` (pip, PyPI) and reused.
+
+``--bundle PATH`` packages another bundle folder as the extension's default bundle (staged under
+``models/cape-anny-default``, where the add-on looks). A bundle whose manifest is not
+redistributable (one trained on the CAPE dataset, or on the user's SMPL mesh: licensed
+non-commercial, not to be shared) is refused before anything is staged or written.
 """
 from __future__ import annotations
 
@@ -21,7 +26,9 @@ import tomllib
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STAGE = os.path.join(ROOT, "build", "extension")
 WHEEL_CACHE = os.path.join(ROOT, ".cache", "wheels")
-BUNDLE = os.path.join(ROOT, "models", "cape-anny-default")
+#: the add-on's default bundle folder name (cape_addon/blender/state.py DEFAULT_BUNDLE_NAME)
+DEFAULT_BUNDLE_NAME = "cape-anny-default"
+BUNDLE = os.path.join(ROOT, "models", DEFAULT_BUNDLE_NAME)
 PLATFORM_TAGS = {"manylinux": "manylinux_2_28_x86_64", "win_amd64": "win_amd64", "macosx": "macosx_14_0_arm64"}
 
 
@@ -61,14 +68,32 @@ def fetch_wheel(filename: str) -> str:
     return path
 
 
-def stage() -> dict:
+def check_bundle(path: str) -> None:
+    """Raise SystemExit naming the bundle and its licence unless it is a valid bundle that may be
+    redistributed (``redistributable`` in its manifest, :func:`cape_addon.core.bundle.is_redistributable`)."""
+    if ROOT not in sys.path:
+        sys.path.insert(0, ROOT)
+    from cape_addon.core.bundle import BundleError, load_bundle
+
+    try:
+        bundle = load_bundle(path, check_networks=False)
+    except (BundleError, OSError) as exc:
+        raise SystemExit(f"build_extension: cannot package {path}: {exc}") from exc
+    if not bundle.redistributable:
+        raise SystemExit(f"build_extension: refusing to package the bundle {bundle.name!r} ({path}): it is not "
+                         f"redistributable (licence: {bundle.licence}). An extension zip is shared, so it may hold only "
+                         f"a redistributable bundle (the default, {BUNDLE}); keep this one on your machine and choose it "
+                         "in the add-on's preferences or the object's CAPE panel instead. Nothing was built.")
+
+
+def stage(bundle: str = BUNDLE) -> dict:
     with open(os.path.join(ROOT, "blender_manifest.toml"), "rb") as fh:
         manifest = tomllib.load(fh)
     if os.path.isdir(STAGE):
         shutil.rmtree(STAGE)
     shutil.copytree(os.path.join(ROOT, "cape_addon"), STAGE, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
     shutil.copy2(os.path.join(ROOT, "blender_manifest.toml"), STAGE)
-    shutil.copytree(BUNDLE, os.path.join(STAGE, "models", os.path.basename(BUNDLE)))
+    shutil.copytree(bundle, os.path.join(STAGE, "models", DEFAULT_BUNDLE_NAME))
     os.makedirs(os.path.join(STAGE, "wheels"))
     for rel in manifest["wheels"]:
         shutil.copy2(fetch_wheel(os.path.basename(rel)), os.path.join(STAGE, rel))
@@ -84,8 +109,12 @@ def zip_paths(manifest: dict, out: str) -> dict[str, str]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=os.path.join(ROOT, "dist"))
+    ap.add_argument("--bundle", default=BUNDLE, help="the model bundle folder to package as the default "
+                    f"(default {os.path.relpath(BUNDLE, ROOT)}); it must be redistributable")
     a = ap.parse_args(argv)
-    m = stage()
+    bundle = os.path.abspath(a.bundle)
+    check_bundle(bundle)  # before anything is staged or written
+    m = stage(bundle)
     os.makedirs(a.out, exist_ok=True)
     zips = zip_paths(m, a.out)
     for z in [*zips.values(), os.path.join(a.out, f"{m['id']}-{m['version']}.zip")]:  # (the one-zip build before)

@@ -301,3 +301,75 @@ def test_other_topologies_through_the_fit_and_pose_files(blender_env, standins):
     r = json.loads((standins / "inside.json").read_text())
     if r["trained"]:
         assert r["inside_max"] <= 0.005, r
+
+
+@pytest.fixture(scope="module")
+def cape_smpl_bundle(tmp_path_factory):
+    """A bundle on SMPL topology, made as a CAPE user makes one: a fake CAPE release (one subject,
+    three sequences of 6 frames) whose "SMPL model" is a made-up rig on a 6,890-vertex capsule
+    (SMPL's vertex count; nothing of SMPL or CAPE), converted and trained for three steps of a
+    tiny network in one command (`make train DATA=<release> SMPL_MODEL=...`), then exported
+    (`python -m capenet.export --checkpoint ... --body <conversion>/body.npz`). The model's
+    template is the subject's minimal body, which the conversion averages into the body, so a
+    rig made from the model has the bundle body's vertices. Returns the folder holding
+    SMPL_FAKE.npz and bundle/."""
+    import numpy as np
+
+    import tests.fixtures_cape as fx
+    from capenet.export import main as export_main
+    from capenet.train import main as train_main
+    from tests.test_train import TINY
+
+    tmp = tmp_path_factory.mktemp("cape_smpl")
+    verts, faces = fx.capsule(83, 84)
+    assert len(verts) == 6890
+    with pytest.MonkeyPatch.context() as mp:  # the release's mesh: this capsule
+        mp.setattr(fx, "capsule", lambda: (verts, faces))
+        truth = fx.write_raw_release(str(tmp / "release"), {"00032": fx.RAW_SEQUENCES["00032"]}, n_frames=6)
+    np.savez(tmp / "SMPL_FAKE.npz", **fx.fake_smpl_model(truth["minimal"]["00032"], faces))
+    cfg = tmp / "tiny.toml"
+    # offsets in centimetres as the shipped config has them (a fresh network's are metre-sized)
+    cfg.write_text(TINY.replace("[optim]", "dec_output_scale = 0.01\nenc_input_scale = 100.0\n[optim]")
+                   .replace("epochs = 3", "epochs = 1").replace("batch_size = 8", "batch_size = 1"))
+    train_main(["--config", str(cfg), "--data", str(tmp / "release"), "--run", str(tmp / "run"), "--smpl-model",
+                str(tmp / "SMPL_FAKE.npz"), "--cape-out", str(tmp / "converted"), "--log-every", "1", "--max-steps", "3"])
+    export_main(["--checkpoint", str(tmp / "run" / "best.pt"), "--body", str(tmp / "converted" / "release" / "body.npz"),
+                 "--out", str(tmp / "bundle")])
+    return tmp
+
+
+def test_a_bundle_trained_on_a_cape_release_is_smpl_topology_and_licence_restricted(cape_smpl_bundle, tmp_path, monkeypatch):
+    """Its manifest says non-commercial and not redistributable, its ATTRIBUTION.md names SMPL and
+    CAPE (not anny), its frame is SMPL's; `make extension` refuses to package it."""
+    from cape_addon.core.bundle import load_bundle
+    from capenet.export import CAPE_LICENCE
+    from tests.test_licence import refused_by_build_extension
+
+    b = load_bundle(cape_smpl_bundle / "bundle")
+    m = b.manifest
+    assert m["vertex_count"] == 6890 and m["trained"] and m["provenance"]["data"]["source"] == "cape"
+    assert m["licence"] == CAPE_LICENCE and m["redistributable"] is False and not b.redistributable
+    assert (m["up_axis"], m["forward_axis"]) == ("Y", "+Z")
+    att = (cape_smpl_bundle / "bundle" / "ATTRIBUTION.md").read_text()
+    assert "NOT redistributable" in att and "SMPL body model" in att and "They were trained on the CAPE dataset" in att
+    assert "anny" not in att.replace("Nothing of the project's open anny body is in this bundle.", "")
+    msg = refused_by_build_extension(cape_smpl_bundle / "bundle", tmp_path, monkeypatch)
+    assert f"refusing to package the bundle {m['name']!r}" in msg and CAPE_LICENCE in msg
+    # nor is it exported into the repository's models/ (tracked, packaged), as `make bundle` would
+    import shutil
+
+    from capenet.export import main as export_main
+
+    into = os.path.join(ROOT, "models", "cape-refused-by-test")
+    try:
+        with pytest.raises(SystemExit, match="not redistributable"):
+            export_main(["--checkpoint", str(cape_smpl_bundle / "run" / "best.pt"), "--body",
+                         str(cape_smpl_bundle / "converted" / "release" / "body.npz"), "--out", into])
+        assert not os.path.exists(into)
+    finally:
+        shutil.rmtree(into, ignore_errors=True)
+
+
+def test_an_smpl_rig_is_dressed_by_the_smpl_topology_bundle_without_a_fit(blender_env, cape_smpl_bundle):
+    p = scenario("smpl_topology.py", blender_env, cape_smpl_bundle)
+    assert "SMPL TOPOLOGY OK" in p.stdout, p.stdout[-3000:]

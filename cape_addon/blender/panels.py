@@ -10,6 +10,19 @@ class _Base:
     bl_category = "CAPE"
 
 
+#: characters per line of a wrapped label (the sidebar at its default width)
+WRAP = 44
+
+
+def _wrapped(layout, text: str, icon: str = "NONE") -> None:
+    """``text`` as labels of at most :data:`WRAP` characters (a label does not wrap itself), the
+    first with ``icon``, the others indented to match."""
+    import textwrap
+
+    for i, line in enumerate(textwrap.wrap(text, WRAP) or [""]):
+        layout.label(text=line, icon=icon if i == 0 else ("BLANK1" if icon != "NONE" else "NONE"))
+
+
 def _target(context):
     obj = context.object
     return obj if obj is not None and obj.type == "MESH" else None
@@ -58,6 +71,9 @@ class CAPE_PT_model(_Sub, bpy.types.Panel):
             col.label(text=f"{b.vertex_count} vertices, z {b.latent_size}, {len(b.outfits)} outfits")
             if not b.trained:
                 col.label(text="Untrained placeholder network", icon="ERROR")
+            _wrapped(col.column(align=True), f"Licence: {b.licence}", icon="UNLOCKED" if b.redistributable else "LOCKED")
+            if not b.redistributable:
+                col.label(text="Not redistributable: do not share it", icon="ERROR")
             from . import fitting
 
             if not fitting.same_topology(obj, b):

@@ -11,6 +11,11 @@ The manifest is self-describing, so any ONNX client can run a bundle from it alo
   (B, vertex_count, 3) in ``units`` (metres), bundle frame, to add to the rest-pose body.
 * encoder input ``offsets`` (B, vertex_count, 3); outputs ``mean`` and ``logvar`` (B, latent_size).
 * the bundle frame is the body asset's: ``up_axis`` and ``forward_axis`` (the way the body faces).
+* ``licence`` says under which terms the bundle may be used; the optional ``redistributable``
+  (a bool) whether it may be shared or packaged (an extension zip): false for a bundle trained
+  on the CAPE dataset or whose body is the user's SMPL mesh (both licensed non-commercial, not
+  redistributable). A manifest without it (written before the key) counts as redistributable
+  only under an open licence (:data:`OPEN_LICENCES`).
 """
 from __future__ import annotations
 
@@ -28,6 +33,8 @@ FORMAT = "cape-bundle"
 FORMAT_VERSION = 1
 SUPPORTED_VERSIONS = (1,)
 MANIFEST = "bundle.json"
+#: licences under which a bundle whose manifest has no ``redistributable`` may be shared
+OPEN_LICENCES = ("Apache-2.0",)
 REQUIRED_KEYS = (
     "format", "format_version", "name", "licence", "vertex_count", "topology_hash", "body",
     "decoder", "encoder", "latent_size", "outfits", "condition_joints", "units", "up_axis",
@@ -90,6 +97,15 @@ class Bundle:
     def trained(self) -> bool:
         return bool(self.manifest.get("trained", True))
 
+    @property
+    def licence(self) -> str:
+        return self.manifest["licence"]
+
+    @property
+    def redistributable(self) -> bool:
+        """Whether the bundle may be shared or packaged: :func:`is_redistributable`."""
+        return is_redistributable(self.manifest)
+
     def file(self, key: str) -> str:
         return os.path.join(self.path, self.manifest[key])
 
@@ -117,6 +133,13 @@ def _make_session(path: str, threads: int, bundle_path: str, spinning: bool = Tr
     except Exception as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
         raise BundleError(f"bundle {bundle_path!r}: {os.path.basename(path)} is not a loadable ONNX model ({first})") from exc
+
+
+def is_redistributable(manifest: dict) -> bool:
+    """A checked manifest's ``redistributable``; where it has none (a bundle written before the
+    key), whether its licence is one of :data:`OPEN_LICENCES`."""
+    r = manifest.get("redistributable")
+    return r if isinstance(r, bool) else manifest.get("licence") in OPEN_LICENCES
 
 
 def _err(path: str, msg: str) -> BundleError:
@@ -152,6 +175,8 @@ def read_manifest(path: str) -> dict:
     for k, t in types.items():
         if not isinstance(m[k], t) or (t is int and isinstance(m[k], bool)):
             raise _err(path, f"{MANIFEST}: {k} must be a {t.__name__}, got {type(m[k]).__name__}")
+    if "redistributable" in m and not isinstance(m["redistributable"], bool):
+        raise _err(path, f"{MANIFEST}: redistributable must be true or false, got {m['redistributable']!r}")
     if m["units"] != "metres":
         raise _err(path, f"units {m['units']!r} not supported (metres only)")
     if m["up_axis"] not in ("Z", "Y") or m["forward_axis"] not in ("-Y", "+Z"):
