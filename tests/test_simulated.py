@@ -168,14 +168,35 @@ def test_the_solver_run_maps_cloth_back_onto_the_body():
     assert "SIMULATE OK" in out
 
 
-def test_make_simdata_end_to_end_resumes_and_packs(tmp_path):
+#: the tiny dataset of the end-to-end tests: 4 sequences, 6 to 8 motion frames each
+SIM_ARGS = ["--sequences", "train=2,val=1,test=1", "--frames", "train=6,val=6,test=8"]
+SIM_COUNTS = {"train": (2, 6), "val": (1, 6), "test": (1, 8)}
+
+
+@pytest.fixture(scope="module")
+def simdata(tmp_path_factory):
+    """One tiny `make simdata` run (2 workers) that the end-to-end tests start from, each on its
+    own copy: (folder, log)."""
+    out = tmp_path_factory.mktemp("simdata") / "sim"
+    return out, _run(["-m", "capenet.data.simulated", "--out", str(out), *SIM_ARGS, "--jobs", "2"])
+
+
+def _chunk_files(out, k, n):
+    """The sequence files of chunk k of n (what `--chunk k/n` simulates)."""
+    from capenet.data.simulated import plan, sequence_path
+
+    return [sequence_path(str(out), p) for p in plan(0, SIM_COUNTS)[k - 1::n]]
+
+
+def test_make_simdata_end_to_end_resumes_and_packs(simdata, tmp_path):
+    import shutil
+
     from capenet.data.layout import read_dataset
 
-    out = tmp_path / "sim"
-    args = ["-m", "capenet.data.simulated", "--out", str(out), "--sequences", "train=2,val=1,test=1",
-            "--frames", "train=6,val=6,test=8", "--jobs", "2"]
-    log = _run(args)
+    src, log = simdata
     assert "4 to go" in log and "4/4 sequences" in log and "eta" in log
+    out = tmp_path / "sim"
+    shutil.copytree(src, out)
     meta = json.load(open(out / "meta.json"))
     assert meta["source"] == "blender-cloth-simulation" and set(meta["phases"]) == {"train", "val", "test"}
     for ph, frames in (("train", 2 * (6 - 4)), ("val", 6 - 4), ("test", 8 - 4)):
@@ -185,18 +206,19 @@ def test_make_simdata_end_to_end_resumes_and_packs(tmp_path):
         assert (np.linalg.norm(d.disp, axis=-1) > 0.001).mean() > 0.15  # garments are there
     assert (out / "body.npz").is_file() and "quasi_static" in meta
     first = {f: (out / f).read_bytes() for f in os.listdir(out) if f.endswith(".npy")}
-    # a rerun simulates nothing and packs the same dataset; a lost sequence is re-simulated alone
+    args = ["-m", "capenet.data.simulated", "--out", str(out), *SIM_ARGS, "--jobs", "2"]
+    # a rerun simulates nothing and packs the same dataset
     log = _run(args)
     assert "0 to go" in log
     assert all((out / f).read_bytes() == b for f, b in first.items())
-    lost = sorted((out / "sequences" / "val").iterdir())[0]
-    lost.unlink()
+    # one chunk of a farm run simulates only its share: with a file of each chunk lost, chunk 1/2
+    # brings back its own alone; then make simdata re-simulates the other lost one alone
+    (mine,), (other,) = (_chunk_files(out, k, 2)[:1] for k in (1, 2))
+    os.remove(mine), os.remove(other)
+    _run(["-m", "capenet.data.simulated", "--out", str(out), *SIM_ARGS, "--chunk", "1/2"])
+    assert os.path.isfile(mine) and not os.path.exists(other)
     log = _run(args)
-    assert "1 to go" in log and lost.is_file()
-    # one chunk of a farm run simulates only its share
-    log = _run(["-m", "capenet.data.simulated", "--out", str(tmp_path / "chunk"), "--sequences", "train=2,val=1,test=1",
-                "--frames", "train=6,val=6,test=8", "--chunk", "1/2"])
-    assert len(list((tmp_path / "chunk" / "sequences").rglob("*.npz"))) == 2
+    assert "1 to go" in log and os.path.isfile(other)
 
 
 def test_simulated_source_serves_the_data_source_interface(tmp_path, body):
@@ -222,22 +244,31 @@ def test_simulated_source_serves_the_data_source_interface(tmp_path, body):
     np.testing.assert_array_equal(seq.rot, body.smpl_pose_to_rotmats(seq.pose))
 
 
-def test_the_farm_template_simulates_in_chunks_and_packs_the_same_dataset(tmp_path):
-    """farm/simdata.yaml passes `openjd check`; `openjd run` simulates two chunks as separate
-    tasks and packs them; packing the same chunk files elsewhere gives the same dataset."""
+def test_the_farm_template_simulates_in_chunks_and_packs_the_same_dataset(simdata, tmp_path):
+    """farm/simdata.yaml passes `openjd check`; `openjd run` runs the two chunks as separate
+    Simulate tasks and packs them (chunk 2's sequences are already there, from the module's
+    `make simdata` run, so only chunk 1 simulates: the tasks resume like make simdata); packing
+    the same chunk files elsewhere gives the same dataset."""
     import shutil
+
+    src, _ = simdata
 
     openjd = os.path.join(os.path.dirname(sys.executable), "openjd")
     template = os.path.join(ROOT, "farm", "simdata.yaml")
     p = subprocess.run([openjd, "check", template], capture_output=True, text=True)
     assert p.returncode == 0 and "passes validation" in p.stdout, p.stdout + p.stderr
     out = tmp_path / "farm"
+    for f in _chunk_files(src, 2, 2):
+        dst = out / os.path.relpath(f, src)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(f, dst)
     params = ["-p", f"ProjectDir={ROOT}", "-p", f"OutDir={out}", "-p", f"Python={sys.executable}", "-p", "Chunks=2",
               "-p", "Sequences=train=2,val=1,test=1", "-p", "Frames=train=6,val=6,test=8"]
     p = subprocess.run([openjd, "run", template, *params, "--step", "Pack", "--run-dependencies"], capture_output=True,
                        text=True, timeout=1200, env=dict(os.environ, PYTHONPATH=ROOT))
     assert p.returncode == 0, p.stdout[-4000:] + p.stderr[-2000:]
     assert "Chunks run: 3" in p.stdout  # two Simulate tasks and the Pack
+    assert p.stdout.count("frames simulated in") == 2, p.stdout[-4000:]  # chunk 1's two sequences
     meta = json.load(open(out / "meta.json"))
     assert {ph: c["sequences"] for ph, c in meta["counts"].items()} == {"train": 2, "val": 1, "test": 1}
     other = tmp_path / "one_machine"
