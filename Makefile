@@ -33,7 +33,7 @@ $(STAMP): requirements.txt
 venv: $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q --durations=15 tests
 
 # Regenerate the open default body from anny's bundled assets (offline, deterministic).
 body: $(STAMP)
