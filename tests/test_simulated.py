@@ -211,14 +211,16 @@ def test_make_simdata_end_to_end_resumes_and_packs(simdata, tmp_path):
     log = _run(args)
     assert "0 to go" in log
     assert all((out / f).read_bytes() == b for f, b in first.items())
-    # one chunk of a farm run simulates only its share: with a file of each chunk lost, chunk 1/2
-    # brings back its own alone; then make simdata re-simulates the other lost one alone
-    (mine,), (other,) = (_chunk_files(out, k, 2)[:1] for k in (1, 2))
-    os.remove(mine), os.remove(other)
-    _run(["-m", "capenet.data.simulated", "--out", str(out), *SIM_ARGS, "--chunk", "1/2"])
-    assert os.path.isfile(mine) and not os.path.exists(other)
+    # lost sequences are re-simulated alone, each by the worker whose chunk it is in (the workers
+    # run `--chunk k/2`, as a farm's tasks do, and simulate only their share)
+    lost = [_chunk_files(out, k, 2)[0] for k in (1, 2)]
+    for f in lost:
+        os.remove(f)
     log = _run(args)
-    assert "1 to go" in log and os.path.isfile(other)
+    assert "2 to go" in log and all(os.path.isfile(f) for f in lost)
+    assert log.count("frames simulated in") == 2, log
+    for w, f in enumerate(lost):
+        assert f"[w{w}] {os.path.splitext(os.path.basename(f))[0]}: " in log, log
 
 
 def test_simulated_source_serves_the_data_source_interface(tmp_path, body):
@@ -246,8 +248,9 @@ def test_simulated_source_serves_the_data_source_interface(tmp_path, body):
 
 def test_the_farm_template_simulates_in_chunks_and_packs_the_same_dataset(simdata, tmp_path):
     """farm/simdata.yaml passes `openjd check`; `openjd run` runs the two chunks as separate
-    Simulate tasks and packs them (chunk 2's sequences are already there, from the module's
-    `make simdata` run, so only chunk 1 simulates: the tasks resume like make simdata); packing
+    Simulate tasks and packs them (all sequences but one of chunk 1 are already there, from the
+    module's `make simdata` run, so only that one is simulated: the tasks resume like make
+    simdata); packing
     the same chunk files elsewhere gives the same dataset."""
     import shutil
 
@@ -258,7 +261,7 @@ def test_the_farm_template_simulates_in_chunks_and_packs_the_same_dataset(simdat
     p = subprocess.run([openjd, "check", template], capture_output=True, text=True)
     assert p.returncode == 0 and "passes validation" in p.stdout, p.stdout + p.stderr
     out = tmp_path / "farm"
-    for f in _chunk_files(src, 2, 2):
+    for f in _chunk_files(src, 2, 2) + _chunk_files(src, 1, 2)[1:]:
         dst = out / os.path.relpath(f, src)
         dst.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(f, dst)
@@ -268,7 +271,7 @@ def test_the_farm_template_simulates_in_chunks_and_packs_the_same_dataset(simdat
                        text=True, timeout=1200, env=dict(os.environ, PYTHONPATH=ROOT))
     assert p.returncode == 0, p.stdout[-4000:] + p.stderr[-2000:]
     assert "Chunks run: 3" in p.stdout  # two Simulate tasks and the Pack
-    assert p.stdout.count("frames simulated in") == 2, p.stdout[-4000:]  # chunk 1's two sequences
+    assert p.stdout.count("frames simulated in") == 1, p.stdout[-4000:]  # chunk 1's missing sequence
     meta = json.load(open(out / "meta.json"))
     assert {ph: c["sequences"] for ph, c in meta["counts"].items()} == {"train": 2, "val": 1, "test": 1}
     other = tmp_path / "one_machine"
