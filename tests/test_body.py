@@ -104,7 +104,7 @@ def test_rotation_roundtrip_and_pose_features():
     np.testing.assert_allclose(f[:, :9].reshape(3, 3, 3), Rb[:, 1], atol=1e-6)  # L_Hip first, row-major
 
 
-def test_regenerating_the_body_is_deterministic(body, tmp_path):
+def test_regenerating_the_body_is_deterministic(body, tmp_path, anny_cache):
     """`make body` rebuilds exactly the committed asset from anny's bundled data."""
     pytest.importorskip("anny")
     from capenet.body.anny_body import build_default_body
