@@ -264,7 +264,7 @@ def test_bake_anim_bad_bundle_is_a_user_error(blender_env, tmp_path):
 
 
 @pytest.fixture(scope="session")
-def standins(tmp_path_factory, body):
+def standins(tmp_path_factory, body, anny_cache):
     """Stand-in targets made without any licensed asset, and an AMASS-style pose file."""
     import json
 

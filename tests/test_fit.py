@@ -73,7 +73,7 @@ def test_fit_in_other_units_and_axes(body, remeshed):
     np.testing.assert_array_equal(fit.valid, ref.valid)
 
 
-def test_fit_follows_a_taller_heavier_body(body):
+def test_fit_follows_a_taller_heavier_body(body, anny_cache):
     """Per-bone scaling: the aligned bundle body lands on a body of other proportions."""
     pytest.importorskip("anny")
     from capenet.body.anny_body import build_default_body
