@@ -21,7 +21,7 @@ import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 
 from capenet.mesh import (MeshHierarchy, barycentric_upsampling, build_hierarchy,
-                          cached_hierarchy, decimate_qem, hierarchy_cache_key)
+                          cached_decimation, cached_hierarchy, decimate_qem, hierarchy_cache_key)
 from cape_addon.core.geometry import closest_point_barycentric
 
 REPO = Path(__file__).resolve().parents[1]
@@ -442,3 +442,24 @@ def test_cached_hierarchy(tmp_path):
     _assert_same(h1, build_hierarchy(V, F, n_down=3))
     assert hierarchy_cache_key(V, F, 2) != hierarchy_cache_key(V, F, 3)
     assert hierarchy_cache_key(V + 1e-3, F, 3) != hierarchy_cache_key(V, F, 3)
+
+
+def test_cached_decimation_is_decimate_qem_stored_once_per_exact_input(tmp_path, monkeypatch):
+    import capenet.mesh.hierarchy as H
+
+    V, F = _grid_mesh(21)
+    keep, nf = cached_decimation(V, F, 200, tmp_path)
+    ref = decimate_qem(V, F, 200)
+    assert np.array_equal(keep, ref[0]) and np.array_equal(nf, ref[1]) and keep.dtype == nf.dtype == np.int64
+    (f,) = tmp_path.iterdir()
+    # a second call reads the file: it never decimates again
+    monkeypatch.setattr(H, "decimate_qem", lambda *a: (_ for _ in ()).throw(AssertionError("decimated again")))
+    keep2, nf2 = cached_decimation(V, F, 200, tmp_path)
+    assert np.array_equal(keep2, keep) and np.array_equal(nf2, nf)
+    # another target or a moved vertex (even by 1e-12 m) is another input
+    monkeypatch.undo()
+    cached_decimation(V, F, 150, tmp_path)
+    V2 = V.copy()
+    V2[0, 0] += 1e-12
+    cached_decimation(V2, F, 200, tmp_path)
+    assert len(list(tmp_path.iterdir())) == 3

@@ -33,9 +33,9 @@ seed = 1
 
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory, body):
-    from capenet.mesh import decimate_qem
+    from capenet.mesh import DECIMATION_CACHE, cached_decimation
 
-    keep, faces = decimate_qem(body.vertices, body.faces, 600)
+    keep, faces = cached_decimation(body.vertices, body.faces, 600, DECIMATION_CACHE)
     W = body.weights[keep]
     small = Body(vertices=body.vertices[keep], faces=faces, joints=body.joints, parents=body.parents,
                  joint_names=body.joint_names, weights=W / W.sum(1, keepdims=True), smpl_to_body=body.smpl_to_body)

@@ -10,7 +10,7 @@ import numpy as np
 from cape_addon.core.body import Body
 from cape_addon.core.geometry import closest_points_on_mesh
 
-from ..mesh import decimate_qem
+from ..mesh import DECIMATION_CACHE, cached_decimation
 
 
 def remesh(body: Body, n_vertices: int, relax: int = 2) -> Body:
@@ -20,7 +20,7 @@ def remesh(body: Body, n_vertices: int, relax: int = 2) -> Body:
     centroid of its neighbours and back onto the original surface, so no vertex sits where an
     original one did; skinning weights are interpolated from the original triangles.
     """
-    keep, faces = decimate_qem(body.vertices, body.faces, n_vertices)
+    keep, faces = cached_decimation(body.vertices, body.faces, n_vertices, DECIMATION_CACHE)
     V = body.vertices[keep].copy()
     n = len(V)
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])

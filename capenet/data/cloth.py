@@ -113,10 +113,10 @@ class ClothBase:
     """The coarsened body every garment of one body is cut from, computed once per body."""
 
     def __init__(self, body: Body, n_vertices: int = BASE_VERTICES):
-        from ..mesh import decimate_qem
+        from ..mesh import DECIMATION_CACHE, cached_decimation
 
         self.body = body
-        self.keep, self.faces = decimate_qem(body.vertices, body.faces, n_vertices)
+        self.keep, self.faces = cached_decimation(body.vertices, body.faces, n_vertices, DECIMATION_CACHE)
         self.model = G.GarmentModel(body)
         self.normals = body.normals.astype(np.float64)
         J = {n: i for i, n in enumerate(body.joint_names)}

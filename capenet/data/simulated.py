@@ -275,11 +275,11 @@ class Simulator:
     """Builds one Blender scene per sequence and runs the cloth solver (needs ``bpy``)."""
 
     def __init__(self, body: Body, base: ClothBase | None = None):
-        from ..mesh import decimate_qem
+        from ..mesh import DECIMATION_CACHE, cached_decimation
 
         self.body = body
         self.base = base or ClothBase(body)
-        keep, faces = decimate_qem(body.vertices, body.faces, PROXY_VERTICES)
+        keep, faces = cached_decimation(body.vertices, body.faces, PROXY_VERTICES, DECIMATION_CACHE)
         self.proxy = (body.vertices[keep] + 0.001 * self.base.normals[keep], faces, body.weights[keep])
         self.mapper = BodyMapper(body, self.base)
 

@@ -10,9 +10,11 @@ import importlib
 from typing import TYPE_CHECKING
 
 __all__ = [
+    "DECIMATION_CACHE",
     "MeshHierarchy",
     "barycentric_upsampling",
     "build_hierarchy",
+    "cached_decimation",
     "cached_hierarchy",
     "decimate_qem",
     "hierarchy_cache_key",
@@ -20,7 +22,8 @@ __all__ = [
 
 if TYPE_CHECKING:  # pragma: no cover
     from .hierarchy import (MeshHierarchy, barycentric_upsampling, build_hierarchy,
-                            cached_hierarchy, decimate_qem, hierarchy_cache_key)
+                            DECIMATION_CACHE, cached_decimation, cached_hierarchy, decimate_qem,
+                            hierarchy_cache_key)
 
 
 def __getattr__(name: str):

@@ -41,8 +41,14 @@ __all__ = [
     "MeshHierarchy",
     "build_hierarchy",
     "cached_hierarchy",
+    "cached_decimation",
+    "DECIMATION_CACHE",
     "hierarchy_cache_key",
 ]
+
+#: where :func:`cached_decimation`'s callers in the project keep their results (ignored folder)
+DECIMATION_CACHE = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
+                                ".cache", "decimation")
 
 # Weight of the boundary constraint planes, relative to the face-area weight of
 # ordinary face planes (a boundary plane of edge e gets weight
@@ -656,12 +662,44 @@ def build_hierarchy(vertices, faces, n_down: int = 4, factor: int = 2) -> MeshHi
 
 def hierarchy_cache_key(vertices, faces, n_down: int = 4) -> str:
     """sha256 hex of (faces as '<i4', vertices rounded to 1e-6 as '<f8', n_down)."""
+    return _mesh_key(vertices, faces, n_down, decimals=6)
+
+
+def _mesh_key(vertices, faces, number: int, decimals: int | None = None) -> str:
+    """sha256 hex of (faces as '<i4', vertices (rounded to ``decimals`` if given) as '<f8',
+    the number), -0.0 counted as 0.0."""
     h = hashlib.sha256()
     h.update(np.ascontiguousarray(faces).astype("<i4").tobytes())
-    v = np.round(np.asarray(vertices, dtype=np.float64), 6) + 0.0  # +0.0: no -0.0
+    v = np.asarray(vertices, dtype=np.float64)
+    v = (np.round(v, decimals) if decimals is not None else v) + 0.0  # +0.0: no -0.0
     h.update(np.ascontiguousarray(v).astype("<f8").tobytes())
-    h.update(str(int(n_down)).encode())
+    h.update(str(int(number)).encode())
     return h.hexdigest()
+
+
+def cached_decimation(vertices, faces, target_vertices, cache_dir) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`decimate_qem`, stored once per input under ``cache_dir``.
+
+    The file is ``cache_dir/decimation_<sha256>.npz``, keyed by the exact input (faces as
+    '<i4', vertices as '<f8', the target); it is written atomically, so worker processes that
+    decimate the same body at once each write a complete file.
+
+    Returns:
+        keep: (target,) int64 kept vertex indices; new_faces: (F', 3) int64 (as decimate_qem).
+    """
+    cache_dir = os.fspath(cache_dir)
+    path = os.path.join(cache_dir, f"decimation_{_mesh_key(vertices, faces, target_vertices)}.npz")
+    if os.path.exists(path):
+        with np.load(path) as d:
+            return d["keep"].astype(np.int64), d["faces"].astype(np.int64)
+    keep, new_faces = decimate_qem(vertices, faces, target_vertices)
+    os.makedirs(cache_dir, exist_ok=True)
+    from cape_addon.core.atomic import replaced
+
+    with replaced(path, "decimation cache") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, keep=keep, faces=new_faces)
+    return keep, new_faces
 
 
 def cached_hierarchy(vertices, faces, cache_dir, n_down: int = 4) -> MeshHierarchy:
