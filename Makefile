@@ -32,8 +32,11 @@ $(STAMP): requirements.txt
 
 venv: $(STAMP)
 
+# The suite in parallel: one pytest-xdist worker per core (TEST_JOBS=1 runs it in one process),
+# each test module whole in one worker (its module fixtures are built once), the slowest modules first.
+TEST_JOBS ?= auto
 test: $(STAMP)
-	$(PY) -m pytest -q --durations=15 tests
+	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder --durations=15 tests
 
 # Regenerate the open default body from anny's bundled assets (offline, deterministic).
 body: $(STAMP)

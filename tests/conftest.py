@@ -7,13 +7,31 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(ROOT, ".cache", "anny"))
+# Under pytest-xdist (make test) the workers share the cores: torch (OpenMP) in each worker and in
+# the processes it starts takes its share of them, not all of them (two workers of two spinning
+# OpenMP threads each on two cores made the training tests 4 times slower)
+if "PYTEST_XDIST_WORKER_COUNT" in os.environ:
+    os.environ.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))))
 
 BODY_PATH = os.path.join(ROOT, "models", "bodies", "anny_default.npz")
 
 # ---- anny's cache: built once per machine (~3 min of one core, 790 MB), on first use. On a fresh
 # clone the session builds it in the background from its start, in a folder of its own that is
 # moved into place only when complete, and the tests that need anny run last (fixture anny_cache).
+# The build holds an exclusive lock on ANNY_CACHE_DIR + ".lock" for as long as it runs; the
+# fixture takes the lock shared, so it waits for the build in any process (pytest-xdist workers).
 _WARMUP = None
+
+_BUILD = """import os, shutil, sys
+from capenet.body.anny_body import load_anny
+load_anny()  # into ANNY_CACHE_DIR = the temporary folder
+tmp, cache = sys.argv[1], sys.argv[2]
+os.makedirs(cache, exist_ok=True)
+for name in os.listdir(tmp):  # one rename per top-level folder: the cache appears whole
+    if not os.path.exists(os.path.join(cache, name)):
+        os.rename(os.path.join(tmp, name), os.path.join(cache, name))
+shutil.rmtree(tmp, ignore_errors=True)
+"""
 
 
 def _cache_files(folder):
@@ -22,55 +40,64 @@ def _cache_files(folder):
     return glob.glob(os.path.join(folder, "**", "*.safetensors"), recursive=True)
 
 
+def _lock_path():
+    return os.path.abspath(os.environ["ANNY_CACHE_DIR"]) + ".lock"
+
+
 def pytest_sessionstart(session):
     global _WARMUP
+    import fcntl
     import importlib.util
     import subprocess
     import tempfile
 
-    cache = os.environ["ANNY_CACHE_DIR"]
+    if hasattr(session.config, "workerinput"):
+        return  # a pytest-xdist worker: the controlling process started the build
+    cache = os.path.abspath(os.environ["ANNY_CACHE_DIR"])
     if _cache_files(cache) or importlib.util.find_spec("anny") is None:
         return
-    os.makedirs(os.path.dirname(os.path.abspath(cache)), exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix="anny_warmup_", dir=os.path.dirname(os.path.abspath(cache)))
-    code = "from capenet.body.anny_body import load_anny; load_anny()"
+    os.makedirs(os.path.dirname(cache), exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix="anny_warmup_", dir=os.path.dirname(cache))
+    lock = open(_lock_path(), "w")
+    fcntl.flock(lock, fcntl.LOCK_EX)
     env = dict(os.environ, ANNY_CACHE_DIR=tmp, PYTHONPATH=ROOT)
-    proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    _WARMUP = (proc, tmp, cache)
-
-
-def _finish_warmup(wait: bool) -> None:
-    """Wait for the background build (or stop it) and move a complete cache into place."""
-    global _WARMUP
-    import shutil
-
-    if _WARMUP is None:
-        return
-    proc, tmp, cache = _WARMUP
-    _WARMUP = None
-    if not wait:
-        proc.kill()
-    if proc.wait() == 0 and wait:
-        for f in _cache_files(tmp):
-            dst = os.path.join(cache, os.path.relpath(f, tmp))
-            os.makedirs(os.path.dirname(dst), exist_ok=True)
-            os.replace(f, dst)
-    shutil.rmtree(tmp, ignore_errors=True)
+    proc = subprocess.Popen([sys.executable, "-c", _BUILD, tmp, cache], env=env, pass_fds=(lock.fileno(),),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    lock.close()  # the build keeps the lock until it exits
+    _WARMUP = (proc, tmp)
 
 
 def pytest_sessionfinish(session, exitstatus):
-    _finish_warmup(wait=False)
+    import shutil
+
+    if _WARMUP is not None:  # a build no test waited for: stopped, its partial folder removed
+        proc, tmp = _WARMUP
+        proc.kill()
+        proc.wait()
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+#: the slowest modules (several minutes between them), started first so that pytest-xdist's
+#: ``--dist loadfile`` workers finish together; the others follow in their own order
+SLOW_FIRST = ("test_simulated.py", "test_extension.py", "test_train.py", "test_ddp.py")
 
 
 def pytest_collection_modifyitems(session, config, items):
-    late = [i for i in items if "anny_cache" in getattr(i, "fixturenames", ())]
-    items[:] = [i for i in items if "anny_cache" not in getattr(i, "fixturenames", ())] + late
+    def key(item):
+        name = os.path.basename(str(item.fspath))
+        rank = SLOW_FIRST.index(name) if name in SLOW_FIRST else len(SLOW_FIRST)
+        return "anny_cache" in getattr(item, "fixturenames", ()), rank
+
+    items.sort(key=key)  # stable: each module keeps its own order
 
 
 @pytest.fixture(scope="session")
 def anny_cache():
-    """anny's cache, complete (the session's background build finished and moved into place)."""
-    _finish_warmup(wait=True)
+    """anny's cache, complete: waits for the session's background build (in whichever process)."""
+    import fcntl
+
+    with open(_lock_path(), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_SH)
     return os.environ["ANNY_CACHE_DIR"]
 
 
@@ -95,25 +122,28 @@ def body_mesh(body):
     return body.vertices, body.faces
 
 
+HIERARCHY_CACHE = os.path.join(ROOT, ".cache", "hierarchy")  # the one training and export use
+
+
 @pytest.fixture(scope="session")
 def body_hier(body_mesh):
-    from capenet.mesh import build_hierarchy
+    from capenet.mesh import cached_hierarchy
 
-    return build_hierarchy(*body_mesh, n_down=4)
+    return cached_hierarchy(*body_mesh, HIERARCHY_CACHE, n_down=4)
 
 
 @pytest.fixture(scope="session")
 def dec_mesh(body_mesh):
     """The body decimated to 6,890 vertices (SMPL's count): (V (6890, 3), F (F', 3))."""
-    from capenet.mesh import decimate_qem
+    from capenet.mesh import DECIMATION_CACHE, cached_decimation
 
     V, F = body_mesh
-    keep, nf = decimate_qem(V, F, 6890)
+    keep, nf = cached_decimation(V, F, 6890, DECIMATION_CACHE)
     return V[keep], nf
 
 
 @pytest.fixture(scope="session")
 def dec_hier(dec_mesh):
-    from capenet.mesh import build_hierarchy
+    from capenet.mesh import cached_hierarchy
 
-    return build_hierarchy(*dec_mesh, n_down=4)
+    return cached_hierarchy(*dec_mesh, HIERARCHY_CACHE, n_down=4)
