@@ -233,6 +233,10 @@ class Progress:
         print(("\r" + line) if self.tty else line, end="" if self.tty and i < self.total else "\n", flush=True)
 
 
+#: validations redraw ``loss.png`` at most this often (seconds); the end of a run always draws it
+PLOT_EVERY_S = 60.0
+
+
 def plot_curves(run_dir: str) -> None:
     import matplotlib
 
@@ -330,7 +334,7 @@ class Run:
                              f"over {self.world} processes")
         self.batch = cfg.optim.batch_size // self.world  # this process's part of each batch
         self.state = {"epoch": 0, "step": 0, "global_step": 0, "best": math.inf, "train_seconds": 0.0, "stale": 0}
-        self.t_start = time.time()
+        self.t_start = self.t_plot = time.time()  # t_plot: when loss.png was last drawn
         self.last_path = os.path.join(args.run, "last.pt")
         self.metrics_path = os.path.join(args.run, "metrics.jsonl")
 
@@ -474,7 +478,9 @@ def _validate_and_checkpoint(r: Run, steps_per_epoch: int) -> None:
     else:
         r.state["stale"] = r.state.get("stale", 0) + 1
     checkpoint(r, r.last_path, val)
-    plot_curves(r.args.run)
+    if time.time() - r.t_plot >= PLOT_EVERY_S:  # a long run's curves follow it; the run's end plots anyway
+        plot_curves(r.args.run)
+        r.t_plot = time.time()
 
 
 def train_epoch(r: Run, gen_ddp, disc_ddp, clf_ddp, steps_per_epoch: int, deadline) -> bool:

@@ -68,10 +68,15 @@ def run_train(data, cfg, run, *extra):
     return main(["--config", str(cfg), "--data", str(data), "--run", str(run), "--log-every", "2", "--ckpt-every", "5", *extra])
 
 
-def test_train_resume_plot_export(tiny_data, tmp_path):
+def test_train_resume_plot_export(tiny_data, tmp_path, monkeypatch):
+    import capenet.train as train_mod
+
     data, cfg = tiny_data
     run = tmp_path / "run"
+    drawn, real_plot = [], train_mod.plot_curves
+    monkeypatch.setattr(train_mod, "plot_curves", lambda d: drawn.append(d) or real_plot(d))
     run_train(data, cfg, run, "--epochs", "2")
+    assert drawn == [str(run)]  # two validations within a minute: the curves are drawn once, at the end
     assert (run / "last.pt").is_file() and (run / "best.pt").is_file() and (run / "loss.png").is_file()
     rows = [json.loads(l) for l in open(run / "metrics.jsonl")]
     train = [r for r in rows if r["kind"] == "train"]
@@ -79,7 +84,9 @@ def test_train_resume_plot_export(tiny_data, tmp_path):
     assert len(val) == 2 and train[-1]["recon"] < train[0]["recon"]
     with pytest.raises(SystemExit, match="pass --resume"):
         run_train(data, cfg, run)
+    monkeypatch.setattr(train_mod, "PLOT_EVERY_S", 0.0)  # a long run: every validation redraws them too
     run_train(data, cfg, run, "--resume")  # to the config's 3 epochs
+    assert len(drawn) == 1 + 2
     val = [json.loads(l) for l in open(run / "metrics.jsonl") if '"val"' in l]
     assert [v["epoch"] for v in val] == [1, 2, 3]
     # stop mid-epoch and resume to the same place
