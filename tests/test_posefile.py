@@ -38,6 +38,23 @@ def test_midpoint_is_the_slerp_halfway_rotation():
     np.testing.assert_allclose(_angle(out.poses[1], src.poses[0]), _angle(out.poses[1], src.poses[1]), atol=1e-9)
 
 
+def test_in_between_frames_turn_at_constant_speed():
+    """2 frames at 1 fps into 5 fps: the frame at fraction t (1/5 ... 4/5) is R0 · exp(t log(R0ᵀ R1)),
+    the rotation a fraction t along the arc (a normalised linear blend agrees only at ½)."""
+    from cape_addon.core.rotations import matrix_to_axis_angle
+
+    src = _seq(2, 1.0, seed=3)
+    out = resample(src, 5.0)
+    assert len(out.poses) == 6
+    R0, R1 = axis_angle_to_matrix(src.poses.reshape(2, 24, 3))
+    rel = matrix_to_axis_angle(np.swapaxes(R0, -1, -2) @ R1)
+    for k in range(1, 5):
+        t = k / 5
+        np.testing.assert_allclose(axis_angle_to_matrix(out.poses[k].reshape(24, 3)), R0 @ axis_angle_to_matrix(t * rel),
+                                   atol=1e-9, err_msg=f"t = {t}")
+        np.testing.assert_allclose(out.trans[k], (1 - t) * src.trans[0] + t * src.trans[1], atol=1e-12)
+
+
 @pytest.mark.parametrize("src_fps", [60, 120])
 @pytest.mark.parametrize("dst_fps", [24, 25, 30])
 def test_rates_keep_duration_and_the_end_frames(src_fps, dst_fps):
