@@ -541,7 +541,7 @@ def write_doc(r: dict, path: str, frames: int) -> None:
          f"p90 {r['live_update_p90_ms']:.1f} ms; handler {r['live_handler_ms']:.1f} ms"),
         (f"Bake {frames} frames + Alembic", f"{r[f'bake{frames}_s']:.1f} s", f"pose {r['bake_pose_s']:.1f}, decode {r['bake_decode_s']:.1f}, keep outside {r['bake_keep_outside_s']:.1f}, keys {r['bake_write_s']:.1f}, export {r['bake_export_s']:.1f} s"),
         ("Bake: share of time decoding", f"{100 * r['bake_decode_fraction']:.0f} %", ""),
-        ("Bake: peak memory", f"{r[f'bake{frames}_peak_mb']:.0f} MB", "max RSS of the Blender process"),
+        ("Bake: peak memory", f"{r[f'bake{frames}_peak_mb']:.0f} MB", "peak resident memory of the Blender process, its own (VmHWM)"),
         ("Blender cloth, T-shirt on the same body and motion", f"{r['cloth_s_per_frame']:.2f} s/frame", f"{r['cloth_vertices']} vertices, quality {r['cloth_quality']}"),
         ("CAPE bake per frame vs cloth", f"{r['speedup_vs_cloth']:.0f}× faster", ""),
     ]

@@ -26,6 +26,22 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from cape_cli import addon_module, ensure_addon, op  # noqa: E402
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident memory (MB) since it started its program. Linux: VmHWM of
+    /proc/self/status. Not ru_maxrss there: it keeps the high-water mark of the process image
+    before exec, which for a child started with vfork (Python's subprocess) is the parent's peak
+    (make bench's own bandwidth arrays, 4 GB, were reported as the bake's)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return rss / 2 ** 20 if sys.platform == "darwin" else rss / 1024  # bytes on macOS, KiB elsewhere
+
+
 def demo_scene(bpy, frames: int, bundle: str = ""):
     return addon_module(bpy, "blender.dress").demo_scene(bpy.context, frames, bundle)
 
@@ -75,7 +91,7 @@ def bench_bake(bpy, frames: int) -> dict:
     dress.export_alembic(bpy.context, obj, path)
     t_abc = time.perf_counter() - t1
     total = t_bake + t_abc
-    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak_mb = peak_rss_mb()
     return {f"bake{frames}_s": total, "bake_pose_s": timings["pose"], "bake_decode_s": timings["decode"],
             "bake_keep_outside_s": timings["keep_outside"], "bake_write_s": timings["write"], "bake_export_s": t_abc,
             "bake_other_s": total - sum(timings.values()) - t_abc, f"bake{frames}_peak_mb": peak_mb,
