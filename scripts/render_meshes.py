@@ -66,8 +66,23 @@ def render(meshes, out, colors=None, labels=None, size=(1600, 800), view="front"
             x = 0.0
         V = np.asarray(V, dtype=np.float64)
         w = np.ptp(V[:, 0])
-        Vs = V + np.array([x - V[:, 0].min(), 0.0, -r * row_h])
-        x += w + gap
+        t = None
+        if k < len(labels) and labels[k]:
+            cu = bpy.data.curves.new(f"label{k}", "FONT")
+            cu.body = labels[k]
+            cu.size = 0.07
+            cu.align_x = "CENTER"
+            t = bpy.data.objects.new(f"label{k}", cu)
+            t.rotation_euler = (math.pi / 2, 0, 0)
+            tm = bpy.data.materials.new(f"tmat{k}")
+            tm.diffuse_color = (0.1, 0.1, 0.1, 1.0)
+            cu.materials.append(tm)
+            scene.collection.objects.link(t)
+            bpy.context.view_layer.update()
+        # each mesh in a slot as wide as it or its label, whichever is wider (labels never overlap)
+        slot = max(w, t.dimensions.x if t is not None else 0.0)
+        Vs = V + np.array([x + (slot - w) / 2 - V[:, 0].min(), 0.0, -r * row_h])
+        x += slot + gap
         me = bpy.data.meshes.new(f"mesh{k}")
         me.from_pydata(Vs.tolist(), [], np.asarray(F).tolist())
         me.update()
@@ -85,19 +100,11 @@ def render(meshes, out, colors=None, labels=None, size=(1600, 800), view="front"
             me.color_attributes.active_color = attr
         bbmin = np.minimum(bbmin, Vs.min(0))
         bbmax = np.maximum(bbmax, Vs.max(0))
-        if k < len(labels) and labels[k]:
-            cu = bpy.data.curves.new(f"label{k}", "FONT")
-            cu.body = labels[k]
-            cu.size = 0.07
-            cu.align_x = "CENTER"
-            t = bpy.data.objects.new(f"label{k}", cu)
-            t.location = (float(Vs[:, 0].mean()), float(Vs[:, 1].min()) - 0.05, float(Vs[:, 2].min()) - 0.12)
-            t.rotation_euler = (math.pi / 2, 0, 0)
-            tm = bpy.data.materials.new(f"tmat{k}")
-            tm.diffuse_color = (0.1, 0.1, 0.1, 1.0)
-            cu.materials.append(tm)
-            scene.collection.objects.link(t)
+        if t is not None:
+            t.location = (float(Vs[:, 0].min() + w / 2), float(Vs[:, 1].min()) - 0.05, float(Vs[:, 2].min()) - 0.12)
             bbmin[2] = min(bbmin[2], Vs[:, 2].min() - 0.16)
+            bbmin[0] = min(bbmin[0], Vs[:, 0].min() + w / 2 - t.dimensions.x / 2)
+            bbmax[0] = max(bbmax[0], Vs[:, 0].min() + w / 2 + t.dimensions.x / 2)
     center = (bbmin + bbmax) / 2
     ext = bbmax - bbmin
     W, H = size
