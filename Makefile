@@ -32,9 +32,11 @@ $(STAMP): requirements.txt
 
 venv: $(STAMP)
 
-# The suite in parallel: one pytest-xdist worker per core (TEST_JOBS=1 runs it in one process),
-# each test module whole in one worker (its module fixtures are built once), the slowest modules first.
-TEST_JOBS ?= auto
+# The suite in parallel: one pytest-xdist worker per core, at most 4 (the slowest module takes about
+# a third of the whole on 2 cores, so more workers gain little and each holds torch and bpy), each
+# test module whole in one worker (its module fixtures are built once), the slowest modules first.
+# TEST_JOBS=1 runs it in one worker.
+TEST_JOBS ?= $(shell n=$$(nproc 2>/dev/null || echo 2); echo $$(( n < 4 ? n : 4 )))
 test: $(STAMP)
 	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder --durations=15 tests
 
