@@ -61,8 +61,9 @@ def pytest_sessionstart(session):
     lock = open(_lock_path(), "w")
     fcntl.flock(lock, fcntl.LOCK_EX)
     env = dict(os.environ, ANNY_CACHE_DIR=tmp, PYTHONPATH=ROOT)
-    proc = subprocess.Popen([sys.executable, "-c", _BUILD, tmp, cache], env=env, pass_fds=(lock.fileno(),),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    with open(cache + ".build.log", "w") as log:
+        proc = subprocess.Popen([sys.executable, "-c", _BUILD, tmp, cache], env=env, pass_fds=(lock.fileno(),),
+                                stdout=log, stderr=subprocess.STDOUT)
     lock.close()  # the build keeps the lock until it exits
     _WARMUP = (proc, tmp)
 
@@ -98,7 +99,15 @@ def anny_cache():
 
     with open(_lock_path(), "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_SH)
-    return os.environ["ANNY_CACHE_DIR"]
+    cache = os.path.abspath(os.environ["ANNY_CACHE_DIR"])
+    if not _cache_files(cache):  # the background build failed: say why, rather than build it in every worker
+        try:
+            with open(cache + ".build.log") as fh:
+                why = fh.read()[-2000:]
+        except OSError:
+            why = "no build was started (is anny installed?)"
+        pytest.fail(f"anny's cache {cache} could not be built:\n{why}")
+    return cache
 
 
 @pytest.fixture(scope="session")
