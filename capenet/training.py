@@ -25,7 +25,8 @@ def generator_losses(gen, disc, x, pose, outfit, edges, w: LossWeights, x_enc=No
     k = w.length_scale if scale is None else scale
     if isinstance(k, torch.Tensor):
         l_rec, l_edge = recon_l1(recon * k, x * k), edge_loss(recon * k, x * k, edges)
-        m_rec, m_edge = recon_l1(recon, x).item(), edge_loss(recon, x, edges).item()
+        with torch.no_grad():  # the same in metres, for the logs only (no graph kept)
+            m_rec, m_edge = recon_l1(recon, x).item(), edge_loss(recon, x, edges).item()
     else:
         l_rec, l_edge = k * recon_l1(recon, x), k * edge_loss(recon, x, edges)
         m_rec, m_edge = l_rec.item() / k, l_edge.item() / k
@@ -39,7 +40,8 @@ def generator_losses(gen, disc, x, pose, outfit, edges, w: LossWeights, x_enc=No
     if normals is not None and w.inside > 0:
         l_in = inside_penalty(recon * k, normals)
         total = total + w.inside * l_in
-        parts["inside"] = inside_penalty(recon, normals).item()
+        with torch.no_grad():
+            parts["inside"] = inside_penalty(recon, normals).item()  # metres, for the logs
     if clf is not None and w.adv > 0:
         l_a = confusion_loss(clf(mu))
         total = total + w.adv * l_a
