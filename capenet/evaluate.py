@@ -142,9 +142,9 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
         import torch
 
         from .checkpoint import load_checkpoint
-        from .mesh import cached_hierarchy
+        from .mesh import HIERARCHY_CACHE, cached_hierarchy
 
-        hier = cached_hierarchy(body.vertices, body.faces, os.path.join(ROOT, ".cache", "hierarchy"))
+        hier = cached_hierarchy(body.vertices, body.faces, HIERARCHY_CACHE)
         coma, _ = load_checkpoint(coma_ckpt, hier)
     err = {"cape": [], "pca": [], "coma": []}
     for s in range(0, N, batch):

@@ -343,9 +343,9 @@ def untrained_model(hierarchy, cfg: CapeConfig) -> CAPE:
 
 def body_hierarchy(body: Body, n_down: int = 4):
     """The mesh hierarchy of a body's topology, built once and cached under ``.cache/hierarchy``."""
-    from .mesh import cached_hierarchy
+    from .mesh import HIERARCHY_CACHE, cached_hierarchy
 
-    return cached_hierarchy(body.vertices, body.faces, os.path.join(ROOT, ".cache", "hierarchy"), n_down=n_down)
+    return cached_hierarchy(body.vertices, body.faces, HIERARCHY_CACHE, n_down=n_down)
 
 
 def config_rationale(path: str) -> str:

@@ -351,9 +351,9 @@ def setup(args) -> Run:
     r.train_split, r.val_split, r.val_rule = training_splits(args.data)
     if r.train_split.disp.shape[1] != r.body.n_vertices:
         raise SystemExit(f"{args.data}: displacements have {r.train_split.disp.shape[1]} vertices, body.npz {r.body.n_vertices}")
-    from .mesh import cached_hierarchy
+    from .mesh import HIERARCHY_CACHE, cached_hierarchy
 
-    hier = cached_hierarchy(r.body.vertices, r.body.faces, os.path.join(ROOT, ".cache", "hierarchy"))
+    hier = cached_hierarchy(r.body.vertices, r.body.faces, HIERARCHY_CACHE)
     if args.model == "coma":  # the unconditioned baseline: reconstruction and edge losses only
         r.model = MeshAutoencoder(hier, cfg.network).to(r.device)
         cfg.loss.kl, cfg.loss.gan, cfg.loss.adv = 0.0, 0.0, 0.0  # (the inside penalty applies to both)

@@ -131,12 +131,9 @@ def body_mesh(body):
     return body.vertices, body.faces
 
 
-HIERARCHY_CACHE = os.path.join(ROOT, ".cache", "hierarchy")  # the one training and export use
-
-
 @pytest.fixture(scope="session")
 def body_hier(body_mesh):
-    from capenet.mesh import cached_hierarchy
+    from capenet.mesh import HIERARCHY_CACHE, cached_hierarchy  # the one training and export use
 
     return cached_hierarchy(*body_mesh, HIERARCHY_CACHE, n_down=4)
 
@@ -153,6 +150,6 @@ def dec_mesh(body_mesh):
 
 @pytest.fixture(scope="session")
 def dec_hier(dec_mesh):
-    from capenet.mesh import cached_hierarchy
+    from capenet.mesh import HIERARCHY_CACHE, cached_hierarchy
 
     return cached_hierarchy(*dec_mesh, HIERARCHY_CACHE, n_down=4)

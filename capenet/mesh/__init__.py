@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 
 __all__ = [
     "DECIMATION_CACHE",
+    "HIERARCHY_CACHE",
     "MeshHierarchy",
     "barycentric_upsampling",
     "build_hierarchy",
@@ -22,7 +23,7 @@ __all__ = [
 
 if TYPE_CHECKING:  # pragma: no cover
     from .hierarchy import (MeshHierarchy, barycentric_upsampling, build_hierarchy,
-                            DECIMATION_CACHE, cached_decimation, cached_hierarchy, decimate_qem,
+                            DECIMATION_CACHE, HIERARCHY_CACHE, cached_decimation, cached_hierarchy, decimate_qem,
                             hierarchy_cache_key)
 
 

@@ -43,12 +43,15 @@ __all__ = [
     "cached_hierarchy",
     "cached_decimation",
     "DECIMATION_CACHE",
+    "HIERARCHY_CACHE",
     "hierarchy_cache_key",
 ]
 
-#: where :func:`cached_decimation`'s callers in the project keep their results (ignored folder)
-DECIMATION_CACHE = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
-                                ".cache", "decimation")
+_CACHE = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), ".cache")
+#: where the project's callers of :func:`cached_hierarchy` and :func:`cached_decimation` keep
+#: their results (ignored folders of the repository)
+HIERARCHY_CACHE = os.path.join(_CACHE, "hierarchy")
+DECIMATION_CACHE = os.path.join(_CACHE, "decimation")
 
 # Weight of the boundary constraint planes, relative to the face-area weight of
 # ordinary face planes (a boundary plane of edge e gets weight
