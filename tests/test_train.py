@@ -75,8 +75,9 @@ def test_train_resume_plot_export(tiny_data, tmp_path, monkeypatch):
     run = tmp_path / "run"
     drawn, real_plot = [], train_mod.plot_curves
     monkeypatch.setattr(train_mod, "plot_curves", lambda d: drawn.append(d) or real_plot(d))
+    monkeypatch.setattr(train_mod, "PLOT_EVERY_S", 1e9)  # however slow the machine: no validation is due to redraw
     run_train(data, cfg, run, "--epochs", "2")
-    assert drawn == [str(run)]  # two validations within a minute: the curves are drawn once, at the end
+    assert drawn == [str(run)]  # two validations since the last drawing: the curves are drawn once, at the end
     assert (run / "last.pt").is_file() and (run / "best.pt").is_file() and (run / "loss.png").is_file()
     rows = [json.loads(l) for l in open(run / "metrics.jsonl")]
     train = [r for r in rows if r["kind"] == "train"]
