@@ -40,10 +40,19 @@ class OptimConfig:
     # the discriminator's real examples: "same" (the generator's batch) or "own" (a batch drawn
     # on its own, from a second permutation of the training frames, as the official code draws it)
     d_real_batch: str = "same"
+    # a motion model (network.motion_window_s > 0): the share of training frames decoded with
+    # dynamics 0 (the pose-only part alone), so that Dynamics 0 is a good pose-only model
+    static_share: float = 0.0
+    # start from these weights (an npz of capenet.export --save-weights, e.g. the shipped
+    # pose-only model): parameters of the same name and shape are loaded, new ones (the dynamic
+    # head) keep their initialisation. Relative to the repository root. "" = from scratch.
+    init_weights: str = ""
 
     def __post_init__(self):
         if not 0.0 <= self.encode_other_frame <= 1.0:
             raise ValueError(f"encode_other_frame is a probability in [0, 1], got {self.encode_other_frame!r}")
+        if not 0.0 <= self.static_share < 1.0:
+            raise ValueError(f"static_share is a fraction in [0, 1), got {self.static_share!r}")
         if self.d_real_batch not in ("same", "own"):
             raise ValueError(f"d_real_batch must be 'same' or 'own', got {self.d_real_batch!r}")
 

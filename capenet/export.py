@@ -36,7 +36,9 @@ class _DecoderExport(nn.Module):
         super().__init__()
         self.decoder = decoder
 
-    def forward(self, z, pose, outfit):
+    def forward(self, z, pose, outfit, motion=None, dynamics=None):
+        if motion is not None:  # a motion decoder takes [pose | motion | dynamics] as one input
+            pose = torch.cat([pose, motion, dynamics], dim=1)
         return self.decoder(z, pose, outfit)
 
 
@@ -87,12 +89,22 @@ def export_decoder_traced(model: CAPE, path: str) -> None:
     unconditioned baseline."""
     cfg = model.cfg
     args = (torch.zeros(2, cfg.nz), torch.zeros(2, cfg.pose_dim), torch.zeros(2, cfg.n_outfits))
+    names = decoder_inputs(model)
+    if len(names) > 3:
+        args += (torch.zeros(2, cfg.motion_size), torch.ones(2, 1))
     with torch.no_grad(), export_mode(model):
         torch.onnx.export(
-            _DecoderExport(model.decoder).eval(), args, path, input_names=["z", "pose", "outfit"],
+            _DecoderExport(model.decoder).eval(), args, path, input_names=names,
             output_names=["offsets"], opset_version=OPSET, dynamo=False,
-            dynamic_axes={"z": {0: "batch"}, "pose": {0: "batch"}, "outfit": {0: "batch"}, "offsets": {0: "batch"}},
+            dynamic_axes={**{n: {0: "batch"} for n in names}, "offsets": {0: "batch"}},
         )
+
+
+def decoder_inputs(model) -> list[str]:
+    """The exported decoder's input names: z, pose, outfit, and for a motion decoder motion and
+    dynamics."""
+    dyn = getattr(model.decoder, "dynamic", None) is not None
+    return ["z", "pose", "outfit"] + (["motion", "dynamics"] if dyn else [])
 
 
 def export_encoder(model: CAPE, path: str) -> None:
@@ -316,11 +328,12 @@ def write_bundle(model: CAPE, body: Body, out_dir: str, name: str, *, outfits=OU
             "outfits": list(outfits),
             "condition_joints": list(CONDITION_JOINT_NAMES),
             "pose_encoding": "local rotation matrices of condition_joints, row-major, bundle frame",
+            **({"motion": model.cfg.motion_spec().to_manifest()} if decoder_inputs(model)[3:] else {}),
             "units": "metres",
             "up_axis": up,
             "forward_axis": forward,
             "network": model.cfg.to_dict(),
-            "onnx": {"opset": OPSET, "decoder_inputs": ["z", "pose", "outfit"], "decoder_outputs": ["offsets"],
+            "onnx": {"opset": OPSET, "decoder_inputs": decoder_inputs(model), "decoder_outputs": ["offsets"],
                      "encoder_inputs": ["offsets"], "encoder_outputs": ["mean", "logvar"], **dec_info},
             "provenance": {"code_revision": git_revision(), "exported": datetime.date.today().isoformat(), **provenance},
             "metrics": metrics,

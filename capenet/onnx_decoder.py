@@ -407,6 +407,9 @@ class DecoderGraph:
         inputs = [helper.make_tensor_value_info("z", TensorProto.FLOAT, [B, cfg.nz]),
                   helper.make_tensor_value_info("pose", TensorProto.FLOAT, [B, cfg.pose_dim]),
                   helper.make_tensor_value_info("outfit", TensorProto.FLOAT, [B, cfg.n_outfits])]
+        if dec.dynamic is not None:
+            inputs += [helper.make_tensor_value_info("motion", TensorProto.FLOAT, [B, cfg.motion_size]),
+                       helper.make_tensor_value_info("dynamics", TensorProto.FLOAT, [B, 1])]
         pm = dec.cond.pose
         p = self.tiny_linear("pose", pm[0].weight, pm[0].bias)
         p = g.op("LeakyRelu", [p], alpha=float(pm[1].negative_slope))
@@ -430,6 +433,14 @@ class DecoderGraph:
             rows = g.op("Reshape", [y, g.shape(self.sizes[0], -1)])
             y = g.op("Reshape", [g.op("Gather", [rows, self._index(np.argsort(self.perm[0]))], axis=0), g.shape(self.sizes[0], -1, 3)])
         y = g.op("Transpose", [y], perm=[1, 0, 2])
+        if dec.dynamic is not None:  # + dynamics · (MLP coefficients · basis), DynamicHead
+            mlp = dec.dynamic.mlp
+            a = g.op("Concat", ["z", "pose", "motion", "outfit"], axis=1)
+            a = g.op("LeakyRelu", [self.tiny_linear(a, mlp[0].weight, mlp[0].bias)], alpha=float(mlp[1].negative_slope))
+            a = g.op("LeakyRelu", [self.tiny_linear(a, mlp[2].weight, mlp[2].bias)], alpha=float(mlp[3].negative_slope))
+            a = g.op("Mul", [self.tiny_linear(a, mlp[4].weight, mlp[4].bias), "dynamics"])
+            d = g.op("MatMul", [a, g.const(0.01 * _np(dec.dynamic.basis))])  # (B, V·3)
+            y = g.op("Add", [y, g.op("Reshape", [d, g.shape(-1, self.sizes[0], 3)])])
         if dec.masked:
             m = g.op("MatMul", ["outfit", g.const(_np(dec.out_mask))])  # (B, V)
             y = g.op("Mul", [y, g.op("Unsqueeze", [m, g.const(np.array([2], np.int64))])])
@@ -466,7 +477,11 @@ def parity_inputs(cfg, B: int, seed: int = 0):
     q = q * torch.sign(torch.diagonal(r, dim1=-2, dim2=-1))[:, None, :]
     pose = q.reshape(B, cfg.pose_dim)
     outfit = torch.eye(cfg.n_outfits)[torch.arange(B) % cfg.n_outfits]
-    return z.numpy(), pose.numpy().astype(np.float32), outfit.numpy()
+    out = (z.numpy(), pose.numpy().astype(np.float32), outfit.numpy())
+    if cfg.motion_size:  # a motion window of a wide spread, and dynamics amounts from 0 to 2
+        motion = 0.3 * torch.randn(B, cfg.motion_size, generator=g)
+        out += (motion.numpy(), np.linspace(0.0, 2.0, B, dtype=np.float32).reshape(B, 1))
+    return out
 
 
 def max_deviation_mm(decoder, onnx_file: str, batches=(1, 5), seed: int = 0, threads: int = 0) -> float:
@@ -481,10 +496,14 @@ def max_deviation_mm(decoder, onnx_file: str, batches=(1, 5), seed: int = 0, thr
     worst = 0.0
     decoder = decoder.eval()
     for i, B in enumerate(batches):
-        z, pose, outfit = parity_inputs(decoder.cfg, B, seed + i)
+        z, pose, outfit, *motion = parity_inputs(decoder.cfg, B, seed + i)
+        cond = np.concatenate([pose, *motion], axis=1)
         with torch.no_grad():
-            ref = decoder(torch.from_numpy(z), torch.from_numpy(pose), torch.from_numpy(outfit)).numpy()
-        got = sess.run(["offsets"], {"z": z, "pose": pose, "outfit": outfit})[0]
+            ref = decoder(torch.from_numpy(z), torch.from_numpy(cond), torch.from_numpy(outfit)).numpy()
+        feeds = {"z": z, "pose": pose, "outfit": outfit}
+        if motion:
+            feeds.update(motion=motion[0], dynamics=motion[1])
+        got = sess.run(["offsets"], feeds)[0]
         if got.shape != ref.shape or not np.isfinite(got).all():
             return float("inf")
         worst = max(worst, float(np.linalg.norm(got - ref, axis=-1).max() * 1000.0))

@@ -62,6 +62,7 @@ class Split:
         self.outfit = np.asarray(d.clo_label, np.float32)[rows]
         self.seq = np.asarray(d.seq)[rows]
         self.meta = d.meta
+        self._rot, self._trans = rot, np.asarray(d.trans, np.float64)[rows]
         # frames grouped by sequence: for each frame its sorted position, its sequence's first
         # sorted position and frame count (what same_sequence draws from)
         order = np.argsort(self.seq, kind="stable")
@@ -73,6 +74,26 @@ class Split:
 
     def __len__(self):
         return len(self.pose)
+
+    def add_motion(self, spec, static_share: float = 0.0) -> None:
+        """Append each frame's motion window (:func:`cape_addon.core.conditioning.condition_sequence`
+        over its sequence, at the dataset's fps) and a dynamics amount to the pose input: the
+        decoder input of a motion model. The amount is 0 on a fixed ``static_share`` of the frames
+        (spread evenly, the same in every epoch and on every rank), 1 on the others: the pose-only
+        part is trained on its own there, so that Dynamics 0 is a pose-only model."""
+        from cape_addon.core.conditioning import condition_sequence
+
+        fps = float(self.meta.get("fps", 30.0))
+        manifest = {"condition_joints": [], "motion": spec.to_manifest()}
+        motion = np.zeros((len(self), spec.size), np.float32)
+        for k in np.unique(self.seq):
+            rows = np.flatnonzero(self.seq == k)  # in time order (contiguous in the layout)
+            R = self._rot[rows].reshape(len(rows), 24, 3, 3)
+            motion[rows] = condition_sequence(manifest, R, self._trans[rows], fps)["motion"]
+        amount = np.ones((len(self), 1), np.float32)
+        if static_share > 0:
+            amount[(np.arange(len(self)) * 0.6180339887498949) % 1.0 < static_share] = 0.0
+        self.pose = np.concatenate([self.pose, motion, amount], axis=1)
 
     def batch(self, idx, device, other=None, share=(0, 1)):
         """Frames ``idx`` (sorted) as (disp, pose, outfit); with ``other`` = (p, rng), a fourth
@@ -349,6 +370,10 @@ def setup(args) -> Run:
     np.random.seed(o.seed)
     r.body = dataset_body(args.data)
     r.train_split, r.val_split, r.val_rule = training_splits(args.data)
+    spec = cfg.network.motion_spec()
+    if spec is not None:  # validation with the full dynamics
+        r.train_split.add_motion(spec, cfg.optim.static_share)
+        r.val_split.add_motion(spec)
     if r.train_split.disp.shape[1] != r.body.n_vertices:
         raise SystemExit(f"{args.data}: displacements have {r.train_split.disp.shape[1]} vertices, body.npz {r.body.n_vertices}")
     from .mesh import HIERARCHY_CACHE, cached_hierarchy
@@ -359,6 +384,8 @@ def setup(args) -> Run:
         cfg.loss.kl, cfg.loss.gan, cfg.loss.adv = 0.0, 0.0, 0.0  # (the inside penalty applies to both)
     else:
         r.model = CAPE(hier, cfg.network).to(r.device)
+    if cfg.optim.init_weights:
+        init_from_weights(r.model, os.path.join(ROOT, cfg.optim.init_weights))
     cover = r.train_split.coverage()
     named = recorded_clothing(args.data, cover.shape[1])
     # the clothing vertices validation measures: the set the dataset names (the official CAPE
@@ -388,6 +415,29 @@ def setup(args) -> Run:
     r.opt_g, r.opt_d, r.opt_c = make_optimizers(r.model, cfg)
     os.makedirs(args.run, exist_ok=True)
     return r
+
+
+def init_from_weights(model, path: str) -> list[str]:
+    """Load the parameters of a weights file (:func:`capenet.checkpoint.save_weights`) whose name
+    and shape match ``model``'s (a motion model started from the shipped pose-only one: its new
+    dynamic head keeps its initialisation; buffers such as the output mask come from the data).
+    Returns the names loaded; SystemExit when nothing matches."""
+    from cape_addon.core.npzio import load_npz
+
+    try:
+        d = load_npz(path)
+    except Exception as exc:
+        raise SystemExit(f"optim.init_weights: {path} is not a readable weights file ({exc})") from None
+    own = dict(model.named_parameters())
+    got = [k[len("param/"):] for k in d if k.startswith("param/")]
+    loaded = [k for k in got if k in own and tuple(own[k].shape) == tuple(d["param/" + k].shape)]
+    if not loaded:
+        raise SystemExit(f"optim.init_weights: no parameter of {path} fits this network")
+    with torch.no_grad():
+        for k in loaded:
+            own[k].copy_(torch.from_numpy(d["param/" + k]))
+    print(f"initialised {len(loaded)} of {len(own)} parameter tensors from {path}", flush=True)
+    return loaded
 
 
 def resume(r: Run) -> None:

@@ -11,6 +11,9 @@ Options (``--help`` lists them too):
     --outfit NAME       outfit type, e.g. longlong (default: the object's setting)
     --seed N            style seed (z ~ N(0, I) from it)
     --strength X        displacement scale (default 1)
+    --dynamics X        how much the clothing follows the motion, 0 to 2 (0: the pose-only
+                        model; default: the object's setting, 1 for a new one); for models
+                        with a motion input
     --allow-inside      keep the inward part of the displacements (default: removed, no cloth inside the body)
     --frames A-B        frame range, negative frames too (-10-20) (default: the scene's)
     --bone-map FILE     bone map as JSON {bundle joint: armature bone} (default: detected)
@@ -49,6 +52,7 @@ def parse(argv):
     ap.add_argument("--outfit", metavar="NAME", help="outfit type, e.g. longlong (default: the object's setting)")
     ap.add_argument("--seed", type=int, help=f"style seed, 0 to {MAX_SEED} (z ~ N(0, I) from it)")
     ap.add_argument("--strength", type=float, help="displacement scale, 0 to 10 (default 1)")
+    ap.add_argument("--dynamics", type=float, help="how much the clothing follows the motion, 0 to 2 (default: the object's, 1)")
     ap.add_argument("--allow-inside", action="store_true", help="keep the inward part of the displacements (default: removed)")
     ap.add_argument("--frames", metavar="A-B", help="frame range, e.g. 1-120 or -10-20 (default: the scene's)")
     ap.add_argument("--bone-map", metavar="FILE.json", help="bone map {joint: bone} (default: detected from bone names)")
@@ -193,6 +197,12 @@ def main(argv) -> int:
             s.strength = dressing.check_strength(a.strength)  # the panel's own limits
         except dressing.DressError as exc:
             raise Fail(f"--{exc}") from None
+    if a.dynamics is not None:
+        dressing = addon_module(bpy, "core.dressing")
+        try:
+            s.dynamics = dressing.check_dynamics(a.dynamics)  # the panel's own limits
+        except dressing.DressError as exc:
+            raise Fail(f"--{exc}") from None
     if a.allow_inside:
         s.keep_outside = False
     fitting = addon_module(bpy, "blender.fitting")
@@ -210,7 +220,8 @@ def main(argv) -> int:
         scn.frame_end = int(arm.animation_data.action.frame_range[1])  # the keyed motion's last frame
         view_layer.objects.active = obj
     start, end = parse_frames(a.frames, bpy.context.scene, addon_module(bpy, "core.dressing").MAX_FRAME)
-    print(f"bake_anim: baking {obj.name} frames {start}-{end}, outfit {s.outfit}, seed {s.seed}", flush=True)
+    dyn = f", dynamics {s.dynamics:g}" if bundle.motion is not None else ""
+    print(f"bake_anim: baking {obj.name} frames {start}-{end}, outfit {s.outfit}, seed {s.seed}{dyn}", flush=True)
     op(bpy.ops.cape.bake, frame_start=start, frame_end=end)
     if a.materials:
         dress = addon_module(bpy, "blender.dress")

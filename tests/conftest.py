@@ -153,3 +153,30 @@ def dec_hier(dec_mesh):
     from capenet.mesh import HIERARCHY_CACHE, cached_hierarchy
 
     return cached_hierarchy(*dec_mesh, HIERARCHY_CACHE, n_down=4)
+
+
+def write_motion_bundle(out: str, body, hier, window_s: float = 0.6, dynamic_std: float = 0.3, seed: int = 5):
+    """An untrained motion model (default config with a motion window; the dynamic head's last
+    layer random, so that the motion visibly moves the clothing) exported as a bundle at ``out``;
+    returns the model."""
+    import torch
+
+    from capenet.config import load_config
+    from capenet.export import untrained_model, write_bundle
+
+    torch.manual_seed(seed)
+    cfg = load_config(os.path.join(ROOT, "configs", "default.toml"))
+    cfg.network.dec_output_scale = 0.5  # clothing-sized offsets from an untrained network
+    cfg.network.motion_window_s, cfg.network.motion_rate = window_s, 15.0
+    model = untrained_model(hier, cfg.network)
+    with torch.no_grad():
+        torch.nn.init.normal_(model.decoder.dynamic.mlp[-1].weight, std=dynamic_std)
+    write_bundle(model, body, out, "motion-test", trained=False, provenance={"data": "none"}, metrics={})
+    return model
+
+
+@pytest.fixture(scope="session")
+def motion_bundle(tmp_path_factory, body, body_hier):
+    """(model, bundle folder) of :func:`write_motion_bundle`."""
+    out = str(tmp_path_factory.mktemp("motion") / "bundle")
+    return write_motion_bundle(out, body, body_hier), out

@@ -186,3 +186,61 @@ def test_flop_count_keeps_the_vertex_count_through_reshapes(tmp_path):
                       dynamic_axes={"z": {0: "B"}, "y": {0: "B"}}, dynamo=False)
     r = count_flops(path, batch=3)
     assert r["gemm_flops"] == 2 * 500 * 3 * 8 * 16
+
+
+@pytest.fixture(scope="module")
+def exported_motion(tmp_path_factory, body, body_hier):
+    """A random motion model (a dynamic head with a non-zero last layer) and its bundle."""
+    from conftest import write_motion_bundle
+
+    out = str(tmp_path_factory.mktemp("export") / "motion")
+    return write_motion_bundle(out, body, body_hier, window_s=0.4), load_bundle(out)
+
+
+def test_motion_bundle_declares_its_window_and_dynamics_scale_the_dynamic_part(exported_motion):
+    from cape_addon.core.conditioning import condition_sequence
+
+    model, bundle = exported_motion
+    spec = bundle.motion
+    assert bundle.manifest["motion"]["window_s"] == 0.4 and spec.samples == 6
+    assert bundle.manifest["onnx"]["decoder_inputs"] == ["z", "pose", "outfit", "motion", "dynamics"]
+    assert bundle.manifest["onnx"]["decoder_graph"] == "capenet.onnx_decoder"  # the hand-built graph passed parity
+    g = np.random.default_rng(1)
+    from cape_addon.core.rotations import axis_angle_to_matrix
+
+    R = axis_angle_to_matrix(0.3 * np.cumsum(g.normal(size=(12, 24, 3)) * 0.2, axis=0))
+    trans = np.cumsum(g.normal(size=(12, 3)) * 0.03, axis=0)
+    inp = condition_sequence(bundle, R, trans, 30.0)
+    z = np.tile(g.normal(size=(1, 18)).astype(np.float32), (12, 1))
+    outfit = outfit_one_hot(bundle, 0, 12)
+    dec = Decoder(bundle, max_batch=5)
+    at = {a: dec.decode(z, inp["pose"], outfit, motion=inp["motion"], dynamics=a) for a in (0.0, 1.0, 2.0)}
+    with torch.no_grad():  # PyTorch's decoder at the same inputs
+        cond = np.concatenate([inp["pose"], inp["motion"], np.ones((12, 1), np.float32)], 1)
+        want = model.decoder(torch.from_numpy(z), torch.from_numpy(cond), torch.from_numpy(outfit)).numpy()
+        cond[:, -1] = 0
+        static = model.decoder(torch.from_numpy(z), torch.from_numpy(cond), torch.from_numpy(outfit)).numpy()
+    np.testing.assert_allclose(at[1.0], want, atol=1e-5)
+    np.testing.assert_allclose(at[0.0], static, atol=1e-5)
+    # the dynamic part is summed: it is linear in the amount, and zero without motion
+    dyn = at[1.0] - at[0.0]
+    assert np.abs(dyn).max() > 1e-3
+    np.testing.assert_allclose(at[2.0] - at[0.0], 2 * dyn, atol=1e-5)
+    np.testing.assert_array_equal(dec.decode(z, inp["pose"], outfit), at[0.0])
+    with pytest.raises(ValueError, match="dynamics must be a number from 0 to 2"):
+        dec.decode(z, inp["pose"], outfit, motion=inp["motion"], dynamics=3.0)
+
+
+def test_a_malformed_motion_declaration_names_the_manifest(exported_motion, tmp_path):
+    _, bundle = exported_motion
+    bad = tmp_path / "bad"
+    shutil.copytree(bundle.path, bad)
+    m = json.loads((bad / "bundle.json").read_text())
+    m["motion"]["samples"] = 10 ** 9
+    (bad / "bundle.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match=r"bundle.json: 'motion.samples' must be an integer from 1 to 64"):
+        load_bundle(bad)
+    m["motion"] = dict(bundle.manifest["motion"], window_s=0.2, samples=3, size=3 * 45)  # a window the network was not built for
+    (bad / "bundle.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match="decoder.onnx input 'motion' has shape"):
+        load_bundle(bad)

@@ -95,6 +95,12 @@ def test_a_file_saved_with_live_preview_plays_its_bake_without_the_extension(ble
     assert "EXT LIVE AGAIN OK" in scenario("saved_preview.py", blender_env, "ext", tmp_path).stdout
 
 
+def test_the_motion_window_scrubs_bakes_and_falls_back_like_the_preview(blender_env, motion_bundle):
+    out = scenario("motion.py", blender_env, motion_bundle[1]).stdout
+    for tag in ("SCRUB OK", "DYNAMICS OK", "KEYFRAME OK", "BAKE OK", "FALLBACK OK"):
+        assert tag in out, out[-3000:]
+
+
 def test_live_preview_follows_an_edited_bone_map(blender_env):
     out = scenario("dresser_cache.py", blender_env).stdout
     assert "DRESSER CACHE OK" in out and "DROPPED JOB OK" in out

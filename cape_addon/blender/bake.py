@@ -11,7 +11,8 @@ import numpy as np
 from ..core.atomic import replaced
 from ..core.dressing import DressError, frame_range
 from . import scene
-from .dresser import _BAKING, decode_frames, make_dresser, outfit_vector, set_z, settings_signature, z_vector
+from .dresser import (_BAKING, decode_frames, make_dresser, motion_for, outfit_vector, set_z, settings_signature,
+                      wants_motion, z_vector)
 from .preview import set_live
 
 
@@ -25,6 +26,11 @@ class BakeJob:
     Phases: ``pose`` (frame by frame: set the frame, read the mapped bones), ``decode``
     (batched), ``write`` (shape keys and keyframes, at once). ``timings`` holds seconds per phase
     (``keep_outside``, the posed-frame Keep Outside done during ``decode``, counted apart).
+
+    A bundle with a motion input (at Dynamics above 0) also needs each frame's past window: read
+    from the armature's action as the live preview reads it (so a bake equals the preview),
+    or, where the action is not the pose (constraints, drivers, NLA), by setting the frames of
+    the first frame's window too in the ``pose`` phase (:attr:`motion_source` says which).
     """
 
     def __init__(self, context, obj, start: int, end: int):
@@ -35,7 +41,20 @@ class BakeJob:
         outfit_vector(obj, self.dresser.bundle)  # fail now, not after posing every frame
         self.names = self.dresser.pose_bones
         self.frame0 = (self.scene.frame_current, self.scene.frame_subframe)
-        self.posed = np.empty((len(self.frames), len(self.names), 4, 4))
+        self.pre: list[int] = []  # frames before the range posed for the window (not baked)
+        self.motion_source = "none"
+        if wants_motion(obj, self.dresser):
+            from .poses import ActionPoses, scene_fps, window_frames
+
+            if ActionPoses(self.arm, self.names[:len(self.dresser.joints)]).reason is None:
+                self.motion_source = "action"
+            else:
+                self.motion_source = "frames"
+                back = window_frames(self.dresser.motion, scene_fps(self.scene), self.frames[0])[:-1]
+                self.pre = [int(f) for f in back]
+        self.pose_frames = self.pre + self.frames
+        self.motion = None
+        self.posed = np.empty((len(self.pose_frames), len(self.names), 4, 4))
         self.coords = None
         self.i = 0
         self.phase = "pose"
@@ -48,7 +67,7 @@ class BakeJob:
     def progress(self) -> float:
         n = len(self.frames)
         if self.phase == "pose":
-            return 0.45 * self.i / n
+            return 0.45 * self.i / len(self.pose_frames)
         if self.phase == "decode":
             return 0.45 + 0.5 * self.i / n
         return 0.95 if not self.done else 1.0
@@ -64,15 +83,18 @@ class BakeJob:
         t0 = time.perf_counter()
         try:
             if self.phase == "pose":
-                while self.i < len(self.frames):  # at least one frame per step
-                    self.scene.frame_set(self.frames[self.i])
+                while self.i < len(self.pose_frames):  # at least one frame per step
+                    self.scene.frame_set(self.pose_frames[self.i])
                     dg = bpy.context.evaluated_depsgraph_get()
                     self.posed[self.i] = scene.posed_bones(self.arm.evaluated_get(dg), self.names)
                     self.i += 1
                     if time.perf_counter() - t0 >= budget_s:
                         break
+                if self.i == len(self.pose_frames):
+                    self.motion = self._motion()
+                    self.posed = self.posed[len(self.pre):]
                 self.timings["pose"] += time.perf_counter() - t0
-                if self.i == len(self.frames):
+                if self.i == len(self.pose_frames):
                     self.phase, self.i = "decode", 0
                     self.coords = np.empty((len(self.frames), len(self.dresser.rest_vertices), 3), np.float32)
             elif self.phase == "decode":
@@ -80,7 +102,8 @@ class BakeJob:
                 k0 = self.dresser.timings["keep_outside"]
                 while self.i < len(self.frames):  # at least one batch per step
                     e = min(len(self.frames), self.i + B)
-                    self.coords[self.i:e] = decode_frames(self.obj, self.dresser, self.posed[self.i:e])
+                    m = None if self.motion is None else self.motion[self.i:e]
+                    self.coords[self.i:e] = decode_frames(self.obj, self.dresser, self.posed[self.i:e], motion=m)
                     self.i = e
                     if time.perf_counter() - t0 >= budget_s:
                         break
@@ -98,6 +121,17 @@ class BakeJob:
             self._release()
             raise
         return self.done
+
+    def _motion(self):
+        """The frames' motion input, once every frame is posed (None: Dynamics 0 or pose-only)."""
+        if self.motion_source == "action":
+            return motion_for(self.obj, self.dresser, self.arm, self.frames)[0]
+        if self.motion_source == "frames":
+            from .poses import scene_fps
+
+            n = len(self.pre)
+            return self.dresser.motion_input(self.posed, scene_fps(self.scene), np.arange(n, len(self.pose_frames)))
+        return None
 
     def _write(self):
         obj, s = self.obj, self.obj.cape

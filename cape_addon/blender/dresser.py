@@ -94,6 +94,8 @@ def settings_signature(obj, bundle) -> str:
     s = obj.cape
     d = {"bundle": bundle.path, "outfit": s.outfit, "z": [round(float(v), 6) for v in z_vector(s, bundle.latent_size)],
          "strength": round(s.strength, 6), "bones": sorted(bone_map_dict(s).items())}
+    if bundle.motion is not None:
+        d["dynamics"] = round(s.dynamics, 6)
     return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -182,13 +184,43 @@ def outfit_vector(obj, bundle) -> np.ndarray:
     return outfit_one_hot(bundle, name)
 
 
-def decode_frames(obj, dresser, posed: np.ndarray, progress=None) -> np.ndarray:
+def decode_frames(obj, dresser, posed: np.ndarray, progress=None, motion: np.ndarray | None = None) -> np.ndarray:
     """(B, len(dresser.pose_bones), 4, 4) posed bone matrices → (B, V, 3) absolute shape-key
-    coordinates."""
+    coordinates. ``motion``: (B, size) the frames' motion input (:func:`motion_for`), or None
+    (Dynamics 0)."""
     s = obj.cape
     bundle = dresser.bundle
     return dresser.coordinates(z_vector(s, bundle.latent_size), outfit_vector(obj, bundle), posed, s.strength,
-                               keep_outside=s.keep_outside, progress=progress)
+                               keep_outside=s.keep_outside, progress=progress, motion=motion,
+                               dynamics=s.dynamics if motion is not None else 0.0)
+
+
+def wants_motion(obj, dresser) -> bool:
+    """Whether decoding ``obj`` needs the motion window: the bundle has a motion input and the
+    object's Dynamics is above 0 (at 0 the output is the pose-only model's, window or not)."""
+    return dresser.motion is not None and obj.cape.dynamics > 0
+
+
+def motion_for(obj, dresser, arm, frames) -> tuple[np.ndarray | None, str]:
+    """The motion input (len(frames), size) of the given (increasing) frames, from the
+    armature's action (:class:`.poses.ActionPoses`, no frame change), and "" ; or (None, why)
+    where the window cannot be read that way (constraints, drivers, NLA), or (None, "") where
+    no window is wanted (:func:`wants_motion`)."""
+    from .poses import ActionPoses, scene_fps
+
+    if not wants_motion(obj, dresser):
+        return None, ""
+    src = ActionPoses(arm, dresser.pose_bones[:len(dresser.joints)])
+    if src.reason is not None:
+        return None, f"the armature has {src.reason}"
+    fps = scene_fps(bpy.context.scene)
+    frames = np.asarray(frames, np.float64)
+    back = dresser.motion.frames_back(fps)
+    seq = np.arange(frames[0] - back, frames[-1] + 0.5)  # contiguous frames at the scene's rate
+    idx = np.rint(frames - seq[0]).astype(np.int64)
+    if not np.allclose(seq[idx], frames):
+        raise ValueError("motion_for: frames must be whole frames apart")
+    return dresser.motion_input(src.at(seq), fps, idx), ""
 
 
 def current_pose(dresser, arm, depsgraph=None) -> np.ndarray:

@@ -71,6 +71,8 @@ class CAPE_PT_model(_Sub, bpy.types.Panel):
             col.label(text=f"{b.vertex_count} vertices, z {b.latent_size}, {len(b.outfits)} outfits")
             if not b.trained:
                 col.label(text="Untrained placeholder network", icon="ERROR")
+            if b.motion is not None:
+                col.label(text=f"Motion input: the last {b.motion.window_s:g} s (Dynamics)", icon="ANIM")
             _wrapped(col.column(align=True), f"Licence: {b.licence}", icon="UNLOCKED" if b.redistributable else "LOCKED")
             if not b.redistributable:
                 col.label(text="Not redistributable: do not share it", icon="ERROR")
@@ -115,6 +117,14 @@ class CAPE_PT_bone_map(_Base, bpy.types.Panel):
                 row.prop(it, "bone", text="")
 
 
+def _has_motion(obj) -> bool:
+    """Whether the object's bundle has a motion input (the Dynamics setting applies)."""
+    try:
+        return state.bundle_for(obj, networks=False).motion is not None
+    except Exception:  # noqa: BLE001 - a broken bundle is reported by the Model panel
+        return False
+
+
 class CAPE_PT_clothing(_Sub, bpy.types.Panel):
     bl_label = "Clothing"
 
@@ -126,6 +136,11 @@ class CAPE_PT_clothing(_Sub, bpy.types.Panel):
         row.prop(s, "seed")
         row.operator("cape.resample", text="", icon="FILE_REFRESH")
         col.prop(s, "strength", slider=True)
+        if _has_motion(_target(context)):
+            col.prop(s, "dynamics", slider=True)
+            if s.live and s.motion_status and s.dynamics > 0:
+                _wrapped(col.column(align=True), f"Preview at Dynamics 0: {s.motion_status} (the bake sets each frame)",
+                         icon="INFO")
         col.prop(s, "keep_outside")
         row = col.row(align=True)
         row.operator("cape.dress", icon="MOD_CLOTH")

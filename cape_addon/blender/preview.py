@@ -6,8 +6,8 @@ from ..core.dressing import Dresser
 from ..core.runtime import sample_z
 from . import scene, state
 from .dresser import (
-    _BAKING, _MUTED, USER_ERRORS, cached_dresser, current_pose, decode_frames, make_dresser, outfit_vector, quietly,
-    set_z, z_vector,
+    _BAKING, _MUTED, USER_ERRORS, cached_dresser, current_pose, decode_frames, make_dresser, motion_for, outfit_vector,
+    quietly, set_z, z_vector,
 )
 
 # ------------------------------------------------------------------ preview
@@ -21,7 +21,7 @@ def dress(obj, depsgraph=None, allow_fit: bool = False) -> Dresser:
     Validates first: on error nothing is changed (``allow_fit``: fit a mesh of another topology
     first if it has no fit yet)."""
     d, arm = make_dresser(obj, allow_fit=allow_fit)
-    coords = decode_frames(obj, d, current_pose(d, arm, depsgraph))
+    coords = _decode_current(obj, d, arm, depsgraph)
     if len(obj.cape.z) != d.bundle.latent_size:
         set_z(obj, sample_z(obj.cape.seed, d.bundle.latent_size))
     scene.ensure_basis(obj, obj.cape)
@@ -31,6 +31,19 @@ def dress(obj, depsgraph=None, allow_fit: bool = False) -> Dresser:
     obj.cape.status = ""
     set_live(obj, True)
     return d
+
+
+def _decode_current(obj, dresser, arm, depsgraph=None):
+    """(1, V, 3) shape-key coordinates of the current frame: its pose from the depsgraph, its
+    motion window from the action (:func:`.dresser.motion_for`); where the window cannot be had,
+    Dynamics 0, and ``obj.cape.motion_status`` says why."""
+    import bpy
+
+    scn = bpy.context.scene
+    motion, why = motion_for(obj, dresser, arm, [scn.frame_current + scn.frame_subframe])
+    if obj.cape.motion_status != why:
+        obj.cape.motion_status = why
+    return decode_frames(obj, dresser, current_pose(dresser, arm, depsgraph), motion=motion)
 
 
 def split_garments(obj, dresser) -> None:
@@ -48,7 +61,7 @@ def refresh_preview(obj, depsgraph=None) -> None:
         return
     try:
         d, arm = cached_dresser(obj)
-        coords = decode_frames(obj, d, current_pose(d, arm, depsgraph))
+        coords = _decode_current(obj, d, arm, depsgraph)
         scene.write_key(obj, scene.PREVIEW_KEY, coords)
         obj.cape.status = ""
     except USER_ERRORS as exc:

@@ -4,6 +4,7 @@ from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProp
                        StringProperty)
 
 from ..core.dressing import MAX_FRAME, MAX_STRENGTH
+from ..core.runtime import MAX_DYNAMICS
 from . import state
 
 _ENUM_ITEMS: dict = {}  # keep enum item lists alive (Blender reads them after the callback returns)
@@ -71,6 +72,10 @@ class CAPE_ObjectSettings(bpy.types.PropertyGroup):
     z: CollectionProperty(type=CAPE_ZValue)
     strength: FloatProperty(name="Strength", default=1.0, min=0.0, max=MAX_STRENGTH, soft_max=2.0, update=_changed,
                             description="Scale of the clothing displacements (1: as generated)")
+    dynamics: FloatProperty(name="Dynamics", default=1.0, min=0.0, max=MAX_DYNAMICS, update=_changed,
+                            description="How much the clothing follows the motion of the last moments (swing, lag): "
+                            "0 is the pose-only model, 1 as learned, 2 exaggerated. Only for models with a motion input")
+    motion_status: StringProperty(default="", description="Why the live preview shows Dynamics 0 (empty: it shows the motion)")
     keep_outside: BoolProperty(name="Keep Outside Body", default=True, update=_changed,
                                description="Remove the inward part of the displacements so that no cloth vertex goes inside the body")
     live: BoolProperty(name="Live Preview", default=False, update=_live_changed,

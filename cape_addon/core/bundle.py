@@ -98,6 +98,14 @@ class Bundle:
         return bool(self.manifest.get("trained", True))
 
     @property
+    def motion(self):
+        """The decoder's motion input (:class:`cape_addon.core.conditioning.MotionSpec`), or None
+        for a pose-only bundle (validated by :func:`read_manifest`)."""
+        from .conditioning import motion_spec
+
+        return motion_spec(self.manifest)
+
+    @property
     def licence(self) -> str:
         return self.manifest["licence"]
 
@@ -185,6 +193,13 @@ def read_manifest(path: str) -> dict:
         raise _err(path, "outfits must be a non-empty list of names")
     if m["latent_size"] < 1 or m["vertex_count"] < 3:
         raise _err(path, "latent_size and vertex_count must be positive")
+    if "motion" in m:  # the decoder's motion input (cape_addon.core.conditioning)
+        from .conditioning import MotionSpec, MotionSpecError
+
+        try:
+            MotionSpec.from_manifest(m["motion"])
+        except MotionSpecError as exc:
+            raise _err(path, f"{MANIFEST}: {exc}") from None
     for key in ("body", "decoder", "encoder"):  # files of the bundle, inside its folder
         f = m[key]
         inside = os.path.realpath(os.path.join(path, f))
@@ -248,9 +263,10 @@ def check_bundle_networks(bundle: Bundle) -> None:
     m, path = bundle.manifest, bundle.path
     nz, V, n_out = m["latent_size"], m["vertex_count"], len(m["outfits"])
     n_pose = 9 * len(m["condition_joints"])
-    _check_io(path, "decoder.onnx", bundle.session("decoder"),
-              [("z", [None, nz]), ("pose", [None, n_pose]), ("outfit", [None, n_out])],
-              [("offsets", [None, V, 3])])
+    inputs = [("z", [None, nz]), ("pose", [None, n_pose]), ("outfit", [None, n_out])]
+    if bundle.motion is not None:
+        inputs += [("motion", [None, bundle.motion.size]), ("dynamics", [None, 1])]
+    _check_io(path, "decoder.onnx", bundle.session("decoder"), inputs, [("offsets", [None, V, 3])])
     _check_io(path, "encoder.onnx", bundle.session("encoder"),
               [("offsets", [None, V, 3])], [("mean", [None, nz]), ("logvar", [None, nz])])
     bundle.networks_checked = True

@@ -50,6 +50,16 @@ class DressError(ValueError):
     """The target cannot be dressed; the message says why and what to do."""
 
 
+def check_dynamics(amount: float) -> float:
+    """``amount`` as a float, or DressError where it is not a number in [0, MAX_DYNAMICS]."""
+    from .runtime import check_dynamics as check
+
+    try:
+        return check(amount)
+    except (TypeError, ValueError) as exc:
+        raise DressError(str(exc)) from None
+
+
 def check_topology(bundle: Bundle, n_vertices: int, triangles: np.ndarray | None) -> None:
     """Raise :class:`DressError` unless the mesh has the bundle body's vertices and triangles.
 
@@ -120,7 +130,8 @@ class Dresser:
         else:  # the fit's similarity takes the body onto the mesh: mesh ≈ s' R' body + t'
             s, R = 1.0 / fit.info["scale"], np.asarray(fit.info["rotation"]).T
         self.scale, self.mesh_to_bundle = s, R
-        A = orthonormalize(np.asarray(arm_to_mesh, dtype=np.float64)[:3, :3])
+        self.arm_to_mesh_linear = np.asarray(arm_to_mesh, dtype=np.float64)[:3, :3]
+        A = orthonormalize(self.arm_to_mesh_linear)
         self.arm_to_bundle = R @ A
         # a rig whose rest pose is not the bundle's T-pose (an A-pose MakeHuman rig, say)
         body = bundle.body
@@ -162,16 +173,59 @@ class Dresser:
         R = smpl_local_rotations(by_joint, self.bundle.condition_joints, self.arm_to_bundle, self.rest_offsets)
         return R.reshape(R.shape[0], -1).astype(np.float32)
 
+    @property
+    def motion(self):
+        """The bundle's motion input (:class:`cape_addon.core.conditioning.MotionSpec`) or None."""
+        return self.bundle.motion
+
+    def body_motion(self, posed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Posed matrices of frames in time order → what :func:`condition_sequence` takes.
+
+        Args:
+            posed: (T, ≥ len(joints), 4, 4) posed bone matrices (armature space, order of
+                :attr:`pose_bones`; the joints' bones are read).
+        Returns:
+            rotmats (T, 24, 3, 3): the condition joints' local rotations and the Pelvis's
+            rotation, bundle frame (the other joints identity); translation (T, 3): the Pelvis
+            bone's head relative to its rest position, metres, bundle frame.
+        """
+        posed = np.asarray(posed, dtype=np.float64)[:, :len(self.joints)]
+        if not np.isfinite(posed).all():
+            raise DressError("armature pose contains NaN or infinity")
+        deltas = bone_deltas(self.bone_rest[None], posed)
+        by_joint = {j: deltas[:, k] for k, j in enumerate(self.joints)}
+        R = smpl_local_rotations(by_joint, self.joints, self.arm_to_bundle, self.rest_offsets)
+        from .body import SMPL_JOINT_NAMES
+
+        rot = np.tile(np.eye(3), (len(posed), 24, 1, 1))
+        rot[:, [SMPL_JOINT_NAMES.index(j) for j in self.joints]] = R
+        head = posed[:, 0, :3, 3] - self.bone_rest[0][:3, 3]  # Pelvis first (required_joints)
+        trans = self.scale * (head @ (self.mesh_to_bundle @ self.arm_to_mesh_linear).T)
+        return rot, trans
+
+    def motion_input(self, posed: np.ndarray, fps: float, frames=None) -> np.ndarray | None:
+        """The decoder's motion input (len(frames), size) of the given frames (default all) of
+        a posed sequence (:meth:`body_motion`'s ``posed``, frames in time order at ``fps``), or
+        None for a pose-only bundle."""
+        if self.motion is None:
+            return None
+        from .conditioning import condition_sequence
+
+        rot, trans = self.body_motion(posed)
+        return condition_sequence(self.bundle, rot, trans, fps, frames)["motion"]
+
     def coordinates(self, z, outfit_one_hot, posed: np.ndarray, strength: float = 1.0, keep_outside: bool = True,
-                    progress=None) -> np.ndarray:
+                    progress=None, motion: np.ndarray | None = None, dynamics: float = 1.0) -> np.ndarray:
         """(B, len(pose_bones), 4, 4) posed bone matrices → (B, V, 3) float32 absolute shape-key
-        coordinates (rest + :meth:`offsets`, mesh data units)."""
+        coordinates (rest + :meth:`offsets`, mesh data units). ``motion``: (B, size) the
+        frames' motion input (:meth:`motion_input`), for a bundle with one."""
         off = self.offsets(z, outfit_one_hot, self.pose_features(posed), strength, progress, keep_outside=keep_outside,
-                           posed=posed)
+                           posed=posed, motion=motion, dynamics=dynamics)
         return self.rest_vertices.astype(np.float32)[None] + off
 
     def offsets(self, z, outfit_one_hot, features, strength: float = 1.0, progress=None,
-                keep_outside: bool = True, posed: np.ndarray | None = None) -> np.ndarray:
+                keep_outside: bool = True, posed: np.ndarray | None = None, motion: np.ndarray | None = None,
+                dynamics: float = 1.0) -> np.ndarray:
         """Decode and bring into mesh coordinates: (B, V, 3) float32, mesh data units.
 
         ``keep_outside``: remove the inward part of every displacement against the bundle
@@ -180,7 +234,9 @@ class Dresser:
         bone matrices), also against the posed skin (:meth:`Skin.keep_outside`).
         """
         strength = check_strength(strength)
-        d = self.decoder.decode(z, features, outfit_one_hot, progress=progress)  # bundle frame, metres
+        dynamics = check_dynamics(dynamics)
+        d = self.decoder.decode(z, features, outfit_one_hot, progress=progress, motion=motion,
+                                dynamics=dynamics)  # bundle frame, metres
         if keep_outside:
             d = clamp_outside(d, self.bundle.body.normals)
         if self.fit is not None:

@@ -65,14 +65,19 @@ class Decoder:
             return self.bundle.session("decoder", self.threads, spinning=True)
         return self.bundle.session("decoder", self.threads or 1, spinning=False)
 
-    def decode(self, z: np.ndarray, pose: np.ndarray, outfit: np.ndarray, progress=None) -> np.ndarray:
+    def decode(self, z: np.ndarray, pose: np.ndarray, outfit: np.ndarray, progress=None,
+               motion: np.ndarray | None = None, dynamics: float = 1.0) -> np.ndarray:
         """Clothing displacements in the bundle frame.
 
         Args:
             z: (B, nz) or (nz,) latent codes (broadcast over frames).
-            pose: (B, 9·n_joints) pose features (:func:`cape_addon.core.body.pose_features`).
+            pose: (B, 9·n_joints) pose features (:func:`cape_addon.core.conditioning.condition_sequence`).
             outfit: (B, n_outfits) or (n_outfits,) one-hot.
             progress: optional callable(done, total) after each chunk; may raise to cancel.
+            motion: (B, motion size) the motion window of each frame, for a bundle with a motion
+                input (:func:`condition_sequence`); None: no motion (the dynamic part is off).
+            dynamics: the Dynamics amount (0–2): the dynamic part's scale; 0 is exactly the
+                pose-only model. Ignored by pose-only bundles.
         Returns:
             (B, V, 3) float32 metres.
         """
@@ -80,22 +85,42 @@ class Decoder:
         B = pose.shape[0]
         z = np.broadcast_to(np.asarray(z, np.float32).reshape(-1, self.bundle.latent_size), (B, self.bundle.latent_size))
         outfit = np.broadcast_to(np.asarray(outfit, np.float32).reshape(-1, len(self.bundle.outfits)), (B, len(self.bundle.outfits)))
-        for name, arr in (("z", z), ("pose", pose), ("outfit", outfit)):
+        feeds = {"z": z, "pose": pose, "outfit": outfit}
+        spec = self.bundle.motion
+        if spec is not None:
+            dynamics = check_dynamics(dynamics)
+            if motion is None:
+                motion, dynamics = np.zeros((B, spec.size), np.float32), 0.0
+            motion = np.asarray(motion, np.float32)
+            if motion.shape != (B, spec.size):
+                raise ValueError(f"motion must be ({B}, {spec.size}), got {motion.shape}")
+            feeds["motion"] = motion
+            feeds["dynamics"] = np.full((B, 1), dynamics, np.float32)
+        for name, arr in feeds.items():
             if not np.isfinite(arr).all():
                 raise ValueError(f"{name} contains NaN or infinity")
         out = np.empty((B, self.bundle.vertex_count, 3), np.float32)
         session = self.session_for(min(B, self.max_batch))
         for s in range(0, B, self.max_batch):
             e = min(B, s + self.max_batch)
-            out[s:e] = session.run(
-                ["offsets"],
-                {"z": np.ascontiguousarray(z[s:e]), "pose": pose[s:e], "outfit": np.ascontiguousarray(outfit[s:e])},
-            )[0]
+            out[s:e] = session.run(["offsets"], {k: np.ascontiguousarray(v[s:e]) for k, v in feeds.items()})[0]
             if progress is not None:
                 progress(e, B)
         if not np.isfinite(out).all():
             raise ValueError("the decoder produced NaN or infinite offsets")
         return out
+
+
+#: the largest Dynamics amount (the dynamic part's scale); 1 is what the model learned
+MAX_DYNAMICS = 2.0
+
+
+def check_dynamics(amount) -> float:
+    """``amount`` as a float, or ValueError where it is not a number in [0, MAX_DYNAMICS]."""
+    a = float(amount)
+    if not (np.isfinite(a) and 0.0 <= a <= MAX_DYNAMICS):
+        raise ValueError(f"dynamics must be a number from 0 to {MAX_DYNAMICS:g}, got {amount!r}")
+    return a
 
 
 def encode(bundle: Bundle, offsets: np.ndarray, threads: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -13,7 +13,13 @@ holds out the last training frames where a dataset has none, see ``capenet.train
 ``<phase>_clo_label``   (N, 4) f4       outfit one-hot, order of ``meta.json["outfits"]``
 ``.npy``
 ``<phase>_seq.npy``     (N,) i4         sequence id of each frame (splits are by sequence)
+``<phase>_trans.npy``   (N, 3) f4       root (Pelvis) translation, metres, body (bundle) frame;
+                                        optional (a dataset without it reads as zeros)
 ======================  ==============  =====================================================
+
+The frames of one sequence are contiguous and in time order at ``meta.json["fps"]``, so a
+frame's motion window (the poses and translations before it) is the rows before it with the
+same sequence id (:func:`cape_addon.core.conditioning.condition_sequence`).
 
 and ``meta.json``: ``{"source", "vertex_count", "topology_hash", "outfits", "fps", "phases":
 {phase: {"frames", "sequences": [names]}}, "body": <body asset file name or null>, ...}``.
@@ -35,7 +41,8 @@ import numpy as np
 
 OUTFITS = ("shortlong", "shortshort", "longshort", "longlong")
 PHASES = ("train", "val", "test")
-ARRAYS = ("disp", "pose", "rot", "clo_label", "seq")
+ARRAYS = ("disp", "pose", "rot", "clo_label", "seq", "trans")
+OPTIONAL = ("seq", "trans")  # CAPE's own packed files have neither
 
 
 @dataclass
@@ -48,14 +55,16 @@ class Sequence:
     disp: np.ndarray  # (T, V, 3) metres, rest pose, body frame
     outfit: int  # index into OUTFITS
     info: dict = field(default_factory=dict)  # style parameters, motion name, ...
+    trans: np.ndarray | None = None  # (T, 3) root translation, metres, body frame (None: zeros)
 
 
 @dataclass
 class SequenceSource:
     """A sequence to write without holding it in memory.
 
-    ``chunks()`` yields ``(pose (t, 72), rot (t, 24, 3, 3) or (t, 216), disp (t, V, 3))`` whose
-    lengths add up to ``n_frames``.
+    ``chunks()`` yields ``(pose (t, 72), rot (t, 24, 3, 3) or (t, 216), disp (t, V, 3))``, or
+    those and ``trans (t, 3)`` (root translation, metres, body frame; zeros where left out),
+    whose lengths add up to ``n_frames``.
     """
 
     name: str
@@ -67,7 +76,8 @@ class SequenceSource:
 
 def source_from_sequence(seq: Sequence) -> SequenceSource:
     """Wrap an in-memory :class:`Sequence`."""
-    return SequenceSource(seq.name, len(seq.pose), seq.outfit, lambda: iter([(seq.pose, seq.rot, seq.disp)]), seq.info)
+    trans = np.zeros((len(seq.pose), 3)) if seq.trans is None else seq.trans
+    return SequenceSource(seq.name, len(seq.pose), seq.outfit, lambda: iter([(seq.pose, seq.rot, seq.disp, trans)]), seq.info)
 
 
 def write_dataset(out_dir: str, phases: dict[str, list], meta: dict, vertex_count: int | None = None,
@@ -99,17 +109,20 @@ def write_dataset(out_dir: str, phases: dict[str, list], meta: dict, vertex_coun
         with replaced(os.path.join(out_dir, f"{phase}_disp.npy"), "dataset file") as disp_path:
             disp = np.lib.format.open_memmap(disp_path, "w+", np.float32, (n, V, 3))
             arrays = {"pose": np.empty((n, 72), np.float32), "rot": np.empty((n, 216), np.float32),
-                      "clo_label": np.zeros((n, len(OUTFITS)), np.float32), "seq": np.empty(n, np.int32)}
+                      "clo_label": np.zeros((n, len(OUTFITS)), np.float32), "seq": np.empty(n, np.int32),
+                      "trans": np.zeros((n, 3), np.float32)}
             i = 0
             for k, s in enumerate(seqs):
                 start = i
-                for pose, rot, d in s.chunks():
+                for pose, rot, d, *tr in s.chunks():
                     t = len(pose)
                     if i + t > start + s.n_frames:
                         raise RuntimeError(f"{s.name}: more frames than the {s.n_frames} announced")
                     disp[i:i + t] = d
                     arrays["pose"][i:i + t] = np.asarray(pose).reshape(t, 72)
                     arrays["rot"][i:i + t] = np.asarray(rot).reshape(t, 216)
+                    if tr:
+                        arrays["trans"][i:i + t] = np.asarray(tr[0]).reshape(t, 3)
                     i += t
                 if i != start + s.n_frames:
                     raise RuntimeError(f"{s.name}: {i - start} frames, {s.n_frames} announced")
@@ -138,6 +151,7 @@ class PackedData:
     rot: np.ndarray
     clo_label: np.ndarray
     seq: np.ndarray
+    trans: np.ndarray  # (N, 3) metres, body frame (zeros where the dataset has none)
     meta: dict
 
     def __len__(self):
@@ -150,17 +164,20 @@ def read_dataset(folder: str, phase: str) -> PackedData:
     for name in ARRAYS:
         p = os.path.join(folder, f"{phase}_{name}.npy")
         if not os.path.isfile(p):
-            if name == "seq":  # CAPE's own packed files have no sequence ids
+            if name in OPTIONAL:
                 continue
             raise ValueError(f"{folder}: missing {phase}_{name}.npy")
         arrays[name] = np.load(p, mmap_mode="r" if name == "disp" else None)
     n = len(arrays["pose"])
     if "seq" not in arrays:
         arrays["seq"] = np.zeros(n, np.int32)
+    if "trans" not in arrays:
+        arrays["trans"] = np.zeros((n, 3), np.float32)
     for name, a in arrays.items():
         if len(a) != n:
             raise ValueError(f"{folder}: {phase}_{name}.npy has {len(a)} rows, {phase}_pose.npy {n}")
-    if arrays["pose"].shape[1:] != (72,) or arrays["rot"].shape[1:] != (216,) or arrays["disp"].shape[2:] != (3,):
+    if arrays["pose"].shape[1:] != (72,) or arrays["rot"].shape[1:] != (216,) or arrays["disp"].shape[2:] != (3,) \
+            or arrays["trans"].shape[1:] != (3,):
         raise ValueError(f"{folder}: {phase} arrays have unexpected shapes")
     meta = {}
     mp = os.path.join(folder, "meta.json")

@@ -53,11 +53,15 @@ from .synthetic import DataSource
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 DEFAULT_BODY = os.path.join(ROOT, "models", "bodies", "anny_default.npz")
-SIM_VERSION = "blender-cloth-2"
+SIM_VERSION = "blender-cloth-3"
 FPS = 30
 SETTLE = 10  # rest-pose frames before the motion (the garments drop onto the body)
 TRANSITION = 16  # frames from the rest pose into the motion's first pose
-DROP = 2  # recorded frames dropped at each end, as CAPE does
+DROP = 2  # frames dropped at the end (CAPE drops 2 at each end; here the start is the settled rest)
+#: the first recorded frame (0-based): the last settled rest frame, so the transition into the
+#: motion is recorded too and a frame's motion window never reaches before the recording
+#: except into rest poses, which is what "hold the first pose" pads with
+FIRST_RECORDED = SETTLE - 1
 CLEARANCE = 0.002  # metres: the mapped cloth is at least this far out along the body normal
 RAY_BACK = 0.01  # rays start this far inside the skin (cloth slightly inside still counts)
 RAY_REACH = 0.08  # and reach this far out of it
@@ -66,8 +70,9 @@ PROXY_VERTICES = 3400
 #: motion generators of the test split; training and validation never see them
 TEST_MOTIONS = ("jumping_jack", "punch", "lunge", "reach")
 TRAIN_MOTIONS = tuple(g for g in M.GENERATORS if g not in TEST_MOTIONS)
-#: sequences per phase and motion frames per sequence (before DROP at each end)
-DEFAULTS = {"train": (200, 36), "val": (20, 36), "test": (32, 60)}
+#: sequences per phase and motion frames per sequence (recorded: the last rest frame, the
+#: TRANSITION and the motion less DROP frames at its end)
+DEFAULTS = {"train": (160, 40), "val": (16, 40), "test": (24, 60)}
 PHASE_ID = {"train": 0, "val": 2, "test": 1}
 
 
@@ -122,17 +127,54 @@ def sequence_path(out_dir: str, p: Plan) -> str:
     return os.path.join(out_dir, "sequences", p.phase, p.name + ".npz")
 
 
-def full_poses(motion_poses: np.ndarray) -> np.ndarray:
+def full_poses(motion_poses: np.ndarray, motion_trans: np.ndarray | None = None):
     """(SETTLE + TRANSITION + T, 72): the rest pose, a smooth turn of every joint from the rest
-    pose into the first motion pose (along the shortest rotation), then the motion."""
+    pose into the first motion pose (along the shortest rotation), then the motion. With
+    ``motion_trans`` (T, 3) also the root translation of every frame (zero at rest, eased into
+    the motion's first translation over the transition): ``(poses, trans)``."""
     first = axis_angle_to_matrix(motion_poses[0].reshape(24, 3))
     aa = matrix_to_axis_angle(first)
-    trans = []
-    for i in range(TRANSITION):
-        a = (i + 1) / TRANSITION
-        a = a * a * (3 - 2 * a)
-        trans.append((aa * a).reshape(72))
-    return np.concatenate([np.zeros((SETTLE, 72)), np.array(trans), motion_poses])
+    ease = (np.arange(1, TRANSITION + 1) / TRANSITION)
+    ease = ease * ease * (3 - 2 * ease)
+    poses = np.concatenate([np.zeros((SETTLE, 72)), ease[:, None] * aa.reshape(1, 72), motion_poses])
+    if motion_trans is None:
+        return poses
+    trans = np.concatenate([np.zeros((SETTLE, 3)), ease[:, None] * motion_trans[:1], motion_trans])
+    return poses, trans
+
+
+def root_translation(body: Body, generator: str, poses: np.ndarray, params: dict, fps: float = FPS) -> np.ndarray:
+    """(T, 3) root (Pelvis) translation, metres, body frame, for a procedural motion (whose
+    generators pose the joints only): the lower ankle is kept at its rest height (a squat or a
+    sit lowers the pelvis, a walk bobs), walks and runs travel forwards at the speed their
+    stride gives (four thigh swings of the leg's length per cycle), and a jump flies a ballistic
+    arc (g = 9.81 m/s²) over the frames its legs leave the ground."""
+    S = body.smpl_to_body
+    up, fwd = S @ np.array([0.0, 1.0, 0.0]), S @ np.array([0.0, 0.0, 1.0])
+    T = len(poses)
+    rot = body.smpl_pose_to_rotmats(poses)
+    G = forward_kinematics(body.joints, body.parents, rot)[:, :, :3, 3]  # (T, 24, 3) joint positions
+    ank = [body.joint_names.index(n) for n in ("L_Ankle", "R_Ankle")]
+    rest = (body.joints[ank] @ up).min()
+    ground = rest - (G[:, ank] @ up).min(1)  # (T,) lift that keeps the lower ankle at rest height
+    t = np.arange(T) / fps
+    height = ground
+    forward = np.zeros(T)
+    if generator in ("walk", "run"):
+        leg = float(np.linalg.norm(body.joints[body.joint_names.index("L_Hip")] - body.joints[ank[0]]))
+        speed = 4 * leg * np.sin(params["hip_amp"]) * params["cycle_hz"] * (0.75 if generator == "run" else 1.0)
+        forward = speed * t
+    if generator == "jump":  # the flight of gen_jump: its "air" bump, u in [0.35, 0.62] of the jump
+        u = (t - params["start_s"]) / params["duration_s"]
+        s = (u - 0.35) / 0.27
+        fly = (s > 0) & (s < 1)
+        if fly.any():
+            tau = 0.27 * params["duration_s"]
+            i0, i1 = np.flatnonzero(fly)[[0, -1]]
+            a = np.clip(s, 0, 1)
+            base = ground[max(i0 - 1, 0)] * (1 - a) + ground[min(i1 + 1, T - 1)] * a
+            height = np.where(fly, base + 0.5 * 9.81 * (a * tau) * (tau - a * tau), ground)
+    return height[:, None] * up[None] + forward[:, None] * fwd[None]
 
 
 # ================================================================================ mapping back
@@ -297,7 +339,7 @@ class Simulator:
         style = p.style()
         top, bottom = self.base.garments(style)
         motion = p.motion()
-        poses = full_poses(motion.poses)
+        poses, trans = full_poses(motion.poses, root_translation(body, p.generator, motion.poses, motion.params))
         nF = len(poses)
         bpy.ops.wm.read_factory_settings(use_empty=True)
         scn = bpy.context.scene
@@ -333,11 +375,11 @@ class Simulator:
         objs[1][0].modifiers.new("Collision", "COLLISION")
         objs[1][0].collision.thickness_outer = 0.002
         objs[1][0].collision.cloth_friction = 5.0
-        keyframe_smpl_motion(arm, poses, None, {n: n for n in names}, {n: body.joints[i] for i, n in enumerate(names)},
-                             body.smpl_to_body, 1)
+        keyframe_smpl_motion(arm, poses, trans @ body.smpl_to_body, {n: n for n in names},
+                             {n: body.joints[i] for i, n in enumerate(names)}, body.smpl_to_body, 1)
         scn.frame_start, scn.frame_end = 1, nF
         rot_all = body.smpl_pose_to_rotmats(poses)
-        first = SETTLE + TRANSITION
+        first = FIRST_RECORDED
         cu, cl = self.base.coverage(style)
         expect = np.maximum(cu, cl) > 0.9  # well inside a garment at rest
         reach = self.mapper.reach([top, bottom])
@@ -358,7 +400,8 @@ class Simulator:
                 co = np.empty(len(me.vertices) * 3, np.float32)
                 me.vertices.foreach_get("co", co)
                 ev.to_mesh_clear()
-                cloth.append((co.reshape(-1, 3).astype(np.float64), g.faces, g.part))
+                # the body travels (root translation): cloth relative to the root, as the mapping poses the body at the origin
+                cloth.append((co.reshape(-1, 3).astype(np.float64) - trans[f - 1], g.faces, g.part))
             if on_frame is not None:  # a look at the raw cloth (debugging, pictures)
                 on_frame(f - 1, poses[f - 1], cloth)
                 if f - 1 < first:
@@ -368,8 +411,8 @@ class Simulator:
             for k in qa:
                 qa[k].append(c[k])
             t_map += time.perf_counter() - t1
-        disp = np.stack(disp)[DROP:len(disp) - DROP]
-        keep = slice(first + DROP, nF - DROP)
+        disp = np.stack(disp)[:len(disp) - DROP]
+        keep = slice(first, nF - DROP)
         mag = np.linalg.norm(disp, axis=-1)
         info = {"name": p.name, "plan_key": p.key(), "phase": p.phase, "index": p.k, "motion": p.generator,
                 "motion_params": motion.params, "style": style.to_dict(), "cloth": settings,
@@ -382,7 +425,8 @@ class Simulator:
         log(f"{p.name}: {nF} frames simulated in {t_sim:.1f} s, mapped in {t_map:.1f} s; "
             f"max displacement {info['max_disp_m'] * 1000:.0f} mm, holes ≤ {info['holes_max']}")
         return {"pose": poses[keep].astype(np.float32), "rot": rot_all[keep].astype(np.float32),
-                "disp": disp.astype(np.float32), "outfit": np.array([p.outfit], np.int32)}, info
+                "trans": trans[keep].astype(np.float32), "disp": disp.astype(np.float32),
+                "outfit": np.array([p.outfit], np.int32)}, info
 
 
 class SimulatedSource(DataSource):
@@ -402,7 +446,7 @@ class SimulatedSource(DataSource):
         simulate(self.out_dir, plans, self.body_path, log=lambda s: None)
         for p in plans:
             d = read_sequence(sequence_path(self.out_dir, p))
-            yield Sequence(p.name, d["pose"], d["rot"], d["disp"], p.outfit, d["info"])
+            yield Sequence(p.name, d["pose"], d["rot"], d["disp"], p.outfit, d["info"], d["trans"])
 
     def meta(self) -> dict:
         return {"source": self.name, "generator_version": SIM_VERSION, "seed": self.seed}
@@ -504,6 +548,34 @@ def _counts_of(plans: list[Plan]) -> dict:
 
 
 # ================================================================================ packing
+JUMP_M = 0.005  # a vertex whose displacement changes by more than this between neighbouring frames jumped
+
+
+def despike(disp: np.ndarray) -> np.ndarray:
+    """(T, V, 3) displacements with single-frame collision spikes removed: each inner frame's
+    value is the median of itself and its two neighbours, per vertex and coordinate. A value
+    that moves steadily (a swinging hem) is unchanged; a frame that jumps out and back (the
+    solver's collision jitter) takes its neighbours' value; a turning point is flattened by at
+    most one frame's change. The first and last frames are kept."""
+    d = np.asarray(disp)
+    if len(d) < 3:
+        return d.copy()
+    out = d.copy()
+    out[1:-1] = np.median(np.stack([d[:-2], d[1:-1], d[2:]]), axis=0)
+    return out
+
+
+def jumps(disp: np.ndarray, threshold: float = JUMP_M) -> tuple[int, int]:
+    """(vertex-frames whose displacement changes by more than ``threshold`` metres since the
+    previous frame, vertex-frames counted), over the vertices the sequence moves at all."""
+    d = np.asarray(disp)
+    mask = (np.abs(d) > 0).any(axis=(0, 2))
+    if len(d) < 2 or not mask.any():
+        return 0, 0
+    step = np.linalg.norm(np.diff(d[:, mask], axis=0), axis=-1)
+    return int((step > threshold).sum()), int(step.size)
+
+
 def quasi_static(disp: np.ndarray, rot: np.ndarray, tol: float = 0.25, min_gap: int = 6) -> dict | None:
     """How much of a sequence no pose-only model can explain: over pairs of frames at least
     ``min_gap`` apart whose 126-d pose features differ by less than ``tol`` (Euclidean), the mean
@@ -528,7 +600,7 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
     if missing:
         raise SystemExit(f"simdata: {len(missing)} sequence(s) not simulated yet (e.g. {missing[0]}): run without --pack first")
     phases: dict[str, list] = {}
-    rejected, qs = [], {}
+    rejected, qs, jit = [], {}, {}
     for p in plans:
         path = sequence_path(out_dir, p)
         d = read_sequence(path)
@@ -538,12 +610,16 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
             rejected.append({"name": p.name, "why": why})
             log(f"  left out {p.name}: {why}")
             continue
-        q = quasi_static(d["disp"], d["rot"])
+        clean = despike(d["disp"])
+        j = jit.setdefault(p.phase, np.zeros(3, np.int64))
+        j += (*jumps(d["disp"])[:1], *jumps(clean))
+        q = quasi_static(clean, d["rot"])
         if q:
             qs.setdefault(p.phase, []).append(q)
         n = len(d["pose"])
         phases.setdefault(p.phase, []).append(SequenceSource(
-            p.name, n, p.outfit, (lambda path=path: iter([(lambda d: (d["pose"], d["rot"], d["disp"]))(load_npz(path))])),
+            p.name, n, p.outfit,
+            (lambda path=path: iter([(lambda d: (d["pose"], d["rot"], despike(d["disp"]), d["trans"]))(load_npz(path))])),
             {k: info[k] for k in ("motion", "motion_params", "style", "cloth", "phase", "index", "max_disp_m",
                                   "holes_max", "sim_s", "map_s")}))
     order = [ph for ph in ("train", "val", "test") if ph in phases]
@@ -553,13 +629,17 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
         rigid = float(np.mean([r["rigid_m"] for r in rows]))
         quasi[ph] = {"sequences": len(rows), "same_pose_mm": same * 1e3, "rigid_mm": rigid * 1e3,
                      "unexplained_fraction": same / rigid if rigid else None}
+    jitter = {ph: {"jump_mm": JUMP_M * 1e3, "raw_fraction": float(j[0] / max(j[2], 1)),
+                   "despiked_fraction": float(j[1] / max(j[2], 1))} for ph, j in jit.items()}
     counts = {ph: {"sequences": len(phases[ph]), "frames": int(sum(s.n_frames for s in phases[ph])),
                    "per_outfit": [int(sum(s.n_frames for s in phases[ph] if s.outfit == o)) for o in range(4)]}
               for ph in order}
     meta = {**SimulatedSource(body, out_dir, plans[0].seed).meta(),
             "vertex_count": body.n_vertices, "topology_hash": body.topology_hash, "outfits": list(OUTFITS),
             "fps": FPS, "body": "body.npz", "counts": counts, "rejected": rejected, "quasi_static": quasi,
-            "settle_frames": SETTLE, "transition_frames": TRANSITION, "dropped_frames_per_end": DROP,
+            "jitter": jitter, "despike": "median of 3 neighbouring frames per vertex and coordinate (despike)",
+            "recorded_from_frame": FIRST_RECORDED,
+            "settle_frames": SETTLE, "transition_frames": TRANSITION, "dropped_frames_at_end": DROP,
             "split_rule": (f"test: motion types {list(TEST_MOTIONS)} (never in train or val), parameters inside the "
                            f"held-out band {list(M.HELD_OUT)}; val: held-out sequences (own motion and style streams) "
                            f"of the training motion types {list(TRAIN_MOTIONS)}"),
@@ -568,6 +648,9 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
     meta = write_dataset(out_dir, {ph: phases[ph] for ph in order}, meta, vertex_count=body.n_vertices, log=None)
     log(f"packed {out_dir}: " + ", ".join(f"{ph} {c['frames']} frames / {c['sequences']} sequences" for ph, c in counts.items())
         + (f"; {len(rejected)} left out" if rejected else ""))
+    for ph, q in jitter.items():
+        log(f"  jitter ({ph}): {100 * q['raw_fraction']:.1f} % of vertex-frames jump by more than 5 mm, "
+            f"{100 * q['despiked_fraction']:.1f} % after despiking")
     for ph, q in quasi.items():
         log(f"  quasi-static ({ph}): frames of nearly the same pose differ by {q['same_pose_mm']:.2f} mm per garment "
             f"vertex, the rigid baseline by {q['rigid_mm']:.2f} mm ({100 * q['unexplained_fraction']:.0f} % unexplained by the pose)")

@@ -75,6 +75,16 @@ class CapeConfig:
     # the condition tiled into the decoder's output Chebyshev layer as well (the official code
     # concatenates it after every decoder block, the last one included)
     cond_into_output: bool = False
+    # the motion input (cape_addon.core.conditioning): 0 = none (the paper's pose-only decoder).
+    # With a window, the decoder's pose input carries [pose (pose_dim) | motion (motion_size) |
+    # dynamics (1)] and its output is static(z, θ, c) + dynamics · dynamic(z, θ, motion, c): a
+    # dynamic head (an MLP of motion, pose, outfit and code to dyn_basis coefficients of a learned
+    # per-vertex displacement basis) summed with the pose-only network, so that at dynamics 0 the
+    # output is exactly the pose-only model's
+    motion_window_s: float = 0.0
+    motion_rate: float = 15.0
+    dyn_hidden: int = 256
+    dyn_basis: int = 64
 
     def __post_init__(self):
         if self.output_mask not in ("none", "clothed", "outfit", "clothing"):
@@ -85,6 +95,28 @@ class CapeConfig:
     @property
     def cond_dim(self) -> int:
         return self.pose_emb + self.outfit_emb
+
+    def motion_spec(self):
+        """The :class:`cape_addon.core.conditioning.MotionSpec` of the motion input, or None."""
+        if not self.motion_window_s:
+            return None
+        from cape_addon.core.body import CONDITION_JOINTS, SMPL_JOINT_NAMES
+        from cape_addon.core.conditioning import MotionSpec
+
+        samples = int(round(self.motion_window_s * self.motion_rate))
+        return MotionSpec(self.motion_window_s, self.motion_rate, samples,
+                          tuple(SMPL_JOINT_NAMES[i] for i in CONDITION_JOINTS))
+
+    @property
+    def motion_size(self) -> int:
+        spec = self.motion_spec()
+        return 0 if spec is None else spec.size
+
+    @property
+    def condition_size(self) -> int:
+        """Width of the decoder's pose input: the pose, and with a motion input also the motion
+        and the dynamics amount."""
+        return self.pose_dim + (self.motion_size + 1 if self.motion_size else 0)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -147,6 +179,30 @@ class ConditionModule(nn.Module):
 def tile(cond: torch.Tensor, n: int) -> torch.Tensor:
     """(B, C) → (n, B, C): the same condition on every vertex."""
     return cond[None].expand(n, -1, -1)
+
+
+class DynamicHead(nn.Module):
+    """The dynamic part of a motion decoder: (z, θ, motion, c) → (B, V, 3) metres.
+
+    An MLP (LeakyReLU) of the concatenated inputs gives ``dyn_basis`` coefficients of a learned
+    displacement basis (dyn_basis, V, 3) (in centimetres, like the decoder's output scale): what
+    the motion adds to the pose-only clothing (a hem that lags or swings, a sleeve that flies out),
+    with amplitudes that depend on the pose, the garment and its code. Zero-initialised last
+    layer: an untrained head adds nothing."""
+
+    def __init__(self, cfg: CapeConfig, n_vertices: int):
+        super().__init__()
+        n_in = cfg.nz + cfg.pose_dim + cfg.motion_size + cfg.n_outfits
+        h = cfg.dyn_hidden
+        self.mlp = nn.Sequential(nn.Linear(n_in, h), nn.LeakyReLU(cfg.leaky_slope), nn.Linear(h, h),
+                                 nn.LeakyReLU(cfg.leaky_slope), nn.Linear(h, cfg.dyn_basis))
+        nn.init.zeros_(self.mlp[-1].weight)
+        nn.init.zeros_(self.mlp[-1].bias)
+        self.basis = nn.Parameter(torch.randn(cfg.dyn_basis, n_vertices * 3) * 0.1)
+
+    def forward(self, z, pose, motion, outfit):
+        a = self.mlp(torch.cat([z, pose, motion, outfit], dim=-1))
+        return (0.01 * (a @ self.basis)).reshape(z.shape[0], -1, 3)
 
 
 class ConvBlock(nn.Module):
@@ -288,8 +344,20 @@ class Decoder(nn.Module):
         # the unconditioned decoder); all ones until set from data
         self.masked = cfg.output_mask != "none"
         self.register_buffer("out_mask", torch.ones(cfg.n_outfits if conditioned else 1, graph.sizes[0]))
+        self.dynamic = DynamicHead(cfg, graph.sizes[0]) if (conditioned and cfg.motion_size) else None
+
+    def split_condition(self, pose: torch.Tensor):
+        """The decoder's pose input → (pose (B, pose_dim), motion (B, D) or None, dynamics (B, 1)
+        or None)."""
+        if self.dynamic is None:
+            return pose, None, None
+        P, D = self.cfg.pose_dim, self.cfg.motion_size
+        return pose[:, :P], pose[:, P:P + D], pose[:, P + D:P + D + 1]
 
     def forward(self, z: torch.Tensor, pose: torch.Tensor | None = None, outfit: torch.Tensor | None = None) -> torch.Tensor:
+        motion = dynamics = None
+        if self.conditioned:
+            pose, motion, dynamics = self.split_condition(pose)
         cond = self.cond(pose, outfit) if self.conditioned else None
         h = torch.cat([z, cond], dim=-1) if cond is not None else z
         x = self.fc(h)
@@ -305,6 +373,8 @@ class Decoder(nn.Module):
         out = out.transpose(0, 1)
         if self.normalized:
             out = out * self.norm_std + self.norm_mean
+        if self.dynamic is not None:
+            out = out + dynamics[..., None] * self.dynamic(z, pose, motion, outfit)
         if self.masked:
             m = outfit @ self.out_mask if self.conditioned else self.out_mask
             out = out * m[..., None]
@@ -318,6 +388,7 @@ class Discriminator(nn.Module):
         super().__init__()
         self.graph = graph
         self.cond = ConditionModule(cfg)
+        self.pose_dim = cfg.pose_dim
         blocks, c = [], 3 + cfg.cond_dim
         for level, w in enumerate(cfg.disc_channels):
             blocks.append(ConvBlock(graph, level, c, w, cfg.Kd, cfg.leaky_slope))
@@ -328,7 +399,7 @@ class Discriminator(nn.Module):
         _add_norm_buffers(self, cfg, graph.sizes[0])
 
     def forward(self, x: torch.Tensor, pose: torch.Tensor, outfit: torch.Tensor) -> torch.Tensor:
-        cond = self.cond(pose, outfit)
+        cond = self.cond(pose[:, :self.pose_dim], outfit)  # the pose part of a motion decoder's input
         if self.normalized:
             x = (x - self.norm_mean) / self.norm_std
         x = torch.cat([x.transpose(0, 1), tile(cond, x.shape[1])], dim=-1)
