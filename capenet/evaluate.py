@@ -122,6 +122,70 @@ class PCA:
         return ((X @ self.basis.T) @ self.basis + self.mean).numpy().reshape(disp.shape)
 
 
+def motion_inputs(bundle, phase, n: int) -> np.ndarray | None:
+    """(n, size) the motion window of each of the first ``n`` frames of a packed phase
+    (:func:`cape_addon.core.conditioning.condition_sequence` over each sequence, at the dataset's
+    fps), or None for a pose-only bundle."""
+    from cape_addon.core.conditioning import condition_sequence
+
+    if bundle.motion is None:
+        return None
+    fps = float(phase.meta.get("fps", 30.0))
+    seq = np.asarray(phase.seq[:n])
+    out = np.zeros((n, bundle.motion.size), np.float32)
+    for sid in np.unique(seq):
+        rows = np.flatnonzero(seq == sid)
+        rot = np.asarray(phase.rot[rows[0]:rows[-1] + 1], np.float64).reshape(-1, 24, 3, 3)
+        out[rows] = condition_sequence(bundle, rot, np.asarray(phase.trans[rows[0]:rows[-1] + 1]), fps)["motion"]
+    return out
+
+
+def fold_measure(disp: np.ndarray, neighbours, garment: np.ndarray) -> float:
+    """Folds: the mean norm (mm) of the uniform mesh Laplacian of displacement fields (B, V, 3)
+    (each vertex's displacement minus its neighbours' mean) over the ``garment`` vertices (V,)."""
+    d = np.asarray(disp, np.float64)
+    lap = d - np.stack([neighbours @ x for x in d])
+    return float(np.linalg.norm(lap[:, garment], axis=-1).mean() * 1000)
+
+
+def uniform_neighbours(faces: np.ndarray, n: int):
+    """(n, n) sparse row-normalised adjacency: the mean over each vertex's mesh neighbours."""
+    import scipy.sparse as sp
+
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    A = ((A + A.T) > 0).astype(np.float64)
+    deg = np.asarray(A.sum(1)).ravel()
+    return sp.diags(1.0 / np.maximum(deg, 1)) @ A
+
+
+def style_spread(dec, bundle, train, test, pose, outfit, frames, garment, n_samples: int = 24,
+                 motion=None) -> dict:
+    """Style: per test frame (pose and outfit), the sd across prior samples of z against the sd
+    across the data's garments of that outfit at the nearest poses (each training sequence of
+    the outfit contributes its frame nearest in pose features: one garment instance each).
+    Both are the mean over the garment vertices of the per-vertex sd (root of the summed
+    per-coordinate variances), mm."""
+    tr_pose = _pose126(train.rot)
+    tr_out = np.asarray(train.clo_label).argmax(1)
+    tr_seq = np.asarray(train.seq)
+    samp, data = [], []
+    for k in frames:
+        o = int(outfit[k].argmax())
+        Z = np.stack([sample_z(3000 + j, bundle.latent_size) for j in range(n_samples)])
+        m = None if motion is None else np.repeat(motion[k:k + 1], n_samples, 0)
+        S = dec.decode(Z, np.repeat(pose[k:k + 1], n_samples, 0), np.repeat(outfit[k:k + 1], n_samples, 0), motion=m)
+        samp.append(np.sqrt(S.var(0).sum(-1))[garment].mean() * 1000)
+        picks = []
+        for sid in np.unique(tr_seq[tr_out == o]):
+            rows = np.flatnonzero(tr_seq == sid)
+            picks.append(rows[np.argmin(np.linalg.norm(tr_pose[rows] - pose[k], axis=1))])
+        D = np.asarray(train.disp[np.sort(picks)], np.float64)
+        data.append(np.sqrt(D.var(0).sum(-1))[garment].mean() * 1000)
+    return {"samples_sd_mm": float(np.mean(samp)), "data_sd_mm": float(np.mean(data)), "frames": len(frames),
+            "n_samples": n_samples, "ratio": float(np.mean(samp) / max(np.mean(data), 1e-9))}
+
+
 def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch: int = 16, n_frames: int = 0,
              n_samples: int = 24, threads: int = 0, log=print) -> dict:
     t0 = time.time()
@@ -136,6 +200,8 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
     pose = _pose126(test.rot[:N])
     outfit = np.asarray(test.clo_label[:N], np.float32)
     dec = Decoder(bundle, threads=threads, max_batch=batch)
+    motion = motion_inputs(bundle, test, N)
+    mo = (lambda rows: None) if motion is None else (lambda rows: motion[rows])  # noqa: E731
     pca = PCA(train.disp, bundle.latent_size)
     coma = None
     if coma_ckpt and os.path.isfile(coma_ckpt):
@@ -146,13 +212,21 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
 
         hier = cached_hierarchy(body.vertices, body.faces, HIERARCHY_CACHE)
         coma, _ = load_checkpoint(coma_ckpt, hier)
-    err = {"cape": [], "pca": [], "coma": []}
+    err = {"cape": [], "pca": [], "coma": [], "dynamics_zero": []}
+    neighbours = uniform_neighbours(body.faces, body.n_vertices)
+    garment = np.abs(np.asarray(test.disp[:N])).max(axis=(0, 2)) > 1e-4  # vertices some test garment covers
+    folds = {"simulator": [], "reconstruction": []}
     for s in range(0, N, batch):
         e = min(N, s + batch)
         gt = np.asarray(test.disp[s:e], np.float32)
         mu, _ = encode(bundle, gt, threads=threads)
-        rec = dec.decode(mu, pose[s:e], outfit[s:e])
+        rec = dec.decode(mu, pose[s:e], outfit[s:e], motion=mo(slice(s, e)))
         err["cape"].append(np.linalg.norm(rec - gt, axis=-1))
+        if motion is not None:
+            rec0 = dec.decode(mu, pose[s:e], outfit[s:e], motion=mo(slice(s, e)), dynamics=0.0)
+            err["dynamics_zero"].append(np.linalg.norm(rec0 - gt, axis=-1))
+        folds["simulator"].append(fold_measure(gt, neighbours, garment))
+        folds["reconstruction"].append(fold_measure(rec, neighbours, garment))
         err["pca"].append(np.linalg.norm(pca.reconstruct(gt) - gt, axis=-1))
         if coma is not None:
             import torch
@@ -176,9 +250,11 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
             report[k] = dict(_stats(e), ae_clothing_mm=part(clothing), ae_covered_mm=part(covered), ae_bare_mm=part(~covered))
     report["clothing_vertices"] = int(clothing.sum())
     report["covered_vertices"] = int(covered.sum())
-    # pose dependence: one frame's code decoded with every frame's pose, vs that frame reused
+    # pose dependence: one frame's code decoded with every frame's pose (and motion), vs that frame reused
     seqs = np.asarray(test.seq[:N])
     pd = {"cape": [], "cape_anchored": [], "rigid": []}
+    if motion is not None:
+        pd["dynamics_zero"] = []
     pd_cloth = {k: [] for k in pd}
     offsets = []  # frames between each decoded frame and its sequence's encoded frame
     for sid in np.unique(seqs):
@@ -188,13 +264,16 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
         k0 = rows[len(rows) // 2]
         g0 = np.asarray(test.disp[k0:k0 + 1], np.float32)
         mu, _ = encode(bundle, g0, threads=threads)
-        rec = dec.decode(mu, pose[rows], outfit[rows])
+        rec = dec.decode(mu, pose[rows], outfit[rows], motion=mo(rows))
         gt = np.asarray(test.disp[rows[0]:rows[-1] + 1], np.float32)
         # anchored: the encoded frame's true garment plus CAPE's pose-dependent change
         anchored = g0 + (rec - rec[rows == k0])
         cloth = np.abs(gt).max(axis=(0, 2)) > 1e-4
         offsets.append(np.abs(rows - k0))
-        for key, pred in (("cape", rec), ("cape_anchored", anchored), ("rigid", np.broadcast_to(g0, gt.shape))):
+        preds = [("cape", rec), ("cape_anchored", anchored), ("rigid", np.broadcast_to(g0, gt.shape))]
+        if motion is not None:
+            preds.append(("dynamics_zero", dec.decode(mu, pose[rows], outfit[rows], motion=mo(rows), dynamics=0.0)))
+        for key, pred in preds:
             e = np.linalg.norm(pred - gt, axis=-1)
             pd[key].append(e.mean(1))
             pd_cloth[key].append(e[:, cloth].mean(1))
@@ -204,6 +283,9 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
     report["cape"]["posedep_anchored_mean_mm"] = mm(pd["cape_anchored"])
     report["cape"]["posedep_anchored_garment_mm"] = mm(pd_cloth["cape_anchored"])
     report["rigid"] = {"posedep_mean_mm": mm(pd["rigid"]), "posedep_garment_mm": mm(pd_cloth["rigid"])}
+    if "dynamics_zero" in pd:
+        report["dynamics_zero"]["posedep_mean_mm"] = mm(pd["dynamics_zero"])
+        report["dynamics_zero"]["posedep_garment_mm"] = mm(pd_cloth["dynamics_zero"])
     report["posedep_sequences"] = len(pd["cape"])
     off = np.concatenate(offsets) if offsets else np.zeros(0, int)
     by = {"offset_frames": sorted(int(o) for o in np.unique(off) if (off == o).sum() >= len(offsets))}  # offsets the sequences reach
@@ -216,10 +298,12 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
     garment = np.abs(np.asarray(test.disp[: min(N, 200)])).max(axis=(0, 2)) > 1e-4  # vertices any garment covers
     rng = np.random.default_rng(0)
     picks = rng.choice(N, min(8, N), replace=False)
-    inside, spread = [], []
+    inside, spread, folds["samples"] = [], [], []
     for k in picks:
         Z = np.stack([sample_z(1000 + j, bundle.latent_size) for j in range(n_samples)])
-        S = dec.decode(Z, np.repeat(pose[k:k + 1], n_samples, 0), np.repeat(outfit[k:k + 1], n_samples, 0))
+        m = None if motion is None else np.repeat(motion[k:k + 1], n_samples, 0)
+        S = dec.decode(Z, np.repeat(pose[k:k + 1], n_samples, 0), np.repeat(outfit[k:k + 1], n_samples, 0), motion=m)
+        folds["samples"].append(fold_measure(S, neighbours, garment))
         dn = np.einsum("svk,vk->sv", S, normals)
         inside.append((dn[:, garment] < -1e-3).mean())
         spread.append(S.std(0).mean() * 1000)
@@ -233,7 +317,7 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
     for k, name in enumerate(names):
         oh = np.zeros((seeds, len(names)), np.float32)
         oh[:, k] = 1
-        S = dec.decode(Z, pose[frames], oh)
+        S = dec.decode(Z, pose[frames], oh, motion=None if motion is None else motion[frames])
         ok.append(follows_label(S, np.full(seeds, k), regions, names))
         oidx.append(np.full(seeds, k))
         dn = np.einsum("svk,vk->sv", S, normals)
@@ -249,6 +333,9 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
                          "n_samples": n_samples, "inside_threshold_mm": 1.0,
                          "inside_raw_fraction": float(np.mean(np.concatenate(raw_inside))),
                          "inside_raw_samples": int(seeds * len(names))}
+    report["folds"] = {k: float(np.mean(v)) for k, v in folds.items()}
+    report["folds"]["measure"] = "mean norm of the uniform mesh Laplacian of the displacements, garment vertices (mm)"
+    report["style"] = style_spread(dec, bundle, train, test, pose, outfit, picks, garment, n_samples, motion)
     report["checks"] = checks(report)
     report["seconds"] = round(time.time() - t0, 1)
     return report
@@ -258,7 +345,7 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
 #: fraction below PCA's; its pose-dependence error this fraction below the rigid baseline's from
 #: POSEDEP_FROM frames' distance on; label adherence and raw inside fraction bounds
 TARGETS = {"ae_below_pca": 0.15, "posedep_below_rigid": 0.30, "posedep_from_frames": 10, "label_adherence": 0.97,
-           "inside_raw": 0.01}
+           "inside_raw": 0.01, "posedep_below_rigid_from": 3, "style_share": 0.7, "folds_share": 0.7}
 
 
 def posedep_from(report: dict, frames: int = TARGETS["posedep_from_frames"]) -> dict | None:
@@ -288,6 +375,21 @@ def checks(report: dict) -> dict:
         out["label_adherence_97pct"] = report["label_adherence"]["model"]["overall"] >= TARGETS["label_adherence"]
     if "inside_raw_fraction" in report.get("samples", {}):
         out["inside_raw_at_most_1pct"] = report["samples"]["inside_raw_fraction"] <= TARGETS["inside_raw"]
+    by = report.get("posedep_garment_by_offset_mm")
+    if by:
+        near = [i for i, o in enumerate(by["offset_frames"]) if o >= TARGETS["posedep_below_rigid_from"]]
+        if near:
+            out["posedep_below_rigid_at_every_offset_from_3"] = all(by["cape"][i] < by["rigid"][i] for i in near)
+        ten = [i for i, o in enumerate(by["offset_frames"]) if o >= TARGETS["posedep_from_frames"]]
+        if ten:
+            out["posedep_30pct_below_rigid_at_every_offset_from_10"] = all(
+                by["cape"][i] <= (1 - TARGETS["posedep_below_rigid"]) * by["rigid"][i] for i in ten)
+    if "style" in report:
+        out["style_samples_70pct_of_data_spread"] = report["style"]["ratio"] >= TARGETS["style_share"]
+    if "folds" in report:
+        f = report["folds"]
+        out["folds_samples_70pct_of_simulator"] = f["samples"] >= TARGETS["folds_share"] * f["simulator"]
+        out["folds_reconstruction_70pct_of_simulator"] = f["reconstruction"] >= TARGETS["folds_share"] * f["simulator"]
     return out
 
 
@@ -433,7 +535,8 @@ def write_doc(report: dict, doc_path: str, pictures: list[tuple[str, str]], pose
     lines.append(row(f"PCA (latent {report.get('latent_size', '')})", p))
     if m:
         lines.append(row("CoMA-style autoencoder (unconditioned)", m))
-    lines += [row("**CAPE**", c), "",
+    z0 = report.get("dynamics_zero")
+    lines += [row("**CAPE**", c)] + ([row("CAPE at Dynamics 0 (its pose-only part)", z0)] if z0 else []) + ["",
               "Pose dependence (supplementary S3.2): one frame per test sequence (the middle one) encoded, every frame "
               f"of the sequence decoded from that code and its own pose ({report['posedep_sequences']} sequences). "
               "*Anchored* adds CAPE's predicted pose-dependent change (decoded frame minus decoded encoded frame) to the "
@@ -443,7 +546,23 @@ def write_doc(report: dict, doc_path: str, pictures: list[tuple[str, str]], pose
     lines += [f"| rigid: that frame's displacements reused on every frame | {r['posedep_mean_mm']:.2f} | {r['posedep_garment_mm']:.2f} | {num(far.get('rigid'))} |",
               f"| CAPE: decoded with each frame's pose | {c['posedep_mean_mm']:.2f} | {c['posedep_garment_mm']:.2f} | {num(far.get('cape'))} |",
               f"| CAPE anchored: that frame + CAPE's pose-dependent change | {c['posedep_anchored_mean_mm']:.2f} | "
-              f"{c['posedep_anchored_garment_mm']:.2f} | {num(far.get('cape_anchored'))} |", ""]
+              f"{c['posedep_anchored_garment_mm']:.2f} | {num(far.get('cape_anchored'))} |"]
+    if z0 and "posedep_mean_mm" in z0:
+        by = report["posedep_garment_by_offset_mm"]
+        sel = [i for i, o in enumerate(by["offset_frames"]) if o >= TARGETS["posedep_from_frames"]]
+        far0 = float(np.mean([by["dynamics_zero"][i] for i in sel])) if sel else None
+        lines.append(f"| CAPE at Dynamics 0: decoded with each frame's pose, no motion | {z0['posedep_mean_mm']:.2f} | "
+                     f"{z0['posedep_garment_mm']:.2f} | {num(far0)} |")
+    lines.append("")
+    fo, st = report.get("folds"), report.get("style")
+    if fo:
+        lines += [f"Folds ({fo['measure']}): simulator {fo['simulator']:.3f}, reconstructions {fo['reconstruction']:.3f} "
+                  f"({100 * fo['reconstruction'] / fo['simulator']:.0f} %), samples {fo['samples']:.3f} "
+                  f"({100 * fo['samples'] / fo['simulator']:.0f} %).", ""]
+    if st:
+        lines += [f"Style (at {st['frames']} test poses): the sd across {st['n_samples']} prior samples is "
+                  f"{st['samples_sd_mm']:.2f} mm; across the data's garments of the same outfit at the nearest poses "
+                  f"{st['data_sd_mm']:.2f} mm ({100 * st['ratio']:.0f} %; mean over garment vertices of the per-vertex sd).", ""]
     if posedep_png:
         lines += [f"![pose dependence]({os.path.relpath(posedep_png, os.path.dirname(doc_path))})", "",
                   "*Error on the garment vertices against the distance in frames from the encoded frame: the rigid copy is "
@@ -477,7 +596,12 @@ def write_doc(report: dict, doc_path: str, pictures: list[tuple[str, str]], pose
             "cape_anchored_below_rigid": "CAPE anchored is below the rigid baseline (all vertices)",
             "posedep_30pct_below_rigid_from_10_frames": "CAPE decoded from each pose is at least 30 % below rigid on garment vertices, from 10 frames' distance on",
             "label_adherence_97pct": "the outfit label decides the garment in at least 97 % of samples",
-            "inside_raw_at_most_1pct": "at most 1 % of clothing vertices of raw samples more than 1 mm inside the body"}
+            "inside_raw_at_most_1pct": "at most 1 % of clothing vertices of raw samples more than 1 mm inside the body",
+            "posedep_below_rigid_at_every_offset_from_3": "CAPE decoded from each frame is below rigid at every distance ≥ 3 frames (garment vertices)",
+            "posedep_30pct_below_rigid_at_every_offset_from_10": "... and at least 30 % below it at every distance ≥ 10 frames",
+            "style_samples_70pct_of_data_spread": "prior samples spread at least 70 % as much as the data's garments",
+            "folds_samples_70pct_of_simulator": "samples keep at least 70 % of the simulator's folds",
+            "folds_reconstruction_70pct_of_simulator": "reconstructions keep at least 70 % of the simulator's folds"}
     lines += ["Against the paper's claims and the model's targets:", ""]
     lines += [f"- {said.get(k, k)}: **{'yes' if v else 'no'}**" for k, v in checks(report).items()]
     lines += [""]

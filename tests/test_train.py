@@ -8,7 +8,7 @@ import pytest
 
 from cape_addon.core.body import Body
 from cape_addon.core.bundle import load_bundle
-from capenet.data.layout import Sequence, write_dataset
+from capenet.data.layout import Sequence, read_dataset, write_dataset
 
 TINY_NETWORK = """
 [network]
@@ -495,3 +495,78 @@ def test_validation_measures_the_clothing_vertices_the_dataset_names(tiny_data, 
         assert got == want if want else got > 100, got
         if want:
             assert st["model"]["decoder.out_mask"].sum(0).gt(0).sum() != want  # the mask is the garments' cover
+
+
+def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
+    """Clothing that lags the body's travel (displacements proportional to the root's velocity,
+    which the pose does not tell) is learned by a motion model's dynamic part: at Dynamics 1 its
+    validation error is well below its own pose-only part's (Dynamics 0), and the exported bundle
+    gives the same offsets from the same frames through condition_sequence."""
+    import torch
+
+    from capenet.checkpoint import load_checkpoint
+    from capenet.export import main as export_main
+    from capenet.mesh import DECIMATION_CACHE, build_hierarchy, cached_decimation
+    from capenet.config import load_config
+    from capenet.train import Split
+    from cape_addon.core.conditioning import condition_sequence
+    from cape_addon.core.runtime import Decoder
+
+    keep, faces = cached_decimation(body.vertices, body.faces, 600, DECIMATION_CACHE)
+    W = body.weights[keep]
+    small = Body(vertices=body.vertices[keep], faces=faces, joints=body.joints, parents=body.parents,
+                 joint_names=body.joint_names, weights=W / W.sum(1, keepdims=True), smpl_to_body=body.smpl_to_body)
+    V = small.vertices
+    rng = np.random.default_rng(3)
+    lag = np.stack([np.sin(3 * V[:, 1]), np.cos(2 * V[:, 2]), 0.5 * np.sin(5 * V[:, 0])], 1)  # (V, 3) the lag's shape
+
+    def seq(k, T=30):
+        t = np.arange(T) / 30.0
+        pose = np.zeros((T, 72))
+        pose[:, 3 * 18:3 * 18 + 3] = 0.4 * np.sin(2 * np.pi * rng.uniform(0.5, 1.5) * t[:, None] + rng.uniform(0, 6, 3))
+        speed = rng.uniform(-1.5, 1.5) * np.sin(2 * np.pi * rng.uniform(0.3, 1.0) * t + rng.uniform(0, 6))  # m/s along x
+        trans = np.zeros((T, 3))
+        trans[:, 0] = np.cumsum(speed) / 30.0
+        v = np.gradient(trans[:, 0]) * 30.0  # m/s
+        disp = np.stack([0.006 * np.sin(4 * V[:, [2, 0, 1]] + pose[i, 54:57].sum()) + 0.01 * v[i] * lag for i in range(T)])
+        return Sequence(f"m{k}", pose, small.smpl_pose_to_rotmats(pose), disp.astype(np.float32), k % 4, trans=trans)
+
+    data = tmp_path / "data"
+    write_dataset(str(data), {"train": [seq(k) for k in range(12)], "val": [seq(k) for k in range(12, 15)]},
+                  {"source": "test", "vertex_count": len(V), "topology_hash": small.topology_hash,
+                   "outfits": ["shortlong", "shortshort", "longshort", "longlong"], "fps": 30})
+    small.save(data / "body.npz")
+    cfg = tmp_path / "motion.toml"
+    # the encoder sees another frame of the sequence: the code cannot carry this frame's lag; the
+    # decoder works in centimetres as the shipped config's (an untrained one starts near zero)
+    cfg.write_text(TINY.replace("[network]", "[network]\nmotion_window_s = 0.2\nmotion_rate = 15.0\ndyn_hidden = 32\n"
+                                "dyn_basis = 8\ndec_output_scale = 0.01\nenc_input_scale = 100.0")
+                   .replace("epochs = 3", "epochs = 6") + "static_share = 0.25\nencode_other_frame = 1.0\n[loss]\ngan = 0.0\n")
+    run_train(data, cfg, tmp_path / "run")
+    hier = build_hierarchy(small.vertices, small.faces)
+    model, _ = load_checkpoint(str(tmp_path / "run" / "best.pt"), hier)
+    spec = load_config(str(cfg)).network.motion_spec()
+    val = Split(str(data), "val")
+    val.add_motion(spec)
+    x, pose, outfit = val.batch(np.arange(len(val)), "cpu")
+    with torch.no_grad():
+        mu, _ = model.encoder(x)
+        err = {}
+        for a in (0.0, 1.0):
+            pose[:, -1] = a
+            err[a] = float((model.decoder(mu, pose, outfit) - x).norm(dim=-1).mean()) * 1000
+    assert err[1.0] < 0.6 * err[0.0], err
+    # the exported bundle, fed through condition_sequence, is the trained network
+    export_main(["--checkpoint", str(tmp_path / "run" / "best.pt"), "--body", str(data / "body.npz"), "--out",
+                 str(tmp_path / "bundle"), "--name", "tiny-motion"])
+    b = load_bundle(tmp_path / "bundle")
+    assert b.motion == spec
+    d = read_dataset(str(data), "val")
+    rows = np.flatnonzero(d.seq == 0)
+    inp = condition_sequence(b, d.rot[rows].reshape(-1, 24, 3, 3), d.trans[rows], 30.0)
+    np.testing.assert_allclose(inp["motion"], val.pose[rows, 126:-1], atol=1e-6)
+    got = Decoder(b).decode(mu[rows].numpy(), inp["pose"], outfit[rows].numpy(), motion=inp["motion"], dynamics=1.0)
+    pose[:, -1] = 1.0
+    with torch.no_grad():
+        want = model.decoder(mu[rows], pose[rows], outfit[rows]).numpy()
+    np.testing.assert_allclose(got, want, atol=1e-5)

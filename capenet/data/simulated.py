@@ -72,7 +72,7 @@ TEST_MOTIONS = ("jumping_jack", "punch", "lunge", "reach")
 TRAIN_MOTIONS = tuple(g for g in M.GENERATORS if g not in TEST_MOTIONS)
 #: sequences per phase and motion frames per sequence (recorded: the last rest frame, the
 #: TRANSITION and the motion less DROP frames at its end)
-DEFAULTS = {"train": (160, 40), "val": (16, 40), "test": (24, 60)}
+DEFAULTS = {"train": (72, 40), "val": (8, 40), "test": (16, 60)}
 PHASE_ID = {"train": 0, "val": 2, "test": 1}
 
 

@@ -198,7 +198,7 @@ class DynamicHead(nn.Module):
                                  nn.LeakyReLU(cfg.leaky_slope), nn.Linear(h, cfg.dyn_basis))
         nn.init.zeros_(self.mlp[-1].weight)
         nn.init.zeros_(self.mlp[-1].bias)
-        self.basis = nn.Parameter(torch.randn(cfg.dyn_basis, n_vertices * 3) * 0.1)
+        self.basis = nn.Parameter(torch.randn(cfg.dyn_basis, n_vertices * 3) / np.sqrt(cfg.dyn_basis))
 
     def forward(self, z, pose, motion, outfit):
         a = self.mlp(torch.cat([z, pose, motion, outfit], dim=-1))
