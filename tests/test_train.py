@@ -434,8 +434,9 @@ def test_resume_is_exact(tiny_data, tmp_path):
 
 
 def test_training_learns_and_export_carries_the_weights(tiny_data, tmp_path):
-    """On the tiny set a short run brings the validation error far below the untrained one (CAPE
-    and the CoMA-style baseline); the exported decoder is the trained network, not a fresh one."""
+    """On the tiny set a short run brings the validation error far below the untrained one and
+    below predicting no clothing at all (CAPE and the CoMA-style baseline), under any thread
+    count; the exported decoder is the trained network, not a fresh one."""
     import torch
 
     from capenet.checkpoint import load_checkpoint
@@ -446,7 +447,11 @@ def test_training_learns_and_export_carries_the_weights(tiny_data, tmp_path):
     from capenet.train import Split, validate
     from cape_addon.core.runtime import Decoder, sample_z
 
-    data, cfg = tiny_data
+    data, _ = tiny_data
+    # the shipped config's scales (decoder in cm, encoder sees cm): without them the tiny run
+    # ended near the error of predicting zeros, above or below it with the thread count
+    cfg = tmp_path / "scaled.toml"
+    cfg.write_text(TINY.replace("[network]", "[network]\ndec_output_scale = 0.01\nenc_input_scale = 100.0"))
     body = Body.load(data / "body.npz")
     hier = build_hierarchy(body.vertices, body.faces)
     val = Split(str(data), "val")
@@ -458,7 +463,7 @@ def test_training_learns_and_export_carries_the_weights(tiny_data, tmp_path):
         run_train(data, cfg, tmp_path / kind, "--model", kind, "--epochs", "3")
         model, _ = load_checkpoint(str(tmp_path / kind / "best.pt"), hier)
         trained = validate(model, val, "cpu")["ae_mean_mm"]
-        assert trained < 0.5 * untrained and trained < 0.9 * nothing, (kind, trained, untrained, nothing)
+        assert trained < 0.7 * min(untrained, nothing), (kind, trained, untrained, nothing)
     model, _ = load_checkpoint(str(tmp_path / "cape" / "best.pt"), hier)
     export_main(["--checkpoint", str(tmp_path / "cape" / "best.pt"), "--body", str(data / "body.npz"), "--out",
                  str(tmp_path / "bundle"), "--name", "tiny"])
