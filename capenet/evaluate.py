@@ -453,6 +453,7 @@ def render_side_by_side(bundle_dir: str, data_dir: str, out_png: str, n_sequence
     body, dec = bundle.body, Decoder(bundle)
     seqs = np.asarray(test.seq)
     ids = np.unique(seqs)
+    motion = motion_inputs(bundle, test, len(seqs))
     meshes, colours, labels = [], [], []
     names = test.meta.get("phases", {}).get("test", {}).get("sequences", [])
     for sid in ids[np.linspace(0, len(ids) - 1, n_sequences).astype(int)]:
@@ -461,7 +462,8 @@ def render_side_by_side(bundle_dir: str, data_dir: str, out_png: str, n_sequence
         mu, _ = encode(bundle, np.asarray(test.disp[k0:k0 + 1], np.float32))
         pick = rows[np.linspace(0, len(rows) - 1, n_frames).astype(int)]
         gt = np.asarray(test.disp[pick], np.float32)
-        rec = dec.decode(np.repeat(mu, len(pick), 0), _pose126(test.rot[pick]), np.asarray(test.clo_label[pick], np.float32))
+        rec = dec.decode(np.repeat(mu, len(pick), 0), _pose126(test.rot[pick]), np.asarray(test.clo_label[pick], np.float32),
+                         motion=None if motion is None else motion[pick])
         name = names[int(sid)] if int(sid) < len(names) else f"sequence {int(sid)}"
         for who, D in (("simulator", gt), ("CAPE", rec)):
             for j, k in enumerate(pick):
@@ -472,23 +474,71 @@ def render_side_by_side(bundle_dir: str, data_dir: str, out_png: str, n_sequence
     render_coloured(meshes, colours, labels, out_png, rows=2 * n_sequences, size=(n_frames * 420, 2 * n_sequences * 640))
 
 
-def render_samples(bundle_dir: str, data_dir: str, out_png: str, n_seeds: int = 5) -> None:
-    """The style code at work: one test pose, each outfit (rows) with ``n_seeds`` codes z ~ N(0, I)."""
+def render_samples(bundle_dir: str, data_dir: str, out_png: str, n_seeds: int = 5, n_draw: int = 40) -> None:
+    """The style code at work: one test pose (and its motion), each outfit (rows) with ``n_seeds``
+    codes z ~ N(0, I), ordered from tight to loose: of ``n_draw`` codes, those at evenly spaced
+    ranks of the mean garment displacement."""
     bundle = load_bundle(bundle_dir)
     test = read_dataset(data_dir, "test")
     body, dec = bundle.body, Decoder(bundle)
     k = len(test.pose) // 3
-    Z = np.stack([sample_z(3000 + j, bundle.latent_size) for j in range(n_seeds)])
+    motion = motion_inputs(bundle, test, k + 1)
+    Z = np.stack([sample_z(3000 + j, bundle.latent_size) for j in range(n_draw)])
     meshes, colours, labels = [], [], []
     for o, name in enumerate(bundle.outfits):
-        oh = np.zeros((n_seeds, len(bundle.outfits)), np.float32)
+        oh = np.zeros((n_draw, len(bundle.outfits)), np.float32)
         oh[:, o] = 1
-        S = dec.decode(Z, np.repeat(_pose126(test.rot[k:k + 1]), n_seeds, 0), oh)
-        for j in range(n_seeds):
+        S = dec.decode(Z, np.repeat(_pose126(test.rot[k:k + 1]), n_draw, 0), oh,
+                       motion=None if motion is None else np.repeat(motion[k:k + 1], n_draw, 0))
+        size = np.linalg.norm(S, axis=-1)
+        loose = np.array([m[m > 1e-4].mean() if (m > 1e-4).any() else 0.0 for m in size])
+        for j in np.argsort(loose)[np.linspace(0, n_draw - 1, n_seeds).astype(int)]:
             meshes.append((posed(body, S[j], test.rot[k]), body.faces))
             colours.append(garment_colours(S[j]))
-            labels.append(f"{name} · seed {3000 + j}")
+            labels.append(f"{name} · seed {3000 + j} · {loose[j] * 1000:.0f} mm")
     render_coloured(meshes, colours, labels, out_png, rows=len(bundle.outfits), size=(n_seeds * 380, len(bundle.outfits) * 620))
+
+
+def render_dynamics(bundle_dir: str, data_dir: str, out_png: str, n_frames: int = 5) -> dict:
+    """The same motion at Dynamics 0 and 1 against the simulator: the test sequence whose
+    simulated cloth moves most between frames, ``n_frames`` frames of it, rows simulator /
+    Dynamics 1 / Dynamics 0, decoded from its middle frame's code; the cloth of the model's rows
+    coloured by what the dynamics add (white 0 → red ≥ 20 mm). Returns what it showed."""
+    bundle = load_bundle(bundle_dir)
+    if bundle.motion is None:
+        raise SystemExit(f"{bundle_dir}: the bundle has no motion input")
+    test = read_dataset(data_dir, "test")
+    body, dec = bundle.body, Decoder(bundle)
+    seqs = np.asarray(test.seq)
+    motion = motion_inputs(bundle, test, len(seqs))
+    best, pick_sid = -1.0, None
+    for sid in np.unique(seqs):  # the sequence with the most frame-to-frame cloth motion
+        rows = np.flatnonzero(seqs == sid)
+        D = np.asarray(test.disp[rows[0]:rows[-1] + 1:2], np.float32)
+        v = float(np.linalg.norm(np.diff(D, axis=0), axis=-1).mean())
+        if v > best:
+            best, pick_sid = v, sid
+    rows = np.flatnonzero(seqs == pick_sid)
+    k0 = rows[len(rows) // 2]
+    mu, _ = encode(bundle, np.asarray(test.disp[k0:k0 + 1], np.float32))
+    pick = rows[np.linspace(len(rows) // 4, len(rows) - 1, n_frames).astype(int)]
+    gt = np.asarray(test.disp[pick], np.float32)
+    args = (np.repeat(mu, len(pick), 0), _pose126(test.rot[pick]), np.asarray(test.clo_label[pick], np.float32))
+    d1 = dec.decode(*args, motion=motion[pick], dynamics=1.0)
+    d0 = dec.decode(*args, motion=motion[pick], dynamics=0.0)
+    added = np.linalg.norm(d1 - d0, axis=-1) * 1000
+    names = test.meta.get("phases", {}).get("test", {}).get("sequences", [])
+    name = names[int(pick_sid)] if int(pick_sid) < len(names) else f"sequence {int(pick_sid)}"
+    meshes, colours, labels = [], [], []
+    for who, D in (("simulator", gt), ("Dynamics 1", d1), ("Dynamics 0", d0)):
+        for j, k in enumerate(pick):
+            meshes.append((posed(body, D[j], test.rot[k]), body.faces))
+            colours.append(garment_colours(D[j], None if who == "simulator" else added[j]))
+            labels.append((f"{who} · {name.split('_', 1)[-1]} · " if j == 0 else f"{who} ") + f"frame {k - rows[0]}")
+    render_coloured(meshes, colours, labels, out_png, rows=3, size=(n_frames * 420, 3 * 640))
+    cloth = np.abs(gt).max(axis=(0, 2)) > 1e-4
+    return {"sequence": name, "frames": [int(k - rows[0]) for k in pick],
+            "dynamic_part_mm": float(added[:, cloth].mean()), "dynamic_part_max_mm": float(added.max())}
 
 
 def plot_posedep(report: dict, out_png: str) -> None:
@@ -669,8 +719,16 @@ def main(argv=None) -> int:
         pics.append((pic, "Rows: test frames; columns: ground truth, reconstruction, two samples; posed with the body's skinning."))
         pic = os.path.join(images, "samples.png")
         render_samples(a.bundle, a.data, pic)
-        pics.append((pic, "The style code at work: one test pose, one outfit per row, five codes z ~ N(0, I) per row "
-                          f"(spread {rep['samples']['spread_mm']:.1f} mm per vertex)."))
+        pics.append((pic, "The style code at work: one test pose, one outfit per row, five codes z ~ N(0, I) per row, "
+                          "from tight to loose (of 40 codes, evenly spaced ranks of the mean garment displacement, in the "
+                          f"label; spread across codes {rep['samples']['spread_mm']:.1f} mm per vertex)."))
+        if load_bundle(a.bundle).motion is not None:
+            pic = os.path.join(images, "dynamics.png")
+            shown = render_dynamics(a.bundle, a.data, pic)
+            pics.append((pic, f"The same held-out motion ({shown['sequence']}) as simulated, and decoded at Dynamics 1 and 0 "
+                              "from its middle frame's code: the model's cloth coloured by what the motion window adds "
+                              f"(white 0 → red ≥ 20 mm; on average {shown['dynamic_part_mm']:.1f} mm on the garment, "
+                              f"at most {shown['dynamic_part_max_mm']:.0f} mm)."))
         posedep_png = os.path.join(images, "posedep.png")
         plot_posedep(rep, posedep_png)
     if a.doc:

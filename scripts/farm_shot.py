@@ -43,11 +43,11 @@ from cape_addon.core.atomic import replaced  # noqa: E402  (stdlib only: no nump
 #: shot list fields: name -> kind
 FIELDS = {
     "name": "text", "blend": "path", "object": "text", "outfit": "text", "seed": "int", "frames": "frames",
-    "strength": "float", "allow_inside": "bool", "materials": "bool", "refit": "bool", "bundle": "path",
+    "strength": "float", "dynamics": "float", "allow_inside": "bool", "materials": "bool", "refit": "bool", "bundle": "path",
     "pose_file": "path", "bone_map": "path", "alembic": "path", "save": "path",
 }
 #: the shot's bake_anim.py options, in command-line order (booleans are flags)
-OPTIONS = ("object", "bundle", "outfit", "seed", "strength", "allow_inside", "frames", "bone_map", "pose_file",
+OPTIONS = ("object", "bundle", "outfit", "seed", "strength", "dynamics", "allow_inside", "frames", "bone_map", "pose_file",
            "refit", "materials", "alembic", "save")
 INPUTS = ("blend", "pose_file", "bone_map")  # files whose change makes the outputs stale (and the bundle's files)
 OUTPUTS = ("alembic", "save")

@@ -537,7 +537,8 @@ def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
         return Sequence(f"m{k}", pose, small.smpl_pose_to_rotmats(pose), disp.astype(np.float32), k % 4, trans=trans)
 
     data = tmp_path / "data"
-    write_dataset(str(data), {"train": [seq(k) for k in range(12)], "val": [seq(k) for k in range(12, 15)]},
+    write_dataset(str(data), {"train": [seq(k) for k in range(12)], "val": [seq(k) for k in range(12, 15)],
+                              "test": [seq(k) for k in range(15, 19)]},
                   {"source": "test", "vertex_count": len(V), "topology_hash": small.topology_hash,
                    "outfits": ["shortlong", "shortshort", "longshort", "longlong"], "fps": 30})
     small.save(data / "body.npz")
@@ -575,3 +576,13 @@ def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
     with torch.no_grad():
         want = model.decoder(mu[rows], pose[rows], outfit[rows]).numpy()
     np.testing.assert_allclose(got, want, atol=1e-5)
+    # make eval measures the motion model with each frame's window, and its pose-only part apart
+    from capenet.evaluate import evaluate
+
+    rep = evaluate(str(tmp_path / "bundle"), str(data), coma_ckpt=None, n_samples=4, log=lambda s: None)
+    assert rep["cape"]["ae_mean_mm"] < 0.8 * rep["dynamics_zero"]["ae_mean_mm"], (rep["cape"], rep["dynamics_zero"])
+    assert rep["cape"]["posedep_garment_mm"] < rep["dynamics_zero"]["posedep_garment_mm"]
+    by = rep["posedep_garment_by_offset_mm"]
+    assert len(by["dynamics_zero"]) == len(by["cape"]) == len(by["offset_frames"])
+    assert set(rep["folds"]) >= {"simulator", "reconstruction", "samples"} and rep["folds"]["simulator"] > 0
+    assert rep["style"]["data_sd_mm"] > 0 and rep["style"]["samples_sd_mm"] >= 0
