@@ -199,12 +199,19 @@ def test_make_simdata_end_to_end_resumes_and_packs(simdata, tmp_path):
     shutil.copytree(src, out)
     meta = json.load(open(out / "meta.json"))
     assert meta["source"] == "blender-cloth-simulation" and set(meta["phases"]) == {"train", "val", "test"}
-    for ph, frames in (("train", 2 * (6 - 4)), ("val", 6 - 4), ("test", 8 - 4)):
+    from capenet.data import simulated as S
+
+    recorded = lambda m: 1 + S.TRANSITION + m - S.DROP  # noqa: E731  (the settled rest, the transition, the motion)
+    for ph, frames in (("train", 2 * recorded(6)), ("val", recorded(6)), ("test", recorded(8))):
         d = read_dataset(str(out), ph)
         assert len(d.pose) == frames and d.disp.shape[1:] == (13718, 3), ph
         assert np.isfinite(d.disp).all() and np.abs(d.disp).max() < 0.15
         assert (np.linalg.norm(d.disp, axis=-1) > 0.001).mean() > 0.15  # garments are there
+        # each sequence starts in the settled rest pose at the origin (what the window's hold pads with)
+        first = np.flatnonzero(np.diff(np.concatenate([[-1], d.seq])) != 0)
+        assert np.all(d.trans[first] == 0) and np.allclose(d.rot[first].reshape(-1, 24, 3, 3), np.eye(3), atol=1e-6)
     assert (out / "body.npz").is_file() and "quasi_static" in meta
+    assert 0 <= meta["jitter"]["train"]["despiked_fraction"] <= meta["jitter"]["train"]["raw_fraction"] <= 1
     first = {f: (out / f).read_bytes() for f in os.listdir(out) if f.endswith(".npy")}
     args = ["-m", "capenet.data.simulated", "--out", str(out), *SIM_ARGS, "--jobs", "2"]
     # a rerun simulates nothing and packs the same dataset
@@ -281,3 +288,52 @@ def test_the_farm_template_simulates_in_chunks_and_packs_the_same_dataset(simdat
     for f in sorted(os.listdir(out)):
         if f.endswith(".npy") or f == "meta.json":
             assert (out / f).read_bytes() == (other / f).read_bytes(), f
+
+
+def test_root_translation_grounds_the_feet_travels_and_jumps(body):
+    """The procedural motions gain a root translation: the lower ankle stays at its rest height
+    (no sinking, no floating), walks travel forwards at their stride's speed, a jump flies a
+    ballistic arc over its airborne frames."""
+    from cape_addon.core.body import forward_kinematics
+    from capenet.data import simulated as S
+
+    plans = S.plan(0, {"train": (32, 40)})
+    up = body.smpl_to_body @ np.array([0.0, 1.0, 0.0])
+    fwd = body.smpl_to_body @ np.array([0.0, 0.0, 1.0])
+    ank = [body.joint_names.index(n) for n in ("L_Ankle", "R_Ankle")]
+    seen = set()
+    for p in plans:
+        if p.generator not in ("walk", "squat", "jump") or p.generator in seen:
+            continue
+        seen.add(p.generator)
+        m = p.motion()
+        t = S.root_translation(body, p.generator, m.poses, m.params)
+        G = forward_kinematics(body.joints, body.parents, body.smpl_pose_to_rotmats(m.poses))[:, :, :3, 3] + t[:, None]
+        low = (G[:, ank] @ up).min(1)
+        rest = (body.joints[ank] @ up).min()
+        if p.generator == "jump":
+            assert (t @ up).max() > 0.1 and (low - rest).max() > 0.05  # off the ground
+            assert np.abs(low - rest).min() < 1e-9  # and on it before and after
+        else:
+            np.testing.assert_allclose(low, rest, atol=1e-9)
+        if p.generator == "walk":
+            speed = (t[-1] - t[0]) @ fwd / ((len(t) - 1) / S.FPS)
+            assert 0.4 < speed < 2.5, speed
+        if p.generator == "squat":
+            assert (t @ up).min() < -0.05  # the pelvis goes down with the knees
+    assert seen == {"walk", "squat", "jump"}
+
+
+def test_despike_removes_single_frame_jumps_and_keeps_steady_motion():
+    from capenet.data.simulated import despike, jumps
+
+    T, V = 12, 5
+    ramp = np.linspace(0, 0.06, T)[:, None, None] * np.ones((1, V, 3))  # 5 mm per frame along each axis
+    np.testing.assert_array_equal(despike(ramp), ramp)
+    spiky = ramp.copy()
+    spiky[5, 2] += 0.02  # one vertex jumps out for one frame and back
+    out = despike(spiky)
+    step = 0.06 / (T - 1)
+    np.testing.assert_allclose(out, ramp, atol=step + 1e-12)  # the spike is gone; a neighbour's value at most
+    assert np.abs(out - ramp).max() < 0.3 * 0.02
+    assert jumps(spiky)[0] > jumps(out)[0] and jumps(out, 0.02)[0] == 0
