@@ -101,6 +101,14 @@ def test_the_motion_window_scrubs_bakes_and_falls_back_like_the_preview(blender_
         assert tag in out, out[-3000:]
 
 
+def test_the_frame_cache_replays_frames_and_is_never_stale(blender_env, motion_bundle):
+    out = scenario("framecache.py", blender_env, motion_bundle[1]).stdout
+    assert "CACHE HITS OK" in out, out[-3000:]
+    for what in ("an earlier keyframe", "the current keyframe", "the bone map", "the outfit", "the seed", "a z component",
+                 "the strength", "the dynamics", "keep outside", "the bundle"):
+        assert f"FRESH AFTER {what} OK" in out, (what, out[-3000:])
+
+
 def test_live_preview_follows_an_edited_bone_map(blender_env):
     out = scenario("dresser_cache.py", blender_env).stdout
     assert "DRESSER CACHE OK" in out and "DROPPED JOB OK" in out

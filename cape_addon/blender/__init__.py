@@ -1,7 +1,7 @@
 """The Blender layer: properties, preferences, operators, panels and the live-preview handler."""
 import bpy
 
-from . import handlers, operators, panels, prefs, props
+from . import handlers, operators, panels, prefs, props, state
 
 _CLASSES = props.classes + prefs.classes + operators.classes + panels.classes
 
@@ -11,10 +11,12 @@ def register():
         bpy.utils.register_class(cls)
     props.register_pointers()
     handlers.register()
+    state.resize_cache()
 
 
 def unregister():
     handlers.unregister()
+    state.frame_cache().clear()
     props.unregister_pointers()
     for cls in reversed(_CLASSES):
         bpy.utils.unregister_class(cls)

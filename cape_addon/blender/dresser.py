@@ -3,6 +3,7 @@ outfit; a cache of the last one per object (the live preview reuses it on every 
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import weakref
 from contextlib import contextmanager
@@ -137,6 +138,7 @@ def make_dresser(obj, allow_fit: bool = False) -> tuple[Dresser, object]:
                 skin=scene.skin_weights(obj, arm))
     if detected:
         set_bone_map(obj.cape, mapping, joints)
+    d.cache_token = next(_TOKENS)  # a new Dresser never shares cached frames with an older one
     _DRESSERS[obj.as_pointer()] = (_dresser_signature(obj, arm, bundle), d)
     return d, arm
 
@@ -144,6 +146,7 @@ def make_dresser(obj, allow_fit: bool = False) -> tuple[Dresser, object]:
 #: object pointer → (signature, Dresser) of the last Dresser built for it (the live preview reuses
 #: it on every frame change; reading the vertex-group weights alone takes tens of ms)
 _DRESSERS: dict[int, tuple] = {}
+_TOKENS = itertools.count(1)
 
 
 def _dresser_signature(obj, arm, bundle) -> tuple:
@@ -175,6 +178,7 @@ def cached_dresser(obj) -> tuple[Dresser, object]:
 
 def forget_dressers() -> None:
     _DRESSERS.clear()
+    state.frame_cache().clear()
 
 
 def outfit_vector(obj, bundle) -> np.ndarray:

@@ -3,6 +3,7 @@ changes and setting changes; its bookkeeping around saves; garments as materials
 from __future__ import annotations
 
 from ..core.dressing import Dresser
+from ..core.framecache import frame_key
 from ..core.runtime import sample_z
 from . import scene, state
 from .dresser import (
@@ -43,7 +44,21 @@ def _decode_current(obj, dresser, arm, depsgraph=None):
     motion, why = motion_for(obj, dresser, arm, [scn.frame_current + scn.frame_subframe])
     if obj.cape.motion_status != why:
         obj.cape.motion_status = why
-    return decode_frames(obj, dresser, current_pose(dresser, arm, depsgraph), motion=motion)
+    posed = current_pose(dresser, arm, depsgraph)
+    cache = state.frame_cache()
+    if cache.cap <= 0:
+        return decode_frames(obj, dresser, posed, motion=motion)
+    s = obj.cape
+    # everything the frame depends on: the Dresser (bundle, fit, bone map, rest shape, skin),
+    # the settings, the pose of every bone read and the motion window
+    key = frame_key(obj.as_pointer(), dresser.cache_token, s.outfit, z_vector(s, dresser.bundle.latent_size),
+                    round(s.strength, 9), s.keep_outside, round(s.dynamics, 9), posed,
+                    motion if motion is not None else "no motion")
+    coords = cache.get(key)
+    if coords is None:
+        coords = decode_frames(obj, dresser, posed, motion=motion)
+        cache.put(key, coords)
+    return coords
 
 
 def split_garments(obj, dresser) -> None:

@@ -6,6 +6,7 @@ import os
 import bpy
 
 from ..core.bundle import Bundle, BundleError, check_bundle_networks, load_bundle
+from ..core.framecache import FrameCache
 
 PACKAGE = __package__.rsplit(".", 1)[0]  # "bl_ext.<repo>.cape_clothing", or "cape_addon" from a checkout
 _PKG_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -43,6 +44,22 @@ def bundle_dir_for(obj=None) -> str:
 def threads() -> int:
     prefs = preferences()
     return int(prefs.threads) if prefs is not None else 0
+
+
+#: the frame cache's default size: about 3,000 frames of the default body
+DEFAULT_CACHE_MB = 512
+_FRAMES = FrameCache(DEFAULT_CACHE_MB * 2**20)
+
+
+def frame_cache() -> FrameCache:
+    """The live preview's cache of decoded frames (:mod:`cape_addon.core.framecache`), sized by
+    the preferences."""
+    return _FRAMES
+
+
+def resize_cache() -> None:
+    prefs = preferences()
+    _FRAMES.resize((prefs.cache_mb if prefs is not None else DEFAULT_CACHE_MB) * 2**20)
 
 
 _CACHE: dict[str, tuple[tuple, Bundle]] = {}
@@ -84,3 +101,4 @@ def bundle_for(obj, networks: bool = True) -> Bundle:
 
 def forget_bundles() -> None:
     _CACHE.clear()
+    _FRAMES.clear()

@@ -1,0 +1,81 @@
+"""The live preview's frame cache: a frame played again is not decoded again and is exactly what
+the first pass showed; no change ever leaves a frame showing an old result. Each change below is
+made after the frame was cached, and the frame must then equal a fresh decode (cache off)."""
+import sys
+
+import bpy
+import numpy as np
+
+import _bl
+
+motion_bundle = sys.argv[1]
+_bl.enable()
+_bl.clean_scene()
+obj, arm = _bl.add_body_with_motion(40)
+obj.cape.bundle_path = motion_bundle
+_bl.activate(obj)
+scn = bpy.context.scene
+scn.frame_set(1)
+assert bpy.ops.cape.dress() == {"FINISHED"}
+state = _bl.addon("blender.state")
+cache = state.frame_cache()
+prefs = bpy.context.preferences.addons[_bl.EXT].preferences
+assert prefs.cache_mb == state.DEFAULT_CACHE_MB and cache.cap == prefs.cache_mb * 2**20
+
+
+def preview(f):
+    scn.frame_set(f)
+    return _bl.offsets(obj, "CAPE_preview").copy()
+
+
+first = {f: preview(f) for f in range(1, 31)}
+h0, m0 = cache.hits, cache.misses
+second = {f: preview(f) for f in range(30, 0, -1)}
+assert cache.hits - h0 == 30 and cache.misses == m0, (cache.hits - h0, cache.misses - m0)
+assert all(np.array_equal(first[f], second[f]) for f in first)
+assert len(cache) >= 30 and cache.nbytes >= 30 * len(obj.data.vertices) * 12
+print(f"CACHE HITS OK ({cache.nbytes / 2**20 / len(cache) * 100:.1f} MB per 100 frames)")
+
+
+def fresh(f):
+    """The frame decoded with the cache off."""
+    prefs.cache_mb = 0
+    try:
+        return preview(f)
+    finally:
+        prefs.cache_mb = state.DEFAULT_CACHE_MB
+
+
+def check(name, change, f=20):
+    before = preview(f)  # cached now
+    change()
+    got = preview(f)
+    assert not np.array_equal(got, before), f"{name}: the change changed nothing (the check cannot tell)"
+    ref = fresh(f)
+    assert np.array_equal(got, ref), f"{name}: frame {f} shows a stale result ({np.abs(got - ref).max() * 1000:.3f} mm off)"
+    print(f"FRESH AFTER {name} OK")
+
+
+compat = _bl.addon("blender.compat")
+elbow = next(it.bone for it in obj.cape.bone_map if it.joint == "L_Elbow")
+fcurves, _, _ = compat.key_fcurves(arm, id_type="OBJECT")
+
+
+def edit_key(frame, bone=elbow, delta=0.4):
+    fc = fcurves.find(f'pose.bones["{bone}"].rotation_quaternion', index=1)
+    kp = next(k for k in fc.keyframe_points if abs(k.co[0] - frame) < 1e-6)
+    kp.co[1] += delta
+    fc.update()
+
+
+check("an earlier keyframe", lambda: edit_key(14))  # in frame 20's window only
+check("the current keyframe", lambda: edit_key(20))
+check("the bone map", lambda: setattr(next(it for it in obj.cape.bone_map if it.joint == "L_Knee"), "bone",
+                                      next(it.bone for it in obj.cape.bone_map if it.joint == "R_Knee")))
+check("the outfit", lambda: setattr(obj.cape, "outfit", "longlong" if obj.cape.outfit != "longlong" else "shortshort"))
+check("the seed", lambda: setattr(obj.cape, "seed", obj.cape.seed + 7))
+check("a z component", lambda: setattr(obj.cape.z[0], "value", obj.cape.z[0].value + 1.0))
+check("the strength", lambda: setattr(obj.cape, "strength", 0.5))
+check("the dynamics", lambda: setattr(obj.cape, "dynamics", 2.0))
+check("keep outside", lambda: setattr(obj.cape, "keep_outside", not obj.cape.keep_outside))
+check("the bundle", lambda: setattr(obj.cape, "bundle_path", state.default_bundle_dir()))
