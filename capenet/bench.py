@@ -384,6 +384,8 @@ def main(argv=None) -> int:
     r.update({"live_update_ref_ms": ref_live["live_update_ms"], "live_update_ref_p90_ms": ref_live["live_update_p90_ms"],
               "live_handler_ref_ms": ref_live["live_handler_ms"]})
     frames = 60 if a.quick else 250
+    print(f"blender: playback {frames} frames (cold, then cached) ...", flush=True)
+    r.update(blender("playback", frames, bundle=a.bundle))
     print(f"blender: bake {frames} frames + Alembic ...", flush=True)
     r.update(blender("bake", frames))
     print("blender: cloth simulation ...", flush=True)
@@ -465,6 +467,15 @@ def targets(r: dict) -> list[tuple[str, str, bool]]:
          f"({100 * r['fraction_of_roofline2_b1']:.0f} % at batch 1; reference {100 * r['fraction_of_roofline2_ref_b32']:.0f} %)",
          r["fraction_of_roofline2_b32"] >= 0.5),
     ]
+    if "playback_first_pass_fps" in r:
+        rows += [
+            ("playback first pass ≥ 24 frames/s (cold cache)", f"{r['playback_first_pass_fps']:.1f} frames/s",
+             r["playback_first_pass_fps"] >= 24),
+            ("a cached frame ≤ 5 ms (the handler)", f"{r['playback_cached_ms']:.1f} ms", r["playback_cached_ms"] <= 5),
+            ("a random jump to a cached frame ≤ 5 ms", f"{r['scrub_cached_ms']:.1f} ms frame_set → key "
+             f"(handler {r['scrub_cached_handler_ms']:.1f} ms)", r["scrub_cached_ms"] <= 5),
+            ("an uncached frame no worse than 45 ms", f"{r['playback_cold_frame_ms']:.1f} ms", r["playback_cold_frame_ms"] <= 45),
+        ]
     if r.get("decoder_parity_mm") is not None:
         rows.append(("≤ 0.05 mm from the PyTorch model on every vertex", f"{r['decoder_parity_mm']:.4f} mm (checked at export, "
                      "and by tests/test_onnx_decoder.py)", r["decoder_parity_mm"] <= 0.05))
@@ -539,6 +550,11 @@ def write_doc(r: dict, path: str, frames: int) -> None:
         ("Reduced-precision path chosen", r["reduced_precision_choice"], f"ISA {', '.join(r['cpu_isa']) or 'none'}"),
         ("Live preview: frame_set → updated key (median of 100)", f"{r['live_update_ms']:.1f} ms{ref('live_update_ref_ms', 'ms')}",
          f"p90 {r['live_update_p90_ms']:.1f} ms; handler {r['live_handler_ms']:.1f} ms"),
+        *([("Playback with the live preview, 1st pass (cold frame cache)", f"{r['playback_first_pass_fps']:.1f} frames/s",
+            f"{r['playback_frames']} frames in order; an uncached frame's handler {r['playback_cold_frame_ms']:.1f} ms"),
+           ("Playback, cached frames / random jumps", f"{r['playback_cached_ms']:.1f} / {r['scrub_cached_ms']:.1f} ms",
+            f"handler median / frame_set → key median (its handler {r['scrub_cached_handler_ms']:.1f} ms); "
+            f"cache {r['cache_mb_per_100_frames']:.1f} MB per 100 frames")] if "playback_first_pass_fps" in r else []),
         (f"Bake {frames} frames + Alembic", f"{r[f'bake{frames}_s']:.1f} s", f"pose {r['bake_pose_s']:.1f}, decode {r['bake_decode_s']:.1f}, keep outside {r['bake_keep_outside_s']:.1f}, keys {r['bake_write_s']:.1f}, export {r['bake_export_s']:.1f} s"),
         ("Bake: share of time decoding", f"{100 * r['bake_decode_fraction']:.0f} %", ""),
         ("Bake: peak memory", f"{r[f'bake{frames}_peak_mb']:.0f} MB", "peak resident memory of the Blender process, its own (VmHWM)"),

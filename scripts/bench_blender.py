@@ -1,11 +1,13 @@
 """Blender-side benchmarks (run by ``capenet.bench`` in a bpy subprocess; prints one JSON line).
 
-    python scripts/bench_blender.py live|bake|cloth [--frames N] [--bundle DIR]
+    python scripts/bench_blender.py live|bake|cloth|playback [--frames N] [--bundle DIR]
 
 live:  median time from ``scene.frame_set`` to the updated preview shape key on the default
        body (100 frame changes, live preview on).
 bake:  a bake of N frames of the demo motion to shape keys plus an Alembic export, wall time
        split into pose extraction, decoding, shape-key writing and export; peak memory.
+playback: the timeline played with the live preview on: a first pass of N frames from a cold
+       frame cache, a second (cached) pass, 100 random jumps to cached frames, the cache's size.
 cloth: Blender's own cloth simulation of a T-shirt cut from the same body, colliding with the
        body, over the same motion: seconds per frame.
 """
@@ -77,6 +79,55 @@ def bench_live(bpy, n: int = 100, bundle_dir: str = "") -> dict:
     preview.refresh_preview = orig
     return {"live_update_ms": 1000 * statistics.median(times), "live_update_p90_ms": 1000 * float(np.percentile(times, 90)),
             "live_handler_ms": 1000 * statistics.median(handler_t[5:]), "frame_changes": n, "bundle": bundle.name}
+
+
+def bench_playback(bpy, frames: int = 250, bundle_dir: str = "") -> dict:
+    """Playing the timeline with the live preview on: a first pass over ``frames`` frames from a
+    cold frame cache (frames/s as Blender reaches them), a second pass (the handler's median for
+    a cached frame), random jumps to cached frames, and the cache's size."""
+    import random
+
+    obj, arm, bundle = demo_scene(bpy, frames, bundle_dir)
+    op(bpy.ops.cape.dress)
+    scn = bpy.context.scene
+    state = addon_module(bpy, "blender.state")
+    preview = addon_module(bpy, "blender.preview")
+    cache = state.frame_cache()
+    cache.clear()
+    handler_t = []
+    orig = preview.refresh_preview
+
+    def timed(o, depsgraph=None):
+        t = time.perf_counter()
+        orig(o, depsgraph)
+        handler_t.append(time.perf_counter() - t)
+
+    preview.refresh_preview = timed
+    try:
+        t0 = time.perf_counter()
+        for f in range(1, frames + 1):
+            scn.frame_set(f)
+        first = time.perf_counter() - t0
+        cold = list(handler_t)
+        handler_t.clear()
+        for f in range(1, frames + 1):
+            scn.frame_set(f)
+        cached = list(handler_t)
+        rng = random.Random(0)
+        jumps = []
+        handler_t.clear()
+        for _ in range(100):
+            f = rng.randint(1, frames)
+            t = time.perf_counter()
+            scn.frame_set(f)
+            jumps.append(time.perf_counter() - t)
+    finally:
+        preview.refresh_preview = orig
+    return {"playback_first_pass_fps": frames / first, "playback_cold_frame_ms": 1000 * statistics.median(cold),
+            "playback_cached_ms": 1000 * statistics.median(cached), "scrub_cached_ms": 1000 * statistics.median(jumps),
+            "scrub_cached_handler_ms": 1000 * statistics.median(handler_t),
+            "cache_mb_per_100_frames": cache.nbytes / max(len(cache), 1) * 100 / 2 ** 20, "playback_frames": frames,
+            "playback_bundle": bundle.name, "playback_motion": bundle.motion is not None}
 
 
 def bench_bake(bpy, frames: int) -> dict:
@@ -159,7 +210,7 @@ def bench_cloth(bpy, frames: int) -> dict:
 def main():
     argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["live", "bake", "cloth"])
+    ap.add_argument("what", choices=["live", "bake", "cloth", "playback"])
     ap.add_argument("--frames", type=int, default=250)
     ap.add_argument("--bundle", default="", help="live: this bundle folder instead of the default one")
     a = ap.parse_args(argv)
@@ -170,6 +221,8 @@ def main():
         r = bench_live(bpy, bundle_dir=a.bundle)
     elif a.what == "bake":
         r = bench_bake(bpy, a.frames)
+    elif a.what == "playback":
+        r = bench_playback(bpy, a.frames, a.bundle)
     else:
         r = bench_cloth(bpy, a.frames)
     print("BENCH " + json.dumps(r), flush=True)
