@@ -176,7 +176,9 @@ def main(argv) -> int:
     s = obj.cape
     if a.bundle:
         s.bundle_path = os.path.abspath(a.bundle)
-    if a.outfit:
+    if a.outfit is not None:
+        if not a.outfit.strip():
+            raise Fail("--outfit is empty: give one of the bundle's outfit types (or leave --outfit out)")
         try:
             s.outfit = a.outfit
         except TypeError:

@@ -72,6 +72,9 @@ def _entries(path: str) -> list[tuple[str, dict]]:
         except ValueError as exc:
             raise Fail(f"{name}: not valid JSON ({exc})") from None
         if isinstance(data, dict) and "shots" in data:
+            extra = sorted(k for k in data if k != "shots")
+            if extra:
+                raise Fail(f"{name}: unknown top-level key {extra[0]!r} (the object holds only \"shots\")")
             data = data["shots"]
         if not isinstance(data, list):
             raise Fail(f"{name}: must hold a list of shots (or an object {{\"shots\": [...]}})")

@@ -167,6 +167,8 @@ def test_bake_anim_script_demo_writes_a_readable_alembic(blender_env, tmp_path):
     (["--demo", "--demo-frames", "10", "--frames", "ten-twenty"], "--frames must look like A-B"),
     (["--demo", "--demo-frames", "10", "--bundle", "/nonexistent/bundle"], "no such folder"),
     (["--demo", "--demo-frames", "10", "--strength", "nan"], "--strength must be a number from 0 to 10"),
+    (["--demo", "--demo-frames", "10", "--outfit", ""], "--outfit is empty"),
+    (["--demo", "--demo-frames", "10", "--dynamics", "3"], "--dynamics must be a number from 0 to 2"),
     (["--demo", "--demo-frames", "10", "--strength", "1e30"], "--strength must be a number from 0 to 10"),
     (["--demo", "--alembic", "/tmp/same.file", "--save", "/tmp/same.file"], "are the same file"),
     (["--demo", "--alembic", "/tmp"], "is a folder"),

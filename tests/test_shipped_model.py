@@ -26,10 +26,20 @@ def shipped():
 
 
 @pytest.fixture(scope="module")
-def frames():
+def frames(shipped):
+    """The stored test frames with their decoder inputs: pose, and for a motion bundle the motion
+    input of each frame from its stored window (through condition_sequence, as make eval)."""
+    from cape_addon.core.conditioning import condition_sequence
+
     d = load_npz(os.path.join(ROOT, "tests", "data", "sim_test_frames.npz"))
     d["disp"] = d["disp"].astype(np.float32)
     d["pose"] = pose_features(d["rot"].reshape(len(d["rot"]), 24, 3, 3))
+    d["motion"] = None
+    if shipped.motion is not None:
+        W = d["window_rot"].shape[1]
+        d["motion"] = np.concatenate([condition_sequence(shipped, w.reshape(W, 24, 3, 3), t, float(d["fps"][0]),
+                                                         frames=[W - 1])["motion"]
+                                      for w, t in zip(d["window_rot"], d["window_trans"])])
     return d
 
 
@@ -46,7 +56,7 @@ def _regions(frames, names):
 def test_auto_encoding_on_stored_test_frames_matches_the_manifest(shipped, frames):
     ev = shipped.manifest["metrics"]["eval"]
     mu, _ = encode(shipped, frames["disp"])
-    rec = Decoder(shipped).decode(mu, frames["pose"], frames["clo_label"])
+    rec = Decoder(shipped).decode(mu, frames["pose"], frames["clo_label"], motion=frames["motion"])
     clothing = np.abs(frames["disp"]).max(axis=(0, 2)) > 1e-4
     err = np.linalg.norm(rec - frames["disp"], axis=-1)[:, clothing].mean() * 1000
     nothing = np.linalg.norm(frames["disp"], axis=-1)[:, clothing].mean() * 1000
@@ -83,6 +93,22 @@ def test_the_output_depends_on_outfit_and_code(shipped, frames):
     other = dec.decode(z1, pose, outfit_one_hot(shipped, shipped.outfits[0], 1))[0]
     moved = np.linalg.norm(by_outfit[0], axis=-1) > 1e-3
     assert np.linalg.norm(other - by_outfit[0], axis=-1)[moved].mean() > 1e-3  # another code, another style
+
+
+def test_the_motion_moves_the_cloth_and_dynamics_0_is_the_pose_only_part(shipped, frames):
+    """The shipped model's dynamic part adds a visible amount on the garment at these frames (each
+    picked where its window moves most), scales with Dynamics, and is absent at Dynamics 0."""
+    if shipped.motion is None:
+        pytest.skip("the shipped bundle has no motion input")
+    dec = Decoder(shipped)
+    mu, _ = encode(shipped, frames["disp"])
+    args = (mu, frames["pose"], frames["clo_label"])
+    at = {a: dec.decode(*args, motion=frames["motion"], dynamics=a) for a in (0.0, 1.0, 2.0)}
+    np.testing.assert_array_equal(at[0.0], dec.decode(*args))  # no window: the pose-only part
+    clothing = np.abs(frames["disp"]).max(axis=(0, 2)) > 1e-4
+    added = np.linalg.norm(at[1.0] - at[0.0], axis=-1)[:, clothing]
+    assert added.mean() > 3e-4, added.mean() * 1000  # more than 0.3 mm on average on the garment
+    np.testing.assert_allclose(at[2.0] - at[0.0], 2 * (at[1.0] - at[0.0]), atol=2e-5)
 
 
 def test_encode_round_trip_and_strength(shipped, frames):
