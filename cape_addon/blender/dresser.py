@@ -178,6 +178,7 @@ def cached_dresser(obj) -> tuple[Dresser, object]:
 
 def forget_dressers() -> None:
     _DRESSERS.clear()
+    _MOTIONS.clear()
     state.frame_cache().clear()
 
 
@@ -219,12 +220,25 @@ def motion_for(obj, dresser, arm, frames) -> tuple[np.ndarray | None, str]:
         return None, f"the armature has {src.reason}"
     fps = scene_fps(bpy.context.scene)
     frames = np.asarray(frames, np.float64)
+    memo = (src.fingerprint(), dresser.cache_token, fps, frames.tobytes())
+    hit = _MOTIONS.get(memo)
+    if hit is not None:  # the same action, Dresser and frames: the same window (the live preview replaying)
+        return hit, ""
     back = dresser.motion.frames_back(fps)
     seq = np.arange(frames[0] - back, frames[-1] + 0.5)  # contiguous frames at the scene's rate
     idx = np.rint(frames - seq[0]).astype(np.int64)
     if not np.allclose(seq[idx], frames):
         raise ValueError("motion_for: frames must be whole frames apart")
-    return dresser.motion_input(src.at(seq), fps, idx), ""
+    motion = dresser.motion_input(src.at(seq), fps, idx)
+    if len(_MOTIONS) >= MOTION_MEMO:
+        _MOTIONS.pop(next(iter(_MOTIONS)))
+    _MOTIONS[memo] = motion
+    return motion, ""
+
+
+#: motion inputs already computed, by (action fingerprint, Dresser, fps, frames); at most this many
+MOTION_MEMO = 4096
+_MOTIONS: dict = {}
 
 
 def current_pose(dresser, arm, depsgraph=None) -> np.ndarray:

@@ -78,6 +78,40 @@ class ActionPoses:
                 found = [fcurves.find(path, index=i) if fcurves is not None else None for i in range(n)]
                 self.curves[name, attr] = [fc if fc is not None and not fc.mute else None for fc in found]
 
+    def fingerprint(self) -> bytes:
+        """A digest of everything :meth:`at` reads: each evaluated bone's rotation mode, inherit
+        options and current channel values (for channels without an F-curve), and each of its
+        F-curves' keys (points, handles, interpolation), extrapolation and modifiers. Equal
+        fingerprints give equal poses at every frame (so poses computed once can be reused)."""
+        from ..core.framecache import frame_key
+
+        parts: list = [self.reason]
+        bones = self.arm.pose.bones
+        for name in self.chain:
+            pb = bones[name]
+            b = pb.bone
+            parts += [name, pb.rotation_mode, b.use_inherit_rotation, b.inherit_scale, b.use_local_location,
+                      b.use_connect, *(tuple(getattr(pb, a)) for a in CHANNELS)]
+            for attr in CHANNELS:
+                for fc in self.curves[name, attr]:
+                    if fc is None:
+                        parts.append(None)
+                        continue
+                    kp = fc.keyframe_points
+                    n = len(kp)
+                    buf = np.empty(6 * n, np.float32)
+                    kp.foreach_get("co", buf[:2 * n])
+                    kp.foreach_get("handle_left", buf[2 * n:4 * n])
+                    kp.foreach_get("handle_right", buf[4 * n:])
+                    kinds = np.empty(2 * n, np.int32)
+                    kp.foreach_get("interpolation", kinds[:n])
+                    kp.foreach_get("easing", kinds[n:])
+                    parts += [buf, kinds, fc.extrapolation]
+                    for m in fc.modifiers:
+                        parts.append(tuple((p.identifier, getattr(m, p.identifier)) for p in m.bl_rna.properties
+                                           if p.type in ("FLOAT", "INT", "BOOLEAN", "ENUM") and not getattr(p, "is_array", False)))
+        return frame_key(*parts)
+
     def _value(self, pb, attr: str, frame: float):
         current = getattr(pb, attr)
         return [fc.evaluate(frame) if fc is not None else current[i] for i, fc in enumerate(self.curves[pb.name, attr])]

@@ -122,9 +122,15 @@ def skin_weights(obj, arm) -> tuple[list[str], np.ndarray] | None:
 
 
 def posed_bones(arm_eval, names: list[str]) -> np.ndarray:
-    """(J, 4, 4) armature-space pose matrices of the named bones (evaluated armature)."""
-    pb = arm_eval.pose.bones
-    return np.stack([np.array(pb[n].matrix, dtype=np.float64) for n in names])
+    """(J, 4, 4) armature-space pose matrices of the named bones (evaluated armature), read in
+    one call for all bones."""
+    bones = arm_eval.pose.bones
+    flat = np.empty(len(bones) * 16, np.float32)
+    bones.foreach_get("matrix", flat)
+    index = {b.name: i for i, b in enumerate(bones)} if len(names) > 8 else None
+    rows = [index[n] for n in names] if index is not None else [bones.find(n) for n in names]
+    # foreach_get gives each matrix column-major (Blender's memory order): transpose to rows
+    return flat.reshape(-1, 4, 4)[rows].transpose(0, 2, 1).astype(np.float64)
 
 
 def arm_to_mesh(obj, arm) -> np.ndarray:
