@@ -21,6 +21,8 @@ HOURS ?= 0
 THREADS ?= 0
 SMPL_MODEL ?=
 FACES ?=
+# TB=DIR: make train also writes TensorBoard event files there (docs/farm.md)
+TB ?=
 
 .PHONY: venv test demo body bundle-untrained extension data simdata farm-simdata farm-bake train train-baseline eval bundle bench clean
 
@@ -88,7 +90,7 @@ farm-bake: $(STAMP)
 # Train CAPE with the config's schedule; resumes a stopped run. HOURS=3 stops cleanly after 3 h.
 train: $(STAMP)
 	$(PY) -m capenet.train --config $(CONFIG) --data $(DATA) --run $(RUN) --resume --max-hours $(HOURS) --threads $(THREADS) \
-	  $(if $(SMPL_MODEL),--smpl-model $(SMPL_MODEL)) $(if $(FACES),--faces $(FACES))
+	  $(if $(SMPL_MODEL),--smpl-model $(SMPL_MODEL)) $(if $(FACES),--faces $(FACES)) $(if $(TB),--tensorboard $(TB))
 
 # The unconditioned CoMA-style autoencoder baseline of the evaluation, same data and schedule.
 train-baseline: $(STAMP)

@@ -358,6 +358,7 @@ class Run:
         self.t_start = self.t_plot = time.time()  # t_plot: when loss.png was last drawn
         self.last_path = os.path.join(args.run, "last.pt")
         self.metrics_path = os.path.join(args.run, "metrics.jsonl")
+        self.tb = None  # capenet.tblog.TensorBoard with --tensorboard, on rank 0
 
 
 def setup(args) -> Run:
@@ -515,12 +516,31 @@ def validate_and_checkpoint(r: Run, steps_per_epoch: int) -> None:
         r.state["best"], r.state["stale"] = t[0].item(), int(t[1].item())
 
 
+def validation_picture(r: Run, n: int = 3) -> np.ndarray:
+    """(H, W, 3) uint8: a few validation frames as the data has them and as auto-encoded now."""
+    from .tblog import decoded_frames_picture
+
+    idx = np.linspace(0, len(r.val_split) - 1, n).astype(int)
+    r.model.eval()
+    with torch.no_grad():
+        x, pose, outfit = (t.to(r.dtype) for t in r.val_split.batch(idx, r.device))
+        mu, _ = r.model.encoder(x)
+        rec = r.model.decoder(mu, pose, outfit)
+    r.model.train()
+    up = int(np.argmax(np.abs(r.body.smpl_to_body @ np.array([0.0, 1.0, 0.0]))))
+    side = int(np.argmax(np.abs(r.body.smpl_to_body @ np.array([1.0, 0.0, 0.0]))))
+    return decoded_frames_picture(r.body.vertices, x.cpu().numpy(), rec.cpu().numpy(), up, side)
+
+
 def _validate_and_checkpoint(r: Run, steps_per_epoch: int) -> None:
     val = validate(r.model, r.val_split, r.device, r.clothing)
     at = r.state["epoch"] + r.state["step"] / steps_per_epoch
     with open(r.metrics_path, "a") as fh:
         fh.write(json.dumps({"kind": "val", "epoch": at, **val}) + "\n")
     key = val.get("ae_clothing_mm", val["ae_mean_mm"])
+    if r.tb is not None:
+        r.tb.scalars("val", val, r.state["global_step"])
+        r.tb.image("val/decoded_frames", validation_picture(r), r.state["global_step"])
     print(f"epoch {at:.2f}: val per-vertex error {key:.2f} mm on clothing vertices ({val['ae_mean_mm']:.2f} on all)", flush=True)
     if key < r.state["best"]:
         r.state["best"], r.state["stale"] = key, 0
@@ -583,9 +603,12 @@ def train_epoch(r: Run, gen_ddp, disc_ddp, clf_ddp, steps_per_epoch: int, deadli
                   + (f" G {parts['gan_g']:.2f} D {parts['gan_d']:.2f}" if "gan_g" in parts else "")
                   + (f" adv {parts['adv_c']:.2f}" if "adv_c" in parts else ""))
         if r.rank == 0 and (st["global_step"] % a.log_every == 0):
+            mean = {k: v / nacc for k, v in acc.items()}
             with open(r.metrics_path, "a") as fh:
                 fh.write(json.dumps({"kind": "train", "epoch": epoch + (step + 1) / steps_per_epoch,
-                                     "step": st["global_step"], "lr": lr, **{k: v / nacc for k, v in acc.items()}}) + "\n")
+                                     "step": st["global_step"], "lr": lr, **mean}) + "\n")
+            if r.tb is not None:
+                r.tb.scalars("train", {**mean, "lr": lr, "epoch": epoch + (step + 1) / steps_per_epoch}, st["global_step"])
             acc, nacc = {}, 0
         if r.rank == 0 and a.ckpt_every and st["global_step"] % a.ckpt_every == 0:
             checkpoint(r, r.last_path)
@@ -602,6 +625,10 @@ def train(args) -> dict:
     ``optim.patience`` validations without improvement."""
     r = setup(args)
     resume(r)
+    if getattr(args, "tensorboard", "") and r.rank == 0:
+        from .tblog import TensorBoard
+
+        r.tb = TensorBoard(args.tensorboard, r.state["global_step"])
     o = r.cfg.optim
     gen = _Gen(r.model, r.rank, r.world) if args.model == "cape" else r.model
     disc = getattr(r.model, "discriminator", None)
@@ -649,6 +676,8 @@ def train(args) -> dict:
                 stop = True
         else:
             checkpoint(r, r.last_path)
+    if r.tb is not None:
+        r.tb.close()
     if r.rank == 0:
         plot_curves(args.run)
         print(f"stopped at epoch {st['epoch']} step {st['step']} ({'done' if st['epoch'] >= o.epochs else 'resume with --resume'})")
@@ -679,6 +708,8 @@ def main(argv=None) -> int:
     ap.add_argument("--smpl-model", default="", help="with a CAPE release as --data: your licensed SMPL model file")
     ap.add_argument("--faces", default="", help="with a CAPE release as --data: the triangle list (.obj/.ply/.npy)")
     ap.add_argument("--cape-out", default=os.path.join(ROOT, "data", "cape"), help="where a CAPE release is converted to")
+    ap.add_argument("--tensorboard", default="", metavar="DIR",
+                    help="also write the losses, validation errors, learning rate and decoded frames as TensorBoard events here")
     ap.add_argument("--log-every", type=int, default=20)
     ap.add_argument("--ckpt-every", type=int, default=200)
     a = ap.parse_args(argv)

@@ -586,3 +586,27 @@ def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
     assert len(by["dynamics_zero"]) == len(by["cape"]) == len(by["offset_frames"])
     assert set(rep["folds"]) >= {"simulator", "reconstruction", "samples"} and rep["folds"]["simulator"] > 0
     assert rep["style"]["data_sd_mm"] > 0 and rep["style"]["samples_sd_mm"] >= 0
+
+
+def test_tensorboard_events_hold_the_losses_validation_lr_and_pictures(tiny_data, tmp_path):
+    """--tensorboard DIR writes the training losses, the learning rate, the validation errors and
+    a picture of decoded frames at each validation; read back with tensorboard's own reader."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    data, cfg = tiny_data
+    tb = tmp_path / "tb"
+    run_train(data, cfg, tmp_path / "run", "--epochs", "2", "--tensorboard", str(tb))
+    ev = EventAccumulator(str(tb), size_guidance={"images": 0, "scalars": 0})
+    ev.Reload()
+    tags = ev.Tags()
+    for t in ("train/recon", "train/kl", "train/lr", "val/ae_mean_mm", "val/ae_clothing_mm"):
+        assert t in tags["scalars"], (t, tags["scalars"])
+    vals = ev.Scalars("val/ae_mean_mm")
+    assert len(vals) == 2 and all(np.isfinite(v.value) and v.value > 0 for v in vals)
+    metrics = [json.loads(line) for line in open(tmp_path / "run" / "metrics.jsonl")]
+    val_mm = [m["ae_mean_mm"] for m in metrics if m["kind"] == "val"]
+    np.testing.assert_allclose([v.value for v in vals], val_mm, rtol=1e-6)  # the same numbers as metrics.jsonl
+    steps = [m["step"] for m in metrics if m["kind"] == "train"]
+    assert [s.step for s in ev.Scalars("train/recon")] == steps
+    imgs = ev.Images("val/decoded_frames")
+    assert len(imgs) == 2 and imgs[0].width > 100 and imgs[0].height > 100
