@@ -18,6 +18,7 @@ Options (``--help`` lists them too):
     --frames A-B        frame range, negative frames too (-10-20) (default: the scene's)
     --bone-map FILE     bone map as JSON {bundle joint: armature bone} (default: detected)
     --alembic PATH      write the dressed object over the range to Alembic
+    --usd PATH          write it to USD too (.usd/.usdc/.usda: one time sample per frame)
     --save PATH         save the .blend (bake and settings included)
     --materials         split the mesh into skin, top and bottom (vertex groups, material slots)
     --refit             fit the bundle's body to the mesh again (a mesh of another topology is
@@ -57,6 +58,7 @@ def parse(argv):
     ap.add_argument("--frames", metavar="A-B", help="frame range, e.g. 1-120 or -10-20 (default: the scene's)")
     ap.add_argument("--bone-map", metavar="FILE.json", help="bone map {joint: bone} (default: detected from bone names)")
     ap.add_argument("--alembic", metavar="PATH", help="write the dressed object over the range to Alembic")
+    ap.add_argument("--usd", metavar="PATH", help="write the dressed object over the range to USD (.usd, .usdc, .usda)")
     ap.add_argument("--save", metavar="PATH", help="save the .blend (bake and settings included)")
     ap.add_argument("--refit", action="store_true", help="fit the bundle's body to the mesh again")
     ap.add_argument("--materials", action="store_true",
@@ -111,9 +113,14 @@ def parse_frames(text, scn, max_frame: int):
 def check_outputs(a) -> None:
     """Refuse outputs that would overwrite an input or each other (before anything runs)."""
     same = lambda x, y: x and y and os.path.abspath(x) == os.path.abspath(y)  # noqa: E731
-    if same(a.save, a.alembic):
-        raise Fail(f"--save and --alembic are the same file ({a.save}): the .blend would replace the Alembic")
-    for opt in ("alembic", "save"):
+    outs = [(o, getattr(a, o)) for o in ("alembic", "usd", "save") if getattr(a, o)]
+    for i, (o1, p1) in enumerate(outs):
+        for o2, p2 in outs[i + 1:]:
+            if same(p1, p2):
+                raise Fail(f"--{o1} and --{o2} are the same file ({p1}): one would replace the other")
+    if a.usd and os.path.splitext(a.usd)[1].lower() not in (".usd", ".usdc", ".usda"):
+        raise Fail(f"--usd {a.usd}: give a .usd, .usdc or .usda file")
+    for opt in ("alembic", "usd", "save"):
         p = getattr(a, opt)
         if p and os.path.isdir(p):
             raise Fail(f"--{opt} {p} is a folder: give a file name")
@@ -233,6 +240,10 @@ def main(argv) -> int:
         os.makedirs(os.path.dirname(os.path.abspath(a.alembic)) or ".", exist_ok=True)
         op(bpy.ops.cape.export_alembic, filepath=os.path.abspath(a.alembic))
         print(f"bake_anim: wrote {os.path.abspath(a.alembic)}", flush=True)
+    if a.usd:
+        os.makedirs(os.path.dirname(os.path.abspath(a.usd)) or ".", exist_ok=True)
+        op(bpy.ops.cape.export_usd, filepath=os.path.abspath(a.usd))
+        print(f"bake_anim: wrote {os.path.abspath(a.usd)}", flush=True)
     if a.save:
         os.makedirs(os.path.dirname(os.path.abspath(a.save)) or ".", exist_ok=True)
         replaced = addon_module(bpy, "core.atomic").replaced

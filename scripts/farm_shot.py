@@ -44,13 +44,13 @@ from cape_addon.core.atomic import replaced  # noqa: E402  (stdlib only: no nump
 FIELDS = {
     "name": "text", "blend": "path", "object": "text", "outfit": "text", "seed": "int", "frames": "frames",
     "strength": "float", "dynamics": "float", "allow_inside": "bool", "materials": "bool", "refit": "bool", "bundle": "path",
-    "pose_file": "path", "bone_map": "path", "alembic": "path", "save": "path",
+    "pose_file": "path", "bone_map": "path", "alembic": "path", "usd": "path", "save": "path",
 }
 #: the shot's bake_anim.py options, in command-line order (booleans are flags)
 OPTIONS = ("object", "bundle", "outfit", "seed", "strength", "dynamics", "allow_inside", "frames", "bone_map", "pose_file",
-           "refit", "materials", "alembic", "save")
+           "refit", "materials", "alembic", "usd", "save")
 INPUTS = ("blend", "pose_file", "bone_map")  # files whose change makes the outputs stale (and the bundle's files)
-OUTPUTS = ("alembic", "save")
+OUTPUTS = ("alembic", "usd", "save")
 TRUE, FALSE = {"true", "yes", "1", "on"}, {"false", "no", "0", "off", ""}
 FRAMES = re.compile(r"^\s*(-?\d+)\s*-\s*(-?\d+)\s*$")
 RECORD_SUFFIX = ".bake.json"
@@ -72,9 +72,10 @@ def _entries(path: str) -> list[tuple[str, dict]]:
         except ValueError as exc:
             raise Fail(f"{name}: not valid JSON ({exc})") from None
         if isinstance(data, dict) and "shots" in data:
-            extra = sorted(k for k in data if k != "shots")
+            extra = sorted(k for k in data if k not in ("shots", "comment"))
             if extra:
-                raise Fail(f"{name}: unknown top-level key {extra[0]!r} (the object holds only \"shots\")")
+                raise Fail(f"{name}: unknown top-level key {extra[0]!r} (the object holds \"shots\" and, "
+                           f"optionally, a \"comment\")")
             data = data["shots"]
         if not isinstance(data, list):
             raise Fail(f"{name}: must hold a list of shots (or an object {{\"shots\": [...]}})")
@@ -166,7 +167,7 @@ def parse_shot(where: str, raw: dict, csv_text: bool) -> dict:
     if "blend" not in shot:
         raise Fail(f"{where}: no blend file (field blend)")
     if not any(k in shot for k in OUTPUTS):
-        raise Fail(f"{where}: no output: give alembic, save or both")
+        raise Fail(f"{where}: no output: give alembic, usd, save or several")
     return shot
 
 
@@ -222,7 +223,7 @@ def resolve(p: str, base: str, rules) -> str:
 
 
 def shot_label(i: int, shot: dict) -> str:
-    name = shot.get("name") or os.path.splitext(os.path.basename(shot.get("alembic") or shot.get("save")))[0]
+    name = shot.get("name") or os.path.splitext(os.path.basename(next(shot[k] for k in OUTPUTS if shot.get(k))))[0]
     return f"shot {i} ({name})"
 
 

@@ -160,6 +160,41 @@ def test_bake_anim_script_demo_writes_a_readable_alembic(blender_env, tmp_path):
     assert "ALEMBIC OK" in p.stdout, p.stdout[-3000:]
 
 
+def test_bake_anim_writes_usd_beside_alembic(blender_env, tmp_path):
+    """--usd writes the dressed mesh as USD: a time sample per baked frame at the scene's rate, Z
+    up, the garments' face subsets; its points equal the Alembic's within 0.01 mm."""
+    pxr = pytest.importorskip("pxr")
+    from pxr import Usd, UsdGeom
+    import numpy as np
+
+    abc, usd = tmp_path / "shot=1.abc", tmp_path / "shot.usdc"
+    p = run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), "--demo", "--demo-frames", "12", "--materials",
+                "--alembic", str(abc), "--usd", str(usd)], blender_env)
+    assert f"wrote {usd}" in p.stdout and usd.is_file(), p.stdout[-2000:]
+    assert not [f for f in os.listdir(tmp_path) if f.startswith(".")], os.listdir(tmp_path)  # no temporaries left
+    stage = Usd.Stage.Open(str(usd))
+    assert UsdGeom.GetStageUpAxis(stage) == "Z" and stage.GetTimeCodesPerSecond() == 24
+    assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (1, 12)
+    mesh = next(UsdGeom.Mesh(q) for q in stage.Traverse() if q.IsA(UsdGeom.Mesh))
+    subsets = {s.GetPrim().GetName() for s in UsdGeom.Subset.GetAllGeomSubsets(mesh)}
+    assert {"CAPE_top", "CAPE_bottom"} <= subsets, subsets
+    xf = UsdGeom.Xformable(mesh.GetPrim())
+    pts = mesh.GetPointsAttr()
+    assert len(pts.GetTimeSamples()) == 12
+    out = tmp_path / "abc.npz"
+    q = scenario("abc_points.py", blender_env, abc, out, "2,6,11")
+    assert "ABC POINTS OK" in q.stdout
+    ref = np.load(out)
+    for f in (2, 6, 11):
+        M = np.array(xf.ComputeLocalToWorldTransform(f)).T  # USD matrices are row-vector
+        P = np.array(pts.Get(f), np.float64) @ M[:3, :3].T + M[:3, 3]
+        assert P.shape == ref[f"f{f}"].shape
+        d = np.abs(P - ref[f"f{f}"]).max()
+        assert d < 1e-5, f"frame {f}: USD {d * 1000:.4f} mm from the Alembic"
+    moved = np.abs(np.array(pts.Get(2)) - np.array(pts.Get(11))).max()
+    assert moved > 0.01  # the points are animated, not one frame repeated
+
+
 @pytest.mark.parametrize("args,fragment", [
     (["--blend", "/nonexistent/scene.blend"], "no such file"),
     (["--demo", "--demo-frames", "10", "--frames", "1-100000"], "at most 5000"),
@@ -171,6 +206,8 @@ def test_bake_anim_script_demo_writes_a_readable_alembic(blender_env, tmp_path):
     (["--demo", "--demo-frames", "10", "--dynamics", "3"], "--dynamics must be a number from 0 to 2"),
     (["--demo", "--demo-frames", "10", "--strength", "1e30"], "--strength must be a number from 0 to 10"),
     (["--demo", "--alembic", "/tmp/same.file", "--save", "/tmp/same.file"], "are the same file"),
+    (["--demo", "--alembic", "/tmp/same.file", "--usd", "/tmp/same.file"], "are the same file"),
+    (["--demo", "--usd", "/tmp/shot.abc"], "give a .usd, .usdc or .usda file"),
     (["--demo", "--alembic", "/tmp"], "is a folder"),
     (["--demo", "--save", os.path.abspath(__file__) + "/x.blend"], "lies under the file"),
     (["--demo", "--demo-frames", "10", "--seed", "99999999999"], "--seed must be from 0 to 2147483647"),

@@ -80,7 +80,7 @@ BAD_LISTS = [
     ("shots.json", '[{"blend": "a.blend", "sead": 3, "alembic": "a.abc"}]', "shots.json shot 1: unknown field 'sead'"),
     ("shots.json", '[{"blend": "a.blend", "seed": "3", "alembic": "a.abc"}]', "shots.json shot 1: seed must be a whole number"),
     ("shots.json", '[{"blend": "a.blend", "alembic": "a.abc"}, {"alembic": "b.abc"}]', "shots.json shot 2: no blend file"),
-    ("shots.json", '[{"blend": "a.blend"}]', "shots.json shot 1: no output: give alembic, save or both"),
+    ("shots.json", '[{"blend": "a.blend"}]', "shots.json shot 1: no output: give alembic, usd, save or several"),
     ("shots.json", '[{"blend": "a.blend", "save": "a.blend"}]', "save is the shot's own blend file"),
     ("shots.json", '[{"blend": "a.blend", "alembic": "x.abc"}, {"blend": "b.blend", "alembic": "x.abc"}]', "both write"),
     ("shots.csv", "blend,frames,alembic\na.blend,1..5,a.abc\n", "shots.csv line 2 (shot 1): frames must look like A-B"),

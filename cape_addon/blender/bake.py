@@ -164,7 +164,7 @@ def bake(context, obj, start: int, end: int, report=None) -> dict:
 
 # ------------------------------------------------------------------ alembic
 def alembic_target(filepath: str) -> str:
-    """The absolute file an Alembic path means: relative to the .blend (``//``), or, in a file
+    """The absolute file an output path (Alembic, USD) means: relative to the .blend (``//``), or, in a file
     never saved, to the user's home folder (not the process's current folder)."""
     if filepath.startswith("//") and not bpy.data.filepath:
         return os.path.join(os.path.expanduser("~"), filepath[2:])
@@ -173,17 +173,53 @@ def alembic_target(filepath: str) -> str:
 
 def export_alembic(context, obj, filepath: str) -> tuple[int, int]:
     """Write the dressed object over its baked range to an Alembic file."""
+    def write(tmp, s):
+        bpy.ops.wm.alembic_export(filepath=tmp, start=s.baked_start, end=s.baked_end, selected=True, flatten=False,
+                                  uvs=True, normals=True, face_sets=True, apply_subdiv=False, export_hair=False,
+                                  export_particles=False, as_background_job=False, evaluation_mode="RENDER")
+    return _export_baked(context, obj, filepath, "Alembic", write)
+
+
+#: the file names a USD export may have (the exporter picks the format by it)
+USD_EXTENSIONS = (".usd", ".usdc", ".usda")
+
+
+def export_usd(context, obj, filepath: str) -> tuple[int, int]:
+    """Write the dressed object over its baked range to a USD file (.usd/.usdc/.usda): the
+    evaluated mesh's points as one time sample per frame at the scene's frame rate, Z up, metres;
+    its materials (the garments' CAPE_top / CAPE_bottom after Materials) as face subsets."""
+    if os.path.splitext(filepath)[1].lower() not in USD_EXTENSIONS:
+        raise DressError(f"the USD file {filepath!r} must end in {', '.join(USD_EXTENSIONS)}")
+
+    def write(tmp, s):
+        scn = context.scene
+        was = scn.frame_start, scn.frame_end
+        scn.frame_start, scn.frame_end = s.baked_start, s.baked_end  # the exporter writes the scene's range
+        try:
+            bpy.ops.wm.usd_export(filepath=tmp, selected_objects_only=True, export_animation=True, export_armatures=False,
+                                  export_shapekeys=False, export_materials=True, export_uvmaps=True, export_normals=True,
+                                  evaluation_mode="RENDER", generate_preview_surface=True, export_textures_mode="KEEP")
+        finally:
+            scn.frame_start, scn.frame_end = was
+    return _export_baked(context, obj, filepath, "USD", write)
+
+
+def _export_baked(context, obj, filepath: str, what: str, write) -> tuple[int, int]:
+    """The dressed object alone, over its baked range, through one of Blender's exporters
+    (``write(temporary path, settings)``), written under a temporary name and renamed when
+    complete: a failed or killed export leaves the previous file as it was (and no partial file
+    under the real name). The selection and active object are restored."""
     s = obj.cape
     if not s.baked:
         raise DressError(f"{obj.name} has no bake: bake a frame range first")
     if not filepath:
-        raise DressError("choose an Alembic file path")
+        raise DressError(f"choose a{'n' if what[0] in 'AEIOU' else ''} {what} file path")
     path = alembic_target(filepath)
     if os.path.isdir(path):
-        raise DressError(f"the Alembic path {path} is a folder: give a file name")
+        raise DressError(f"the {what} path {path} is a folder: give a file name")
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
-        raise DressError(f"the Alembic file's folder {folder} does not exist")
+        raise DressError(f"the {what} file's folder {folder} does not exist")
     view_layer = context.view_layer
     selected = [o for o in view_layer.objects if o.select_get()]
     active = view_layer.objects.active
@@ -192,14 +228,10 @@ def export_alembic(context, obj, filepath: str) -> tuple[int, int]:
             o.select_set(False)
         obj.select_set(True)
         view_layer.objects.active = obj
-        # written under a temporary name and renamed when complete: a failed or killed export
-        # leaves the previous file as it was (and no partial .abc under the real name)
-        with replaced(path, "Alembic file") as tmp:
-            bpy.ops.wm.alembic_export(filepath=tmp, start=s.baked_start, end=s.baked_end, selected=True, flatten=False,
-                                      uvs=True, normals=True, face_sets=True, apply_subdiv=False, export_hair=False,
-                                      export_particles=False, as_background_job=False, evaluation_mode="RENDER")
+        with replaced(path, f"{what} file") as tmp:
+            write(tmp, s)
     except (OSError, RuntimeError) as exc:  # the exporter's own errors (unwritable path, ...) too
-        raise DressError(f"Alembic export failed: {exc}") from None
+        raise DressError(f"{what} export failed: {exc}") from None
     finally:
         obj.select_set(False)
         for o in selected:

@@ -334,5 +334,18 @@ class CAPE_OT_export_alembic(_OnMesh, bpy.types.Operator):
         return f"Wrote {dress.alembic_target(path)} (frames {a}–{b})"
 
 
+class CAPE_OT_export_usd(_OnMesh, bpy.types.Operator):
+    """Export the dressed object over its baked range to USD (one time sample per frame)"""
+    bl_label = "Export USD"
+    bl_options = {"REGISTER"}
+
+    filepath: StringProperty(name="File", subtype="FILE_PATH", default="", description="Default: the panel's path")
+
+    def run(self, context, obj):
+        path = self.filepath or obj.cape.usd_path
+        a, b = dress.export_usd(context, obj, path)
+        return f"Wrote {dress.alembic_target(path)} (frames {a}–{b})"
+
+
 classes = (CAPE_OT_add_body, CAPE_OT_detect_bones, CAPE_OT_dress, CAPE_OT_fit, CAPE_OT_import_pose, CAPE_OT_resample, CAPE_OT_bake,
-           CAPE_OT_encode, CAPE_OT_clear, CAPE_OT_export_alembic)
+           CAPE_OT_encode, CAPE_OT_clear, CAPE_OT_export_alembic, CAPE_OT_export_usd)

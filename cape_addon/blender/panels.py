@@ -182,6 +182,8 @@ class CAPE_PT_bake(_Sub, bpy.types.Panel):
         col.separator()
         col.prop(s, "alembic_path")
         col.operator("cape.export_alembic", icon="EXPORT")
+        col.prop(s, "usd_path")
+        col.operator("cape.export_usd", icon="EXPORT")
 
 
 class CAPE_PT_encode(_Sub, bpy.types.Panel):

@@ -93,6 +93,8 @@ class CAPE_ObjectSettings(bpy.types.PropertyGroup):
                                    description="Clothed mesh of the same topology, in the rest pose")
     alembic_path: StringProperty(name="File", subtype="FILE_PATH", default="//cape_dressed.abc",
                                  description="Alembic file to write")
+    usd_path: StringProperty(name="USD File", subtype="FILE_PATH", default="//cape_dressed.usdc",
+                             description="USD file to write (.usd, .usdc or .usda)")
     status: StringProperty(default="", description="Last problem seen by the live preview")
     fit_info: StringProperty(default="", description="The stored fit to the bundle body (JSON), for meshes of another topology")
     material_slots: StringProperty(default="", description="Material slots the extension added (JSON list; Clear removes them)")
