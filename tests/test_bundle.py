@@ -27,6 +27,7 @@ def exported(tmp_path_factory, body, body_hier):
     # untrained, the shipped output scale (0.01) gives sub-mm offsets; 0.5 keeps a scale other
     # than 1 in the exported graph and offsets of clothing size
     cfg.network.dec_output_scale = 0.5
+    cfg.network.motion_window_s = 0.0  # a pose-only bundle (the motion one: exported_motion below)
     model = untrained_model(body_hier, cfg.network)
     out = str(tmp_path_factory.mktemp("export") / "bundle")
     write_bundle(model, body, out, "test", trained=False, provenance={"data": "none"}, metrics={})

@@ -41,6 +41,7 @@ def net(body_hier):
     torch.manual_seed(5)
     cfg = load_config(os.path.join(ROOT, "configs", "default.toml")).network
     cfg.output_mask = "outfit"
+    cfg.motion_window_s = 0.0  # the pose-only graph (the motion branch: test_bundle's motion bundle)
     return _randomised(CAPE(body_hier, cfg))
 
 
@@ -204,6 +205,7 @@ def test_the_official_codes_decoder_options_export_within_0_05_mm(body_hier, tmp
 
     cfg = load_config(os.path.join(ROOT, "configs", "default.toml")).network
     cfg.normalize, cfg.dec_fc_act, cfg.cond_into_output, cfg.leaky_slope, cfg.output_mask = "vertex", True, True, 0.2, "clothing"
+    cfg.motion_window_s = 0.0  # the official network is pose-only
     torch.manual_seed(7)
     model = _randomised(CAPE(body_hier, cfg), seed=3)
     V = model.graph.sizes[0]
