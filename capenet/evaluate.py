@@ -140,6 +140,17 @@ def motion_inputs(bundle, phase, n: int) -> np.ndarray | None:
     return out
 
 
+SAME_POSE_TOL, SAME_POSE_GAP = 0.25, 6  # as capenet.data.simulated.quasi_static
+
+
+def same_pose_frames(pose: np.ndarray) -> np.ndarray:
+    """(T,) bool: the frames of a sequence (pose features (T, 126)) that have a partner at least
+    SAME_POSE_GAP frames away within SAME_POSE_TOL in pose features."""
+    D = np.linalg.norm(pose[:, None] - pose[None], axis=-1)
+    far = np.abs(np.arange(len(pose))[:, None] - np.arange(len(pose))[None]) >= SAME_POSE_GAP
+    return ((D < SAME_POSE_TOL) & far).any(1)
+
+
 def fold_measure(disp: np.ndarray, neighbours, garment: np.ndarray) -> float:
     """Folds: the mean norm (mm) of the uniform mesh Laplacian of displacement fields (B, V, 3)
     (each vertex's displacement minus its neighbours' mean) over the ``garment`` vertices (V,)."""
@@ -257,6 +268,7 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
         pd["dynamics_zero"] = []
     pd_cloth = {k: [] for k in pd}
     offsets = []  # frames between each decoded frame and its sequence's encoded frame
+    same_pose: dict[str, list] = {}
     for sid in np.unique(seqs):
         rows = idx[seqs == sid]
         if len(rows) < 3:
@@ -273,6 +285,14 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
         preds = [("cape", rec), ("cape_anchored", anchored), ("rigid", np.broadcast_to(g0, gt.shape))]
         if motion is not None:
             preds.append(("dynamics_zero", dec.decode(mu, pose[rows], outfit[rows], motion=mo(rows), dynamics=0.0)))
+        # the frames that revisit a pose of their sequence (quasi_static's pairs): what a pose-only
+        # model must get wrong on one of the two, and motion can tell apart
+        same = same_pose_frames(pose[rows])
+        if same.any():
+            for key, pred in preds:
+                if key in ("cape", "dynamics_zero"):
+                    e = np.linalg.norm(pred[same] - gt[same], axis=-1)[:, cloth]
+                    same_pose.setdefault(key, []).append(e.mean(1))
         for key, pred in preds:
             e = np.linalg.norm(pred - gt, axis=-1)
             pd[key].append(e.mean(1))
@@ -283,6 +303,11 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
     report["cape"]["posedep_anchored_mean_mm"] = mm(pd["cape_anchored"])
     report["cape"]["posedep_anchored_garment_mm"] = mm(pd_cloth["cape_anchored"])
     report["rigid"] = {"posedep_mean_mm": mm(pd["rigid"]), "posedep_garment_mm": mm(pd_cloth["rigid"])}
+    if same_pose:
+        report["same_pose_pairs"] = {"frames": int(sum(len(v) for v in same_pose["cape"])),
+                                     **{f"{k}_garment_mm": mm(v) for k, v in same_pose.items()},
+                                     "rule": f"frames at least {SAME_POSE_GAP} apart in a sequence whose pose features differ "
+                                             f"by less than {SAME_POSE_TOL} (docs/training-data.md)"}
     if "dynamics_zero" in pd:
         report["dynamics_zero"]["posedep_mean_mm"] = mm(pd["dynamics_zero"])
         report["dynamics_zero"]["posedep_garment_mm"] = mm(pd_cloth["dynamics_zero"])
@@ -604,6 +629,11 @@ def write_doc(report: dict, doc_path: str, pictures: list[tuple[str, str]], pose
         lines.append(f"| CAPE at Dynamics 0: decoded with each frame's pose, no motion | {z0['posedep_mean_mm']:.2f} | "
                      f"{z0['posedep_garment_mm']:.2f} | {num(far0)} |")
     lines.append("")
+    sp = report.get("same_pose_pairs")
+    if sp and "dynamics_zero_garment_mm" in sp:
+        lines += [f"Same-pose frames ({sp['frames']} test frames that revisit a pose of their sequence, {sp['rule']}): "
+                  f"garment error {sp['cape_garment_mm']:.2f} mm with the motion window against "
+                  f"{sp['dynamics_zero_garment_mm']:.2f} mm at Dynamics 0 (decoded from the middle frame's code).", ""]
     fo, st = report.get("folds"), report.get("style")
     if fo:
         lines += [f"Folds ({fo['measure']}): simulator {fo['simulator']:.3f}, reconstructions {fo['reconstruction']:.3f} "
