@@ -200,18 +200,13 @@ def main(argv) -> int:
         s.seed = a.seed
     if a.bone_map:
         set_bone_map_file(bpy, obj, a.bone_map)
-    if a.strength is not None:
-        dressing = addon_module(bpy, "core.dressing")
-        try:
-            s.strength = dressing.check_strength(a.strength)  # the panel's own limits
-        except dressing.DressError as exc:
-            raise Fail(f"--{exc}") from None
-    if a.dynamics is not None:
-        dressing = addon_module(bpy, "core.dressing")
-        try:
-            s.dynamics = dressing.check_dynamics(a.dynamics)  # the panel's own limits
-        except dressing.DressError as exc:
-            raise Fail(f"--{exc}") from None
+    dressing = addon_module(bpy, "core.dressing")
+    for name, check in (("strength", dressing.check_strength), ("dynamics", dressing.check_dynamics)):
+        if getattr(a, name) is not None:
+            try:
+                setattr(s, name, check(getattr(a, name)))  # the panel's own limits
+            except dressing.DressError as exc:
+                raise Fail(f"--{exc}") from None
     if a.allow_inside:
         s.keep_outside = False
     fitting = addon_module(bpy, "blender.fitting")

@@ -48,14 +48,12 @@ def demo_scene(bpy, frames: int, bundle: str = ""):
     return addon_module(bpy, "blender.dress").demo_scene(bpy.context, frames, bundle)
 
 
-def bench_live(bpy, n: int = 100, bundle_dir: str = "") -> dict:
-    obj, arm, bundle = demo_scene(bpy, 120, bundle_dir)
-    op(bpy.ops.cape.dress)
-    scn = bpy.context.scene
-    kb = obj.data.shape_keys.key_blocks["CAPE_preview"]
+def timed_handler(bpy):
+    """Time the live preview's frame handler: (the preview module, its own refresh_preview to put
+    back, the list each call's seconds are appended to)."""
     preview = addon_module(bpy, "blender.preview")  # where the frame handler finds refresh_preview
-    handler_t = []
     orig = preview.refresh_preview
+    handler_t: list[float] = []
 
     def timed(o, depsgraph=None):
         t = time.perf_counter()
@@ -63,6 +61,15 @@ def bench_live(bpy, n: int = 100, bundle_dir: str = "") -> dict:
         handler_t.append(time.perf_counter() - t)
 
     preview.refresh_preview = timed
+    return preview, orig, handler_t
+
+
+def bench_live(bpy, n: int = 100, bundle_dir: str = "") -> dict:
+    obj, arm, bundle = demo_scene(bpy, 120, bundle_dir)
+    op(bpy.ops.cape.dress)
+    scn = bpy.context.scene
+    kb = obj.data.shape_keys.key_blocks["CAPE_preview"]
+    preview, orig, handler_t = timed_handler(bpy)
     times = []
     co = np.empty(len(kb.data) * 3, np.float32)
     for i in range(n + 5):
@@ -90,19 +97,9 @@ def bench_playback(bpy, frames: int = 250, bundle_dir: str = "") -> dict:
     obj, arm, bundle = demo_scene(bpy, frames, bundle_dir)
     op(bpy.ops.cape.dress)
     scn = bpy.context.scene
-    state = addon_module(bpy, "blender.state")
-    preview = addon_module(bpy, "blender.preview")
-    cache = state.frame_cache()
+    cache = addon_module(bpy, "blender.state").frame_cache()
     cache.clear()
-    handler_t = []
-    orig = preview.refresh_preview
-
-    def timed(o, depsgraph=None):
-        t = time.perf_counter()
-        orig(o, depsgraph)
-        handler_t.append(time.perf_counter() - t)
-
-    preview.refresh_preview = timed
+    preview, orig, handler_t = timed_handler(bpy)
     try:
         t0 = time.perf_counter()
         for f in range(1, frames + 1):

@@ -31,14 +31,26 @@ seed = 1
 """
 
 
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory, body):
+def small_body(body) -> Body:
+    """The default body decimated to 600 vertices (its skinning weights renormalised)."""
     from capenet.mesh import DECIMATION_CACHE, cached_decimation
 
     keep, faces = cached_decimation(body.vertices, body.faces, 600, DECIMATION_CACHE)
     W = body.weights[keep]
-    small = Body(vertices=body.vertices[keep], faces=faces, joints=body.joints, parents=body.parents,
-                 joint_names=body.joint_names, weights=W / W.sum(1, keepdims=True), smpl_to_body=body.smpl_to_body)
+    return Body(vertices=body.vertices[keep], faces=faces, joints=body.joints, parents=body.parents,
+                joint_names=body.joint_names, weights=W / W.sum(1, keepdims=True), smpl_to_body=body.smpl_to_body)
+
+
+def write_tiny(out, small: Body, phases: dict) -> None:
+    """A packed dataset of ``phases`` ({phase: [Sequence]}) on ``small`` at 30 fps, its body.npz beside."""
+    write_dataset(str(out), phases, {"source": "test", "vertex_count": small.n_vertices, "topology_hash": small.topology_hash,
+                                     "outfits": ["shortlong", "shortshort", "longshort", "longlong"], "fps": 30})
+    small.save(out / "body.npz")
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory, body):
+    small = small_body(body)
     rng = np.random.default_rng(0)
     V = small.vertices
 
@@ -52,11 +64,8 @@ def tiny_data(tmp_path_factory, body):
         return Sequence(f"s{k}", pose, rot, disp.astype(np.float32), outfit)
 
     out = tmp_path_factory.mktemp("tiny_data")
-    write_dataset(str(out), {"train": [seq(k) for k in range(8)], "val": [seq(k) for k in range(10, 12)],
-                             "test": [seq(k) for k in range(8, 10)]},
-                  {"source": "test", "vertex_count": len(V), "topology_hash": small.topology_hash,
-                   "outfits": ["shortlong", "shortshort", "longshort", "longlong"], "fps": 30})
-    small.save(out / "body.npz")
+    write_tiny(out, small, {"train": [seq(k) for k in range(8)], "val": [seq(k) for k in range(10, 12)],
+                            "test": [seq(k) for k in range(8, 10)]})
     cfg = out / "tiny.toml"
     cfg.write_text(TINY)
     return out, cfg
@@ -511,16 +520,13 @@ def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
 
     from capenet.checkpoint import load_checkpoint
     from capenet.export import main as export_main
-    from capenet.mesh import DECIMATION_CACHE, build_hierarchy, cached_decimation
+    from capenet.mesh import build_hierarchy
     from capenet.config import load_config
     from capenet.train import Split
     from cape_addon.core.conditioning import condition_sequence
     from cape_addon.core.runtime import Decoder
 
-    keep, faces = cached_decimation(body.vertices, body.faces, 600, DECIMATION_CACHE)
-    W = body.weights[keep]
-    small = Body(vertices=body.vertices[keep], faces=faces, joints=body.joints, parents=body.parents,
-                 joint_names=body.joint_names, weights=W / W.sum(1, keepdims=True), smpl_to_body=body.smpl_to_body)
+    small = small_body(body)
     V = small.vertices
     rng = np.random.default_rng(3)
     lag = np.stack([np.sin(3 * V[:, 1]), np.cos(2 * V[:, 2]), 0.5 * np.sin(5 * V[:, 0])], 1)  # (V, 3) the lag's shape
@@ -537,11 +543,9 @@ def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
         return Sequence(f"m{k}", pose, small.smpl_pose_to_rotmats(pose), disp.astype(np.float32), k % 4, trans=trans)
 
     data = tmp_path / "data"
-    write_dataset(str(data), {"train": [seq(k) for k in range(12)], "val": [seq(k) for k in range(12, 15)],
-                              "test": [seq(k) for k in range(15, 19)]},
-                  {"source": "test", "vertex_count": len(V), "topology_hash": small.topology_hash,
-                   "outfits": ["shortlong", "shortshort", "longshort", "longlong"], "fps": 30})
-    small.save(data / "body.npz")
+    data.mkdir()
+    write_tiny(data, small, {"train": [seq(k) for k in range(12)], "val": [seq(k) for k in range(12, 15)],
+                             "test": [seq(k) for k in range(15, 19)]})
     cfg = tmp_path / "motion.toml"
     # the encoder sees another frame of the sequence: the code cannot carry this frame's lag; the
     # decoder works in centimetres as the shipped config's (an untrained one starts near zero)

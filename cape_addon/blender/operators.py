@@ -321,30 +321,31 @@ class CAPE_OT_clear(_OnMesh, bpy.types.Operator):
         return f"Removed {n} CAPE shape keys from {obj.name}"
 
 
-class CAPE_OT_export_alembic(_OnMesh, bpy.types.Operator):
+class _Export(_OnMesh):
+    """Mixin: export the baked object to ``filepath`` (default: the panel's ``path_setting``)
+    through ``dress.<exporter>``."""
+
+    bl_options = {"REGISTER"}
+    path_setting = exporter = ""
+
+    filepath: StringProperty(name="File", subtype="FILE_PATH", default="", description="Default: the panel's path")
+
+    def run(self, context, obj):
+        path = self.filepath or getattr(obj.cape, self.path_setting)
+        a, b = getattr(dress, self.exporter)(context, obj, path)
+        return f"Wrote {dress.alembic_target(path)} (frames {a}–{b})"
+
+
+class CAPE_OT_export_alembic(_Export, bpy.types.Operator):
     """Export the dressed object over its baked range to Alembic"""
     bl_label = "Export Alembic"
-    bl_options = {"REGISTER"}
-
-    filepath: StringProperty(name="File", subtype="FILE_PATH", default="", description="Default: the panel's path")
-
-    def run(self, context, obj):
-        path = self.filepath or obj.cape.alembic_path
-        a, b = dress.export_alembic(context, obj, path)
-        return f"Wrote {dress.alembic_target(path)} (frames {a}–{b})"
+    path_setting, exporter = "alembic_path", "export_alembic"
 
 
-class CAPE_OT_export_usd(_OnMesh, bpy.types.Operator):
+class CAPE_OT_export_usd(_Export, bpy.types.Operator):
     """Export the dressed object over its baked range to USD (one time sample per frame)"""
     bl_label = "Export USD"
-    bl_options = {"REGISTER"}
-
-    filepath: StringProperty(name="File", subtype="FILE_PATH", default="", description="Default: the panel's path")
-
-    def run(self, context, obj):
-        path = self.filepath or obj.cape.usd_path
-        a, b = dress.export_usd(context, obj, path)
-        return f"Wrote {dress.alembic_target(path)} (frames {a}–{b})"
+    path_setting, exporter = "usd_path", "export_usd"
 
 
 classes = (CAPE_OT_add_body, CAPE_OT_detect_bones, CAPE_OT_dress, CAPE_OT_fit, CAPE_OT_import_pose, CAPE_OT_resample, CAPE_OT_bake,

@@ -162,3 +162,16 @@ def expect_error(fn, fragment: str, **kw) -> str:
         assert fragment in msg, f"expected {fragment!r} in {msg!r}"
         return msg
     raise AssertionError(f"{fn.idname_py()} succeeded ({r}); expected an error with {fragment!r}")
+
+
+def dressed_body(bundle_dir: str, n_frames: int):
+    """A fresh scene: Add Body with the demo motion over ``n_frames``, the bundle ``bundle_dir``,
+    dressed at frame 1 (live preview on). Returns (mesh, armature)."""
+    enable()
+    clean_scene()
+    obj, arm = add_body_with_motion(n_frames)
+    obj.cape.bundle_path = bundle_dir
+    activate(obj)
+    bpy.context.scene.frame_set(1)
+    assert bpy.ops.cape.dress() == {"FINISHED"}
+    return obj, arm

@@ -8,15 +8,8 @@ import numpy as np
 
 import _bl
 
-motion_bundle = sys.argv[1]
-_bl.enable()
-_bl.clean_scene()
-obj, arm = _bl.add_body_with_motion(40)
-obj.cape.bundle_path = motion_bundle
-_bl.activate(obj)
+obj, arm = _bl.dressed_body(sys.argv[1], 40)
 scn = bpy.context.scene
-scn.frame_set(1)
-assert bpy.ops.cape.dress() == {"FINISHED"}
 state = _bl.addon("blender.state")
 cache = state.frame_cache()
 prefs = bpy.context.preferences.addons[_bl.EXT].preferences

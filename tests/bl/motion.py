@@ -10,15 +10,8 @@ import numpy as np
 
 import _bl
 
-bundle_dir = sys.argv[1]
-_bl.enable()
-_bl.clean_scene()
-obj, arm = _bl.add_body_with_motion(60)
-obj.cape.bundle_path = bundle_dir
-_bl.activate(obj)
+obj, arm = _bl.dressed_body(sys.argv[1], 60)
 scn = bpy.context.scene
-scn.frame_set(1)
-assert bpy.ops.cape.dress() == {"FINISHED"}
 assert obj.cape.live and obj.cape.dynamics == 1.0
 
 
