@@ -670,7 +670,7 @@ def write_doc(report: dict, doc_path: str, pictures: list[tuple[str, str]], pose
                 f"{100 * d['per_outfit'][n]:.1f} %" if n in d["per_outfit"] else "–" for n in names) + " |")
         lines.append("")
     said = {"cape_below_pca": "CAPE's auto-encoding error (clothing vertices) is below PCA's",
-            "cape_15pct_below_pca_on_clothing": "... and at least 15 % below it",
+            "cape_15pct_below_pca_on_clothing": "CAPE's auto-encoding error (clothing vertices) is at least 15 % below PCA's",
             "cape_below_coma": "CAPE's auto-encoding error (clothing vertices) is below the CoMA-style autoencoder's",
             "cape_below_rigid": "CAPE decoded from each pose is below the rigid baseline (all vertices)",
             "cape_anchored_below_rigid": "CAPE anchored is below the rigid baseline (all vertices)",
