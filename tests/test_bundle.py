@@ -103,6 +103,11 @@ def fake_onnx(path, inputs, outputs):
     onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(path))
 
 
+#: the decoder's extra inputs when the shipped bundle has a motion input (the fake graphs keep them,
+#: so that each defect below is the only one)
+_SHIPPED = json.load(open(os.path.join(BUNDLE, "bundle.json")))
+MOTION_IO = ([("motion", ["B", _SHIPPED["motion"]["size"]]), ("dynamics", ["B", 1])] if "motion" in _SHIPPED else [])
+
 DEFECTS = {
     "missing decoder": (lambda p: os.remove(p / "decoder.onnx"), "missing file decoder.onnx"),
     "missing body": (lambda p: os.remove(p / "body.npz"), "missing file body.npz"),
@@ -116,15 +121,21 @@ DEFECTS = {
     "topology hash": (lambda p: edit_manifest(p, topology_hash="sha256:" + "0" * 64), "topology hash mismatch"),
     "missing key": (lambda p: edit_manifest(p, outfits=None) or _drop_key(p, "outfits"), "lacks outfits"),
     "nan template": (lambda p: _nan_body(p), "NaN"),
-    "wrong input names": (lambda p: fake_onnx(p / "decoder.onnx", [("z", ["B", 18]), ("theta", ["B", 126]), ("outfit", ["B", 4])], [("offsets", ["B", 13718, 3])]),
-                          r"decoder.onnx has inputs \['z', 'theta', 'outfit'\], expected \['z', 'pose', 'outfit'\]"),
-    "wrong pose width": (lambda p: fake_onnx(p / "decoder.onnx", [("z", ["B", 18]), ("pose", ["B", 72]), ("outfit", ["B", 4])], [("offsets", ["B", 13718, 3])]),
+    "wrong input names": (lambda p: fake_onnx(p / "decoder.onnx", [("z", ["B", 18]), ("theta", ["B", 126]), ("outfit", ["B", 4])] + MOTION_IO, [("offsets", ["B", 13718, 3])]),
+                          r"decoder.onnx has inputs \['z', 'theta', 'outfit'(, 'motion', 'dynamics')?\], expected \['z', 'pose', 'outfit'"),
+    "wrong pose width": (lambda p: fake_onnx(p / "decoder.onnx", [("z", ["B", 18]), ("pose", ["B", 72]), ("outfit", ["B", 4])] + MOTION_IO, [("offsets", ["B", 13718, 3])]),
                          r"decoder.onnx input 'pose' has shape \['B', 72\], expected \['B', 126\]"),
-    "wrong output vertices": (lambda p: fake_onnx(p / "decoder.onnx", [("z", ["B", 18]), ("pose", ["B", 126]), ("outfit", ["B", 4])], [("offsets", ["B", 6890, 3])]),
+    "wrong output vertices": (lambda p: fake_onnx(p / "decoder.onnx", [("z", ["B", 18]), ("pose", ["B", 126]), ("outfit", ["B", 4])] + MOTION_IO, [("offsets", ["B", 6890, 3])]),
                               r"decoder.onnx output 'offsets' has shape \[.*6890, 3\], expected \['B', 13718, 3\]"),
     "wrong encoder outputs": (lambda p: fake_onnx(p / "encoder.onnx", [("offsets", ["B", 13718, 3])], [("mu", ["B", 18]), ("logvar", ["B", 18])]),
                               r"encoder.onnx has outputs \['mu', 'logvar'\]"),
 }
+
+
+if MOTION_IO:  # a manifest that declares a motion input, with a decoder that lacks it
+    DEFECTS["decoder without its motion inputs"] = (
+        lambda p: fake_onnx(p / "decoder.onnx", [("z", ["B", 18]), ("pose", ["B", 126]), ("outfit", ["B", 4])], [("offsets", ["B", 13718, 3])]),
+        r"decoder.onnx has inputs \['z', 'pose', 'outfit'\], expected \['z', 'pose', 'outfit', 'motion', 'dynamics'\]")
 
 
 def _drop_key(p, key):
@@ -159,6 +170,9 @@ def test_manifest_is_enough_to_run_the_decoder():
     feeds = {"z": np.zeros((1, m["latent_size"]), np.float32),
              "pose": np.tile(np.eye(3, dtype=np.float32).ravel(), len(m["condition_joints"]))[None],
              "outfit": np.eye(len(m["outfits"]), dtype=np.float32)[:1]}
+    if "motion" in m:  # the motion input its manifest declares: standing still, full dynamics
+        feeds.update(motion=np.zeros((1, m["motion"]["size"]), np.float32), dynamics=np.ones((1, 1), np.float32))
+    assert list(feeds) == m["onnx"]["decoder_inputs"]
     (off,) = s.run(["offsets"], feeds)
     assert off.shape == (1, m["vertex_count"], 3)
     body = Body.load(os.path.join(BUNDLE, m["body"]))

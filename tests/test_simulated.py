@@ -247,6 +247,7 @@ def test_simulated_source_serves_the_data_source_interface(tmp_path, body):
     pose = np.zeros((T, 72), np.float32)
     save_npz(sequence_path(str(tmp_path), p), {
         "pose": pose, "rot": body.smpl_pose_to_rotmats(pose).astype(np.float32), "disp": np.full((T, V, 3), 0.01, np.float32),
+        "trans": np.zeros((T, 3), np.float32),
         "outfit": np.array([p.outfit], np.int32), "info": np.array([json.dumps({"plan_key": p.key(), "name": p.name})])})
     (seq,) = list(src.sequences("val", 1, 6))
     assert seq.name == p.name and seq.outfit == p.outfit and seq.disp.shape == (T, V, 3) and seq.rot.shape == (T, 24, 3, 3)

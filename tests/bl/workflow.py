@@ -95,13 +95,16 @@ state = _bl.addon("blender.state")
 body_mod = _bl.addon("core.body")
 motion = _bl.addon("core.motion")
 bundle = state.bundle_for(obj)
-P, _ = motion.demo_motion(24, fps=24)
-R = bundle.body.smpl_pose_to_rotmats(P[9])  # frame 10 = pose index 9
-feats = body_mod.pose_features(R)
-want = runtime.Decoder(bundle).decode(runtime.sample_z(1, bundle.latent_size), feats, runtime.outfit_one_hot(bundle, "shortlong"))
+P, transl = motion.demo_motion(24, fps=24)
+# frames 1..10 (the window before frame 1: the first pose held, as the action's F-curves extrapolate)
+R = bundle.body.smpl_pose_to_rotmats(P[:10])
+inp = _bl.addon("core.conditioning").condition_sequence(bundle, R, transl[:10] @ bundle.body.smpl_to_body.T, 24.0, frames=[9])
+np.testing.assert_array_equal(inp["pose"], body_mod.pose_features(R[9:10]))
+want = runtime.Decoder(bundle).decode(runtime.sample_z(1, bundle.latent_size), inp["pose"], runtime.outfit_one_hot(bundle, "shortlong"),
+                                      motion=inp.get("motion"), dynamics=1.0)
 obj.cape.keep_outside = False  # the network's own output: exactly the decode of that pose
 err = np.abs(want[0] - _bl.offsets(obj, "CAPE_preview")).max()
-assert err < 2e-5, f"live preview differs from decoding the SMPL pose directly by {err}"
+assert err < 2e-5, f"live preview differs from decoding the SMPL pose (and its motion window) directly by {err}"
 obj.cape.keep_outside = True
 np.testing.assert_array_equal(_bl.offsets(obj, "CAPE_preview"), L10)
 # Keep Outside: the rest-pose step, then the posed-frame step, which moves only a few vertices ...
