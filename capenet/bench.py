@@ -30,15 +30,30 @@ def _rate(fn, frames_per_call: int, seconds: float) -> float:
     return n * frames_per_call / (time.perf_counter() - t0)
 
 
-def decoder_inputs(bundle, B: int, seed: int = 0):
-    from cape_addon.core.body import pose_features
+def decoder_inputs(bundle, B: int, seed: int = 0) -> dict:
+    """The decoder's feeds for B frames of the demo motion at 24 fps: z, pose, outfit, and for a
+    bundle with a motion input each frame's window and dynamics 1 (``condition_sequence``)."""
+    from cape_addon.core.conditioning import condition_sequence
     from cape_addon.core.motion import demo_motion
     from cape_addon.core.runtime import outfit_one_hot, sample_z
 
-    poses, _ = demo_motion(max(B, 8), 24)
-    feats = pose_features(bundle.body.smpl_pose_to_rotmats(poses[:B]))
-    z = np.repeat(sample_z(seed, bundle.latent_size)[None], B, 0)
-    return z, feats, outfit_one_hot(bundle, 0, B)
+    poses, transl = demo_motion(max(B, 8), 24)
+    inp = condition_sequence(bundle, bundle.body.smpl_pose_to_rotmats(poses), transl @ bundle.body.smpl_to_body.T, 24.0,
+                             frames=np.arange(B))
+    feeds = {"z": np.repeat(sample_z(seed, bundle.latent_size)[None], B, 0), "pose": inp["pose"],
+             "outfit": outfit_one_hot(bundle, 0, B)}
+    if "motion" in inp:
+        feeds.update(motion=inp["motion"], dynamics=np.ones((B, 1), np.float32))
+    return feeds
+
+
+def torch_condition(feeds: dict):
+    """(z, pose input, outfit) torch tensors of :func:`decoder_inputs` for a capenet decoder (a
+    motion decoder takes [pose | motion | dynamics] as one input)."""
+    import torch
+
+    pose = np.concatenate([feeds["pose"]] + ([feeds["motion"], feeds["dynamics"]] if "motion" in feeds else []), axis=1)
+    return torch.from_numpy(feeds["z"]), torch.from_numpy(pose), torch.from_numpy(feeds["outfit"])
 
 
 def ort_session(model_file: str, threads: int):
@@ -58,8 +73,7 @@ def bench_ort(bundle_dir: str, batches, threads: int, seconds: float, model_file
     sess = ort_session(model_file or bundle.file("decoder"), threads)
     out = {}
     for B in batches:
-        z, p, o = decoder_inputs(bundle, B)
-        feeds = {"z": z, "pose": p, "outfit": o}
+        feeds = decoder_inputs(bundle, B)
         out[B] = _rate(lambda: sess.run(["offsets"], feeds), B, seconds)
     return out
 
@@ -72,7 +86,7 @@ def bench_side_by_side(files: dict, batches, threads: int, seconds: float, bundl
 
     bundle = load_bundle(bundle_dir, check_networks=False)
     sessions = {k: ort_session(f, threads) for k, f in files.items()}
-    feeds = {B: dict(zip(("z", "pose", "outfit"), decoder_inputs(bundle, B))) for B in batches}
+    feeds = {B: decoder_inputs(bundle, B) for B in batches}
     got = {k: {B: [] for B in batches} for k in files}
     for _ in range(rounds):
         for k, sess in sessions.items():
@@ -91,7 +105,7 @@ def single_frame_latency(model_file: str, bundle_dir: str, n: int = 30, gap_s: f
     from cape_addon.core.bundle import load_bundle
 
     bundle = load_bundle(bundle_dir, check_networks=False)
-    feeds = dict(zip(("z", "pose", "outfit"), decoder_inputs(bundle, 1)))
+    feeds = decoder_inputs(bundle, 1)
     cfgs = {"t2_spin": (2, "1"), "t2_nospin": (2, "0"), "t1": (1, "1")}
     sessions = {}
     for k, (t, spin) in cfgs.items():
@@ -258,8 +272,7 @@ def bench_reduced(bundle_dir: str, threads: int, seconds: float, fp32_fps: dict)
     from cape_addon.core.bundle import load_bundle
 
     bundle = load_bundle(bundle_dir)
-    z, p, o = decoder_inputs(bundle, 32)  # 32 frames of the demo motion
-    feeds = {"z": z, "pose": p, "outfit": o}
+    feeds = decoder_inputs(bundle, 32)  # 32 frames of the demo motion
     ref = ort_session(bundle.file("decoder"), threads).run(None, feeds)[0]
     r = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -293,7 +306,7 @@ def bench_torch(bundle_dir: str, batches, threads: int, seconds: float) -> dict:
     out = {}
     with torch.no_grad():
         for B in batches:
-            z, p, o = (torch.from_numpy(a) for a in decoder_inputs(bundle, B))
+            z, p, o = torch_condition(decoder_inputs(bundle, B))
             out[B] = _rate(lambda: model.decoder(z, p, o), B, seconds)
     return out
 
@@ -349,8 +362,7 @@ def main(argv=None) -> int:
               "decoder_fps_ort_ref_b1": ref_fps[1], "decoder_fps_ort_ref_b32": ref_fps[32],
               "speedup_vs_ref_b1": ort_fps[1] / ref_fps[1], "speedup_vs_ref_b32": ort_fps[32] / ref_fps[32]})
     if ref_src != "initialisation":  # the same weights: the two graphs must agree
-        z, p, o = decoder_inputs(bundle, 8)
-        feeds = {"z": z, "pose": p, "outfit": o}
+        feeds = decoder_inputs(bundle, 8)
         a_ = ort_session(bundle.file("decoder"), T).run(None, feeds)[0]
         b_ = ort_session(ref_file, T).run(None, feeds)[0]
         r["reference_max_dev_mm"] = float(np.linalg.norm(a_ - b_, axis=-1).max() * 1000)
