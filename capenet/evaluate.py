@@ -38,6 +38,7 @@ from cape_addon.core.geometry import vertex_normals
 from cape_addon.core.runtime import Decoder, encode, sample_z
 
 from .data.layout import coverage, read_dataset, recorded_clothing
+from .data.simulated import SAME_POSE_GAP, SAME_POSE_TOL, same_pose_pairs
 from .pictures import garment_colours, posed, render_coloured
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -140,15 +141,12 @@ def motion_inputs(bundle, phase, n: int) -> np.ndarray | None:
     return out
 
 
-SAME_POSE_TOL, SAME_POSE_GAP = 0.25, 6  # as capenet.data.simulated.quasi_static
-
-
 def same_pose_frames(pose: np.ndarray) -> np.ndarray:
-    """(T,) bool: the frames of a sequence (pose features (T, 126)) that have a partner at least
-    SAME_POSE_GAP frames away within SAME_POSE_TOL in pose features."""
-    D = np.linalg.norm(pose[:, None] - pose[None], axis=-1)
-    far = np.abs(np.arange(len(pose))[:, None] - np.arange(len(pose))[None]) >= SAME_POSE_GAP
-    return ((D < SAME_POSE_TOL) & far).any(1)
+    """(T,) bool: the frames of a sequence (pose features (T, 126)) that revisit a pose of it
+    (:func:`capenet.data.simulated.same_pose_pairs`, the rule of ``quasi_static``)."""
+    out = np.zeros(len(pose), bool)
+    out[same_pose_pairs(pose)[0]] = True
+    return out
 
 
 def fold_measure(disp: np.ndarray, neighbours, garment: np.ndarray) -> float:
@@ -163,11 +161,10 @@ def uniform_neighbours(faces: np.ndarray, n: int):
     """(n, n) sparse row-normalised adjacency: the mean over each vertex's mesh neighbours."""
     import scipy.sparse as sp
 
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
-    A = ((A + A.T) > 0).astype(np.float64)
-    deg = np.asarray(A.sum(1)).ravel()
-    return sp.diags(1.0 / np.maximum(deg, 1)) @ A
+    from .mesh.hierarchy import adjacency
+
+    A = adjacency(faces, n)
+    return sp.diags(1.0 / np.maximum(np.asarray(A.sum(1)).ravel(), 1)) @ A
 
 
 def style_spread(dec, bundle, train, test, pose, outfit, frames, garment, n_samples: int = 24,

@@ -44,9 +44,9 @@ class BakeJob:
         self.pre: list[int] = []  # frames before the range posed for the window (not baked)
         self.motion_source = "none"
         if wants_motion(obj, self.dresser):
-            from .poses import ActionPoses, scene_fps, window_frames
+            from .poses import scene_fps, why_not_from_action, window_frames
 
-            if ActionPoses(self.arm, self.names[:len(self.dresser.joints)]).reason is None:
+            if why_not_from_action(self.arm) is None:
                 self.motion_source = "action"
             else:
                 self.motion_source = "frames"

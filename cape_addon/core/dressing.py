@@ -165,13 +165,18 @@ class Dresser:
         """(B, len(pose_bones), 4, 4) posed bone matrices (armature space, order of
         :attr:`pose_bones`; the first ``len(joints)`` are the joints' bones, and those are all
         that is read) → (B, 9·14) decoder pose input."""
+        R = self._local_rotations(posed, self.bundle.condition_joints)
+        return R.reshape(R.shape[0], -1).astype(np.float32)
+
+    def _local_rotations(self, posed: np.ndarray, joints: list[str]) -> np.ndarray:
+        """(B, ≥ len(self.joints), 4, 4) posed matrices → (B, len(joints), 3, 3) local rotations of
+        ``joints`` in the bundle frame."""
         posed = np.asarray(posed, dtype=np.float64)[:, :len(self.joints)]
         if not np.isfinite(posed).all():
             raise DressError("armature pose contains NaN or infinity")
         deltas = bone_deltas(self.bone_rest[None], posed)  # (B, J, 3, 3)
         by_joint = {j: deltas[:, k] for k, j in enumerate(self.joints)}
-        R = smpl_local_rotations(by_joint, self.bundle.condition_joints, self.arm_to_bundle, self.rest_offsets)
-        return R.reshape(R.shape[0], -1).astype(np.float32)
+        return smpl_local_rotations(by_joint, joints, self.arm_to_bundle, self.rest_offsets)
 
     @property
     def motion(self):
@@ -189,12 +194,8 @@ class Dresser:
             rotation, bundle frame (the other joints identity); translation (T, 3): the Pelvis
             bone's head relative to its rest position, metres, bundle frame.
         """
-        posed = np.asarray(posed, dtype=np.float64)[:, :len(self.joints)]
-        if not np.isfinite(posed).all():
-            raise DressError("armature pose contains NaN or infinity")
-        deltas = bone_deltas(self.bone_rest[None], posed)
-        by_joint = {j: deltas[:, k] for k, j in enumerate(self.joints)}
-        R = smpl_local_rotations(by_joint, self.joints, self.arm_to_bundle, self.rest_offsets)
+        R = self._local_rotations(posed, self.joints)
+        posed = np.asarray(posed, dtype=np.float64)
         from .body import SMPL_JOINT_NAMES
 
         rot = np.tile(np.eye(3), (len(posed), 24, 1, 1))

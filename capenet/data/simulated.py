@@ -576,14 +576,25 @@ def jumps(disp: np.ndarray, threshold: float = JUMP_M) -> tuple[int, int]:
     return int((step > threshold).sum()), int(step.size)
 
 
-def quasi_static(disp: np.ndarray, rot: np.ndarray, tol: float = 0.25, min_gap: int = 6) -> dict | None:
+#: frames of one sequence "in nearly the same pose": pose features within this (Euclidean), and
+#: at least this many frames apart
+SAME_POSE_TOL, SAME_POSE_GAP = 0.25, 6
+
+
+def same_pose_pairs(f: np.ndarray, tol: float = SAME_POSE_TOL, min_gap: int = SAME_POSE_GAP):
+    """(i, j) frame indices of the ordered pairs of a sequence (pose features (T, 126)) at least
+    ``min_gap`` apart whose features differ by less than ``tol``."""
+    D = np.linalg.norm(f[:, None] - f[None], axis=-1)
+    return np.nonzero((D < tol) & (np.abs(np.arange(len(f))[:, None] - np.arange(len(f))[None]) >= min_gap))
+
+
+def quasi_static(disp: np.ndarray, rot: np.ndarray, tol: float = SAME_POSE_TOL, min_gap: int = SAME_POSE_GAP) -> dict | None:
     """How much of a sequence no pose-only model can explain: over pairs of frames at least
     ``min_gap`` apart whose 126-d pose features differ by less than ``tol`` (Euclidean), the mean
     displacement difference per garment vertex (m), against the rigid baseline (the middle
     frame reused on every frame). None where the sequence revisits no pose."""
     f = pose_features(np.asarray(rot, np.float64).reshape(len(rot), 24, 3, 3))
-    D = np.linalg.norm(f[:, None] - f[None], axis=-1)
-    i, j = np.nonzero((D < tol) & (np.abs(np.arange(len(f))[:, None] - np.arange(len(f))[None]) >= min_gap))
+    i, j = same_pose_pairs(f, tol, min_gap)
     mask = (np.abs(disp) > 0).any(axis=(0, 2))
     if not len(i) or not mask.any():
         return None
