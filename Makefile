@@ -24,7 +24,7 @@ FACES ?=
 # TB=DIR: make train also writes TensorBoard event files there (docs/farm.md)
 TB ?=
 
-.PHONY: venv test demo body bundle-untrained extension data simdata farm-simdata farm-bake train train-baseline eval bundle bench clean
+.PHONY: venv test demo body bundle-untrained extension data simdata farm-simdata farm-bake train train-baseline dynfit eval bundle bench clean
 
 $(STAMP): requirements.txt
 	@test -x $(PY) || $(PY_SYS) -m venv $(VENV)
@@ -91,6 +91,11 @@ farm-bake: $(STAMP)
 train: $(STAMP)
 	$(PY) -m capenet.train --config $(CONFIG) --data $(DATA) --run $(RUN) --resume --max-hours $(HOURS) --threads $(THREADS) \
 	  $(if $(SMPL_MODEL),--smpl-model $(SMPL_MODEL)) $(if $(FACES),--faces $(FACES)) $(if $(TB),--tensorboard $(TB))
+
+# Stage two of a motion model: the dynamic head alone fitted to the frozen pose-only network's
+# residuals (capenet.dynfit); writes $(RUN)/dynfit.pt and dynfit.json (make bundle does not use it).
+dynfit: $(STAMP)
+	$(PY) -m capenet.dynfit --checkpoint $(RUN)/best.pt --data $(DATA) --out $(RUN)/dynfit.pt --threads $(THREADS)
 
 # The unconditioned CoMA-style autoencoder baseline of the evaluation, same data and schedule.
 train-baseline: $(STAMP)

@@ -494,6 +494,31 @@ def targets(r: dict) -> list[tuple[str, str, bool]]:
     return rows
 
 
+def timeline_plot(tl: dict, img: str) -> None:
+    """The first playback pass: the frame Blender reached against time, and when the worker
+    finished each batch of frames decoded ahead (docs/performance.md)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    t = tl["playhead_s"]
+    ax.plot(t, range(1, len(t) + 1), color="#47a", lw=1.5, label="playhead (frame shown)")
+    for k, (done, frames) in enumerate(tl["worker"]):
+        ax.plot([done] * len(frames), frames, "|", color="#c84", ms=4, label="decoded ahead (batch done)" if k == 0 else None)
+    ax.plot([0, t[-1]], [1, 1 + 24 * t[-1]], ":", color="#888", lw=1, label="24 frames/s")
+    ax.set_xlabel("seconds from the first frame")
+    ax.set_ylabel("frame")
+    ax.set_title(f"decode-ahead against the playhead ({tl['ahead_frames']} frames ahead, batches of {tl['batch']}, "
+                 f"{tl['threads']} worker threads)", fontsize=9)
+    ax.legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(img), exist_ok=True)
+    fig.savefig(img, dpi=90)
+    plt.close(fig)
+
+
 def write_doc(r: dict, path: str, frames: int) -> None:
     import matplotlib
 
@@ -525,6 +550,8 @@ def write_doc(r: dict, path: str, frames: int) -> None:
     fig.savefig(img, dpi=90)
     plt.close(fig)
     roofline_plot(r, os.path.join(os.path.dirname(path), "images", "roofline.png"))
+    if "playback_timeline" in r:
+        timeline_plot(r["playback_timeline"], os.path.join(os.path.dirname(path), "images", "playback_timeline.png"))
     ref = lambda k, unit="frames/s": f" (reference {r[k]:.1f} {unit})" if k in r else ""  # noqa: E731
     W, A = r["decoder_weight_bytes"] / 1e6, r["decoder_activation_bytes_per_frame"] / 1e6
     bound = lambda B: "memory" if (r[f"decoder_bytes_per_frame_b{B}"] / (r["memory_bandwidth_gbs"] * 1e9)) > (  # noqa: E731
@@ -563,7 +590,8 @@ def write_doc(r: dict, path: str, frames: int) -> None:
         ("Live preview: frame_set → updated key (median of 100)", f"{r['live_update_ms']:.1f} ms{ref('live_update_ref_ms', 'ms')}",
          f"p90 {r['live_update_p90_ms']:.1f} ms; handler {r['live_handler_ms']:.1f} ms"),
         *([("Playback with the live preview, 1st pass (cold frame cache)", f"{r['playback_first_pass_fps']:.1f} frames/s",
-            f"{r['playback_frames']} frames in order; an uncached frame's handler {r['playback_cold_frame_ms']:.1f} ms"),
+            f"{r['playback_frames']} frames in order, decode-ahead on; an uncached frame's handler (decode-ahead off) "
+            f"{r['playback_cold_frame_ms']:.1f} ms"),
            ("Playback, cached frames / random jumps", f"{r['playback_cached_ms']:.1f} / {r['scrub_cached_ms']:.1f} ms",
             f"handler median / frame_set → key median (its handler {r['scrub_cached_handler_ms']:.1f} ms); "
             f"cache {r['cache_mb_per_100_frames']:.1f} MB per 100 frames")] if "playback_first_pass_fps" in r else []),
@@ -579,6 +607,7 @@ def write_doc(r: dict, path: str, frames: int) -> None:
             "measured in turns with the bundle's decoder in the same run.", "", "| measure | value | notes |", "|---|---|---|"]
     text += [f"| {a} | {b} | {c} |" for a, b, c in rows]
     text += ["", "![performance](images/performance.png)", "", "![roofline](images/roofline.png)", "",
+             *(["![playback timeline](images/playback_timeline.png)", ""] if "playback_timeline" in r else []),
              "Speed targets, this run:", "", "| target | reached | |", "|---|---|---|"]
     text += [f"| {a} | {b} | {'yes' if ok else '**no**'} |" for a, b, ok in targets(r)]
     text += [""]

@@ -3,9 +3,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 import torch.nn.functional as F
+
+from cape_addon.core.geometry import mesh_edges  # noqa: F401 (the edge loss's edges; train imports it from here)
 
 
 @dataclass
@@ -45,14 +46,6 @@ class LossWeights:
         """Metres → the loss unit for "m" and "mm"; 1.0 for "std", whose scale is per vertex
         (1 / the training std, set by capenet.train)."""
         return 1000.0 if self.unit == "mm" else 1.0
-
-
-def mesh_edges(faces: np.ndarray) -> np.ndarray:
-    """Unique undirected edges (E, 2) int64 of a triangle list (F, 3)."""
-    f = np.asarray(faces, dtype=np.int64)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    e = np.sort(e, axis=1)
-    return np.unique(e, axis=0)
 
 
 def recon_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -76,7 +76,7 @@ def parse(argv):
 
 def build_demo(bpy, n_frames: int, bundle_dir: str | None):
     """An empty scene with the default body walking, raising its arms and squatting."""
-    return addon_module(bpy, "blender.dress").demo_scene(bpy.context, n_frames, bundle_dir or "")[0]
+    return addon_module(bpy, "blender.body").demo_scene(bpy.context, n_frames, bundle_dir or "")[0]
 
 
 def find_object(bpy, name):
@@ -110,8 +110,10 @@ def parse_frames(text, scn, max_frame: int):
     return a, b
 
 
-def check_outputs(a) -> None:
-    """Refuse outputs that would overwrite an input or each other (before anything runs)."""
+def check_outputs(a, why_not_writable) -> None:
+    """Refuse outputs that would overwrite an input or each other, or that cannot be written
+    (``why_not_writable``: :func:`cape_addon.core.atomic.why_not_writable`), before anything
+    is baked."""
     same = lambda x, y: x and y and os.path.abspath(x) == os.path.abspath(y)  # noqa: E731
     outs = [(o, getattr(a, o)) for o in ("alembic", "usd", "save") if getattr(a, o)]
     for i, (o1, p1) in enumerate(outs):
@@ -122,13 +124,9 @@ def check_outputs(a) -> None:
         raise Fail(f"--usd {a.usd}: give a .usd, .usdc or .usda file")
     for opt in ("alembic", "usd", "save"):
         p = getattr(a, opt)
-        if p and os.path.isdir(p):
-            raise Fail(f"--{opt} {p} is a folder: give a file name")
-        up = os.path.dirname(os.path.abspath(p)) if p else ""
-        while up and not os.path.exists(up):
-            up = os.path.dirname(up)
-        if up and not os.path.isdir(up):
-            raise Fail(f"--{opt} {p} lies under the file {up}, not a folder")
+        why = why_not_writable(p) if p else None
+        if why:
+            raise Fail(f"--{opt} {p}: {why}; nothing was baked")
     if same(a.save, a.blend):
         print(f"bake_anim: warning: --save overwrites the input file {a.blend}", file=sys.stderr, flush=True)
 
@@ -138,7 +136,7 @@ def set_bone_map_file(bpy, obj, path: str) -> None:
     the bundle's joints and the armature's bones; joints it leaves out are detected."""
     import json
 
-    dress, state = addon_module(bpy, "blender.dress"), addon_module(bpy, "blender.state")
+    dresser, state = addon_module(bpy, "blender.dresser"), addon_module(bpy, "blender.state")
     try:
         with open(path, encoding="utf-8") as fh:
             mapping = json.load(fh)
@@ -155,13 +153,12 @@ def set_bone_map_file(bpy, obj, path: str) -> None:
     absent = sorted(b for b in mapping.values() if b not in arm.data.bones)
     if absent:
         raise Fail(f"--bone-map {path}: bones {absent} are not in the armature {arm.name}")
-    dress.detect_bone_map(obj, overwrite=True)  # the joints the file leaves out: detected from bone names
-    dress.set_bone_map(obj.cape, {**dress.bone_map_dict(obj.cape), **mapping}, joints)
+    dresser.detect_bone_map(obj, overwrite=True)  # the joints the file leaves out: detected from bone names
+    dresser.set_bone_map(obj.cape, {**dresser.bone_map_dict(obj.cape), **mapping}, joints)
 
 
 def main(argv) -> int:
     a = parse(argv)
-    check_outputs(a)
     t0 = time.perf_counter()
     import bpy
 
@@ -170,6 +167,7 @@ def main(argv) -> int:
             raise Fail(f"--blend: no such file {a.blend}")
         bpy.ops.wm.open_mainfile(filepath=os.path.abspath(a.blend))
     where = ensure_addon()
+    check_outputs(a, addon_module(bpy, "core.atomic").why_not_writable)
     print(f"bake_anim: CAPE add-on from {where}", flush=True)
     if a.bundle and not os.path.isdir(a.bundle):
         raise Fail(f"--bundle: no such folder {a.bundle}")
@@ -220,16 +218,20 @@ def main(argv) -> int:
             raise Fail(f"{obj.name} has no armature to key the pose file on")
         view_layer.objects.active = arm
         scn = bpy.context.scene
-        op(bpy.ops.cape.import_pose, filepath=os.path.abspath(a.pose_file), frame_start=scn.frame_start)
-        scn.frame_end = int(arm.animation_data.action.frame_range[1])  # the keyed motion's last frame
+        was = scn.frame_start, scn.frame_end
+        op(bpy.ops.cape.import_pose, filepath=os.path.abspath(a.pose_file), frame_start=scn.frame_start,
+           scene_range=not a.frames)  # the scene plays the motion, unless --frames says which frames
+        if not a.frames and was != (scn.frame_start, scn.frame_end):
+            print(f"bake_anim: frames {scn.frame_start}-{scn.frame_end}: the pose file's motion (the scene had "
+                  f"{was[0]}-{was[1]}; --frames A-B bakes others)", flush=True)
         view_layer.objects.active = obj
     start, end = parse_frames(a.frames, bpy.context.scene, addon_module(bpy, "core.dressing").MAX_FRAME)
     dyn = f", dynamics {s.dynamics:g}" if bundle.motion is not None else ""
     print(f"bake_anim: baking {obj.name} frames {start}-{end}, outfit {s.outfit}, seed {s.seed}{dyn}", flush=True)
     op(bpy.ops.cape.bake, frame_start=start, frame_end=end)
     if a.materials:
-        dress = addon_module(bpy, "blender.dress")
-        dress.split_garments(obj, dress.cached_dresser(obj)[0])
+        preview, dresser = addon_module(bpy, "blender.preview"), addon_module(bpy, "blender.dresser")
+        preview.split_garments(obj, dresser.cached_dresser(obj)[0])
         print(f"bake_anim: garments as materials: {', '.join(m.name for m in obj.data.materials if m)}", flush=True)
     if a.alembic:
         os.makedirs(os.path.dirname(os.path.abspath(a.alembic)) or ".", exist_ok=True)

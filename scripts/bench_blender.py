@@ -3,11 +3,12 @@
     python scripts/bench_blender.py live|bake|cloth|playback [--frames N] [--bundle DIR]
 
 live:  median time from ``scene.frame_set`` to the updated preview shape key on the default
-       body (100 frame changes, live preview on).
+       body (100 frame changes to frames not decoded yet, live preview on, decode-ahead off).
 bake:  a bake of N frames of the demo motion to shape keys plus an Alembic export, wall time
        split into pose extraction, decoding, shape-key writing and export; peak memory.
 playback: the timeline played with the live preview on: a first pass of N frames from a cold
-       frame cache, a second (cached) pass, 100 random jumps to cached frames, the cache's size.
+       frame cache (decode-ahead on; its timeline), a second (cached) pass, 100 random jumps to
+       cached frames, 40 uncached frames with decode-ahead off, the cache's size.
 cloth: Blender's own cloth simulation of a T-shirt cut from the same body, colliding with the
        body, over the same motion: seconds per frame.
 """
@@ -45,7 +46,7 @@ def peak_rss_mb() -> float:
 
 
 def demo_scene(bpy, frames: int, bundle: str = ""):
-    return addon_module(bpy, "blender.dress").demo_scene(bpy.context, frames, bundle)
+    return addon_module(bpy, "blender.body").demo_scene(bpy.context, frames, bundle)
 
 
 def timed_handler(bpy):
@@ -66,6 +67,7 @@ def timed_handler(bpy):
 
 def bench_live(bpy, n: int = 100, bundle_dir: str = "") -> dict:
     obj, arm, bundle = demo_scene(bpy, 120, bundle_dir)
+    addon_module(bpy, "blender.ahead").ENABLED = False  # each frame decoded when reached (playback measures decode-ahead)
     op(bpy.ops.cape.dress)
     scn = bpy.context.scene
     kb = obj.data.shape_keys.key_blocks["CAPE_preview"]
@@ -90,22 +92,28 @@ def bench_live(bpy, n: int = 100, bundle_dir: str = "") -> dict:
 
 def bench_playback(bpy, frames: int = 250, bundle_dir: str = "") -> dict:
     """Playing the timeline with the live preview on: a first pass over ``frames`` frames from a
-    cold frame cache (frames/s as Blender reaches them), a second pass (the handler's median for
-    a cached frame), random jumps to cached frames, and the cache's size."""
+    cold frame cache with decode-ahead (frames/s as Blender reaches them, and its timeline), a
+    second pass (the handler's median for a cached frame), random jumps to cached frames, 40
+    uncached frames with decode-ahead off (the handler's median), and the cache's size."""
     import random
 
     obj, arm, bundle = demo_scene(bpy, frames, bundle_dir)
+    ahead = addon_module(bpy, "blender.ahead")
     op(bpy.ops.cape.dress)
     scn = bpy.context.scene
     cache = addon_module(bpy, "blender.state").frame_cache()
+    ahead.drop()
     cache.clear()
+    del ahead.TIMELINE[:]
     preview, orig, handler_t = timed_handler(bpy)
     try:
         t0 = time.perf_counter()
+        playhead = []
         for f in range(1, frames + 1):
             scn.frame_set(f)
+            playhead.append(time.perf_counter() - t0)
         first = time.perf_counter() - t0
-        cold = list(handler_t)
+        worker = [(t - t0, fr) for t, fr in ahead.TIMELINE if t >= t0]
         handler_t.clear()
         for f in range(1, frames + 1):
             scn.frame_set(f)
@@ -118,25 +126,38 @@ def bench_playback(bpy, frames: int = 250, bundle_dir: str = "") -> dict:
             t = time.perf_counter()
             scn.frame_set(f)
             jumps.append(time.perf_counter() - t)
+        jump_handler = list(handler_t)
+        # one uncached frame decoded when the playhead reaches it (decode-ahead off): the handler
+        ahead.ENABLED = False
+        ahead.drop()
+        cache.clear()
+        handler_t.clear()
+        for f in range(2, 2 + 40):
+            scn.frame_set(f)
+        cold = list(handler_t)
     finally:
+        ahead.ENABLED = True
         preview.refresh_preview = orig
     return {"playback_first_pass_fps": frames / first, "playback_cold_frame_ms": 1000 * statistics.median(cold),
             "playback_cached_ms": 1000 * statistics.median(cached), "scrub_cached_ms": 1000 * statistics.median(jumps),
-            "scrub_cached_handler_ms": 1000 * statistics.median(handler_t),
+            "scrub_cached_handler_ms": 1000 * statistics.median(jump_handler),
             "cache_mb_per_100_frames": cache.nbytes / max(len(cache), 1) * 100 / 2 ** 20, "playback_frames": frames,
-            "playback_bundle": bundle.name, "playback_motion": bundle.motion is not None}
+            "playback_bundle": bundle.name, "playback_motion": bundle.motion is not None,
+            "playback_timeline": {"playhead_s": [round(t, 4) for t in playhead],
+                                  "worker": [[round(t, 4), [int(f) for f in fr]] for t, fr in worker],
+                                  "ahead_frames": ahead.AHEAD_FRAMES, "batch": ahead.BATCH, "threads": ahead.THREADS}}
 
 
 def bench_bake(bpy, frames: int) -> dict:
     obj, arm, bundle = demo_scene(bpy, frames)
-    dress = addon_module(bpy, "blender.dress")
+    baking = addon_module(bpy, "blender.bake")
     t0 = time.perf_counter()
-    job = dress.BakeJob(bpy.context, obj, 1, frames)
+    job = baking.BakeJob(bpy.context, obj, 1, frames)
     timings = job.run()
     t_bake = time.perf_counter() - t0
     path = os.path.join(tempfile.mkdtemp(), "bench.abc")
     t1 = time.perf_counter()
-    dress.export_alembic(bpy.context, obj, path)
+    baking.export_alembic(bpy.context, obj, path)
     t_abc = time.perf_counter() - t1
     total = t_bake + t_abc
     peak_mb = peak_rss_mb()

@@ -61,13 +61,24 @@ def script_args() -> list[str]:
 
 
 def _user_error(exc: Exception) -> bool:
-    """Whether ``exc`` is one of the registered add-on's user errors (``blender.dress.USER_ERRORS``)."""
+    """Whether ``exc`` is one of the registered add-on's user errors (``blender.report.USER_ERRORS``)."""
     try:
         import bpy
 
-        return isinstance(exc, addon_module(bpy, "blender.dress").USER_ERRORS)
+        return isinstance(exc, addon_module(bpy, "blender.report").USER_ERRORS)
     except Exception:
         return False
+
+
+def _internal(exc: Exception, prog: str) -> str:
+    """The add-on's internal-error line (its report file holds the traceback and versions), or
+    the exception itself where the add-on is not importable."""
+    try:
+        import bpy
+
+        return addon_module(bpy, "blender.report").internal_error(exc, prog)
+    except Exception:  # noqa: BLE001
+        return f"{exc.__class__.__name__}: {exc}"
 
 
 def run_main(main, prog: str) -> None:
@@ -80,7 +91,7 @@ def run_main(main, prog: str) -> None:
         if _user_error(exc):  # the add-on's own user errors (a bad bundle, a body it cannot dress)
             print(f"{prog}: error: {exc}", file=sys.stderr, flush=True)
             code = 1
-        else:  # unexpected: still one line, and a non-zero exit
-            print(f"{prog}: error: {exc.__class__.__name__}: {exc}", file=sys.stderr, flush=True)
+        else:  # a bug: still one line (the traceback in a report file), and exit 2
+            print(f"{prog}: error: {_internal(exc, prog)}", file=sys.stderr, flush=True)
             code = 2
     sys.exit(code)

@@ -93,6 +93,7 @@ def test_a_file_saved_with_live_preview_plays_its_bake_without_the_extension(ble
     plain = dict(blender_env, BLENDER_USER_RESOURCES=str(tmp_path / "no_extension"))
     assert "PLAIN PLAYS THE BAKE OK" in scenario("saved_preview.py", plain, "plain", tmp_path).stdout
     assert "EXT LIVE AGAIN OK" in scenario("saved_preview.py", blender_env, "ext", tmp_path).stdout
+    assert "ENABLED AFTER OPENING OK" in scenario("saved_preview.py", blender_env, "enable_after", tmp_path).stdout
 
 
 def test_the_motion_window_scrubs_bakes_and_falls_back_like_the_preview(blender_env, motion_bundle):
@@ -103,9 +104,10 @@ def test_the_motion_window_scrubs_bakes_and_falls_back_like_the_preview(blender_
 
 def test_the_frame_cache_replays_frames_and_is_never_stale(blender_env, motion_bundle):
     out = scenario("framecache.py", blender_env, motion_bundle[1]).stdout
-    assert "CACHE HITS OK" in out, out[-3000:]
+    assert "CACHE HITS OK" in out and "DECODE AHEAD OK" in out and "AHEAD FRESH AFTER A KEYFRAME OK" in out, out[-3000:]
     for what in ("an earlier keyframe", "the current keyframe", "the bone map", "the outfit", "the seed", "a z component",
-                 "the strength", "the dynamics", "keep outside", "the bundle"):
+                 "the strength", "the dynamics", "keep outside", "the bundle", "the rest position shown",
+                 "the pose position again"):
         assert f"FRESH AFTER {what} OK" in out, (what, out[-3000:])
 
 
@@ -143,6 +145,21 @@ def test_displacements_ignore_object_transform_bone_roll_and_unit_scale(blender_
 def test_bad_inputs_give_one_clear_message_and_change_nothing(blender_env, tmp_path):
     p = scenario("bad_inputs.py", blender_env, tmp_path)
     assert "BAD INPUTS OK" in p.stdout, p.stdout[-3000:]
+
+
+def test_encode_finds_the_code_of_a_decoded_mesh(blender_env):
+    p = scenario("encode.py", blender_env, os.path.join(ROOT, "models", "cape-anny-default"))
+    assert "ENCODE OK" in p.stdout, p.stdout[-3000:]
+
+
+def test_a_bug_is_reported_as_an_internal_error_with_a_report_file(blender_env):
+    p = scenario("internal_error.py", blender_env, os.path.join(ROOT, "models", "cape-anny-default"))
+    assert "INTERNAL ERROR OK" in p.stdout, p.stdout[-3000:] + p.stderr[-3000:]
+
+
+def test_a_linked_duplicate_sharing_the_mesh_is_never_changed(blender_env):
+    p = scenario("shared_mesh.py", blender_env, os.path.join(ROOT, "models", "cape-anny-default"))
+    assert "SHARED MESH OK" in p.stdout, p.stdout[-3000:]
 
 
 def test_missing_onnxruntime_is_reported_and_changes_nothing(blender_env):
@@ -195,6 +212,84 @@ def test_bake_anim_writes_usd_beside_alembic(blender_env, tmp_path):
     assert moved > 0.01  # the points are animated, not one frame repeated
 
 
+def test_bake_anim_refuses_a_bundle_declaring_a_huge_latent_before_allocating(blender_env, tmp_path):
+    """A manifest's latent_size of 10^9 once grew bake_anim --seed 5 to 12 GB: it is refused as
+    the manifest is read, with the bundle named, and the process stays small."""
+    import json
+    import resource
+    import shutil
+
+    bad = tmp_path / "huge"
+    shutil.copytree(os.path.join(ROOT, "models", "cape-anny-default"), bad)
+    m = json.loads((bad / "bundle.json").read_text())
+    m["latent_size"] = 10**9
+    (bad / "bundle.json").write_text(json.dumps(m))
+    p = run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), "--demo", "--demo-frames", "4", "--bundle", str(bad),
+                "--seed", "5"], blender_env, check=False)
+    assert p.returncode == 1, p.stderr[-2000:]
+    assert f"bundle {str(bad)!r}" in p.stderr and "latent_size is 1,000,000,000, beyond the 4,096" in p.stderr, p.stderr[-2000:]
+    assert resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss < 3 * 2**20  # KiB: well under 3 GB
+
+
+def test_bake_anim_names_the_pose_file_and_key_it_cannot_use(blender_env, tmp_path):
+    """A string 'poses' entry and a header declaring a petabyte: one line naming the file, the
+    key and what was expected (no traceback, no conversion error), exit 1, before the bake."""
+    import numpy as np
+
+    from test_posefile import _huge_npz
+
+    np.savez(tmp_path / "words.npz", poses=np.array(["1 2 3 4"]))
+    cases = {"words.npz": "words.npz: 'poses' must hold numbers ((frames, ≥72) axis-angle values), got <U7 values",
+             "huge.npz": "huge.npz: 'poses' declares (1000000000000, 156) float64 values"}
+    _huge_npz(tmp_path / "huge.npz")
+    for name, fragment in cases.items():
+        p = run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), "--demo", "--demo-frames", "4", "--pose-file",
+                    str(tmp_path / name)], blender_env, check=False)
+        lines = [l for l in p.stderr.strip().splitlines() if l.startswith("bake_anim: error:")]
+        assert p.returncode == 1 and len(lines) == 1 and fragment in lines[0], (p.returncode, p.stderr[-2000:])
+        assert "Traceback" not in p.stderr and "bake_anim: baking" not in p.stdout
+
+
+def test_a_blend_path_with_semicolon_or_equals_exports_alembic(blender_env, tmp_path):
+    """Blender's Alembic exporter aborts the process on a .blend path holding ';' or '='
+    (shot=010.blend): the N-panel operator, bake_anim.py and a farm shot export from such a file,
+    with the points of the same bake exported from a plainly named file, and leave no temporary."""
+    import json
+    import shutil
+
+    import numpy as np
+
+    unsafe = tmp_path / "shot=010;v2.blend"
+    run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), "--demo", "--demo-frames", "6", "--save", str(unsafe)],
+           blender_env)
+    out = tmp_path / "op"
+    out.mkdir()
+    p = scenario("unsafe_blend_path.py", blender_env, unsafe, out)
+    assert "UNSAFE PATH EXPORTED" in p.stdout, p.stdout[-3000:]
+    shutil.copy(unsafe, tmp_path / "plain.blend")
+    bake = [os.path.join(ROOT, "scripts", "bake_anim.py"), "--frames", "1-4", "--seed", "2"]
+    p = run_py(bake + ["--blend", str(unsafe), "--alembic", str(tmp_path / "script.abc"), "--save",
+                       str(tmp_path / "saved.blend")], blender_env)
+    assert (tmp_path / "saved.blend").is_file(), p.stdout[-2000:]
+    run_py(bake + ["--blend", str(tmp_path / "plain.blend"), "--alembic", str(tmp_path / "plain_script.abc")], blender_env)
+    shots = tmp_path / "shots.json"
+    shots.write_text(json.dumps([{"name": "sh=1", "blend": str(unsafe), "frames": "1-4", "seed": 2,
+                                  "alembic": str(tmp_path / "farm.abc")}]))
+    f = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "farm_shot.py"), "bake", str(shots), "1",
+                        "--blender", sys.executable], env=blender_env, capture_output=True, text=True, timeout=600)
+    assert f.returncode == 0, f.stdout[-2000:] + f.stderr[-2000:]
+    assert not [n for n in os.listdir(tmp_path) if n.startswith(".")], os.listdir(tmp_path)
+    pts = {}
+    for name, d in (("op", out), ("plain", out), ("script", tmp_path), ("plain_script", tmp_path), ("farm", tmp_path)):
+        q = scenario("abc_points.py", blender_env, d / f"{name}.abc", tmp_path / f"{name}.npz", "1,4")
+        assert "ABC POINTS OK" in q.stdout
+        pts[name] = np.load(tmp_path / f"{name}.npz")
+    for a, b in (("op", "plain"), ("script", "plain_script"), ("farm", "plain_script")):
+        for k in ("f1", "f4"):
+            assert np.abs(pts[a][k] - pts[b][k]).max() < 1e-6, (a, b, k)
+    assert np.abs(pts["op"]["f4"] - pts["op"]["f1"]).max() > 1e-3  # animated
+
+
 @pytest.mark.parametrize("args,fragment", [
     (["--blend", "/nonexistent/scene.blend"], "no such file"),
     (["--demo", "--demo-frames", "10", "--frames", "1-100000"], "at most 5000"),
@@ -214,8 +309,13 @@ def test_bake_anim_writes_usd_beside_alembic(blender_env, tmp_path):
     (["--demo", "--demo-frames", "10", "--frames", "1-99999999999"], "Blender's frames run from -1048574 to 1048574"),
     (["--demo", "--demo-frames", "10", "--object", "CAPE Body Armature"], "is an armature, not a mesh"),
     (["--demo", "--demo-frames", "10", "--bone-map", "/nonexistent/map.json"], "not a readable JSON file"),
-    (["--demo", "--demo-frames", "4", "--alembic", "/proc/cape.abc"], "Alembic export failed"),  # an unwritable folder
-    (["--demo", "--demo-frames", "4", "--save", "/proc/cape.blend"], "--save /proc/cape.blend"),
+    # outputs that cannot be written: refused before the bake (at the 5,000-frame limit, minutes)
+    (["--demo", "--demo-frames", "4", "--alembic", "/proc/cape.abc"], "--alembic /proc/cape.abc: cannot write in /proc"),
+    (["--demo", "--demo-frames", "4", "--alembic", "/proc/version"], "--alembic /proc/version: cannot write in /proc"),
+    (["--demo", "--demo-frames", "4", "--alembic", "/proc/cape/x.abc"], "--alembic /proc/cape/x.abc: cannot write in /proc"),
+    (["--demo", "--demo-frames", "4", "--usd", "/proc/cape.usdc"], "--usd /proc/cape.usdc: cannot write in /proc"),
+    (["--demo", "--demo-frames", "4", "--save", "/proc/cape.blend"], "--save /proc/cape.blend: cannot write in /proc"),
+    (["--demo", "--demo-frames", "4", "--save", "/dev/null"], "--save /dev/null: /dev/null is not a regular file"),
 ])
 def test_bake_anim_script_errors_exit_nonzero_with_one_line(blender_env, args, fragment):
     p = run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), *args], blender_env, check=False)
@@ -223,6 +323,8 @@ def test_bake_anim_script_errors_exit_nonzero_with_one_line(blender_env, args, f
     lines = [l for l in p.stderr.strip().splitlines() if l.startswith("bake_anim: error:")]
     assert len(lines) == 1 and fragment in lines[0], p.stderr[-2000:]
     assert "Error:" not in lines[0] and "Exception" not in lines[0]  # no Python class names
+    if args[-2] in ("--alembic", "--usd", "--save"):
+        assert "bake_anim: baking" not in p.stdout  # an output refused before the bake, not after it
 
 
 def test_bake_anim_writes_the_clothing_strength_inside_and_pose_files(blender_env, tmp_path):
@@ -240,25 +342,28 @@ def test_bake_anim_writes_the_clothing_strength_inside_and_pose_files(blender_en
     transl = transl + np.linspace(0, 1, 200)[:, None] * [0.5, 0.0, 0.3]  # the root travels
     np.savez(tmp_path / "motion120.npz", poses=np.concatenate([poses, np.zeros((200, 84))], 1), trans=transl,
              mocap_framerate=np.array(120.0))
-    make30 = ("import sys, bpy, _bl; _bl.enable(); _bl.addon('blender.dress').demo_scene(bpy.context, 12, fps=30); "
+    make30 = ("import sys, bpy, _bl; _bl.enable(); _bl.addon('blender.body').demo_scene(bpy.context, 12, fps=30); "
               "bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1])")
     run_py(["-c", make30, str(tmp_path / "scene30.blend")], blender_env)
-    run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), "--blend", str(tmp_path / "scene30.blend"), "--pose-file",
-            str(tmp_path / "motion120.npz"), "--save", str(tmp_path / "posed.blend")], blender_env)
+    p = run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), "--blend", str(tmp_path / "scene30.blend"), "--pose-file",
+                str(tmp_path / "motion120.npz"), "--save", str(tmp_path / "posed.blend")], blender_env)
+    # the scene's range becomes the motion's (200 frames at 120 fps: 50 at 30), and says so
+    assert "bake_anim: frames 1-50: the pose file's motion (the scene had 1-12;" in p.stdout, p.stdout[-2000:]
+    assert "bake_anim: baking CAPE Body frames 1-50," in p.stdout
     assert "BAKE OUTPUTS OK" in scenario("bake_outputs.py", blender_env, tmp_path).stdout
 
 
-@pytest.mark.parametrize("sig", ["SIGKILL", "SIGTERM"])
-def test_killing_the_alembic_export_leaves_the_previous_file(blender_env, tmp_path, sig):
-    """Killed while the Alembic file is being written (its temporary name exists), the previous
-    .abc is intact and nothing partial sits under its name."""
+@pytest.mark.parametrize("what,sig", [("alembic", "SIGKILL"), ("alembic", "SIGTERM"), ("usd", "SIGKILL")])
+def test_killing_the_export_leaves_the_previous_file(blender_env, tmp_path, what, sig):
+    """Killed while the Alembic or USD file is being written (its temporary name exists), the
+    previous file is intact and nothing partial sits under its name."""
     import signal
     import time
 
-    abc = tmp_path / "shot.abc"
+    abc = tmp_path / ("shot.abc" if what == "alembic" else "shot.usdc")
     abc.write_bytes(b"the previous export")
     p = subprocess.Popen([sys.executable, os.path.join(ROOT, "scripts", "bake_anim.py"), "--demo", "--demo-frames", "400",
-                          "--alembic", str(abc)], env=blender_env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                          f"--{what}", str(abc)], env=blender_env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         t0 = time.time()
         while not any(f.name.startswith(".shot.") for f in tmp_path.iterdir()):

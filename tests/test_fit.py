@@ -1,10 +1,14 @@
 """Dressing another topology through a fitted correspondence (pure core, no bpy)."""
+import os
+
 import numpy as np
 import pytest
 
 from cape_addon.core.body import SMPL_JOINT_NAMES
 from cape_addon.core.fit import fit_correspondence
 from cape_addon.core.geometry import closest_points_on_mesh
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +63,26 @@ def test_fit_carries_displacements_onto_the_remeshed_body(body, remeshed):
     assert (got[~fit.valid] == 0).all()
 
 
+def test_fit_reproduces_a_linear_field_exactly(body, remeshed):
+    """Barycentric weights of the closest point on the aligned body reproduce a field linear in
+    position exactly: each target vertex gets the field at its closest point (the nearest
+    vertex of the closest triangle instead is up to a millimetre off here)."""
+    from cape_addon.core.fit import align_body
+
+    joints = {n: remeshed.joints[i] for i, n in enumerate(SMPL_JOINT_NAMES)}
+    args = (remeshed.vertices, remeshed.faces, joints, remeshed.weights, list(SMPL_JOINT_NAMES))
+    fit = fit_correspondence(body, body.topology_hash, *args, register=False)  # onto the aligned body itself
+    Va = align_body(body, joints, remeshed.vertices, remeshed.weights, list(SMPL_JOINT_NAMES))[0]
+    A = np.array([[0.02, -0.01, 0.03], [0.01, 0.04, -0.02], [-0.03, 0.02, 0.01]])
+    b = np.array([0.001, -0.002, 0.003])
+    tri, bary, _ = closest_points_on_mesh(remeshed.vertices, Va, body.faces)
+    closest = np.einsum("vk,vkd->vd", bary, Va[body.faces[tri]])
+    got = fit.interpolate(Va @ A.T + b, body.faces)
+    err = np.linalg.norm(got - (closest @ A.T + b), axis=1)[fit.valid]
+    assert err.max() < 1e-6, f"{err.max() * 1000:.4f} mm"  # metres
+    assert np.abs(got[fit.valid]).max() > 0.01  # a field, not zeros
+
+
 def test_fit_in_other_units_and_axes(body, remeshed):
     """A target in centimetres, Y up: the fit absorbs the similarity, displacements follow."""
     C = 100.0 * np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
@@ -100,3 +124,70 @@ def test_a_mesh_the_body_does_not_fit_is_refused(body):
     joints = {n: body.joints[i] for i, n in enumerate(SMPL_JOINT_NAMES)}
     with pytest.raises(FitError, match=r"fits only 0 of the mesh's 8 vertices \(8 farther than"):
         fit_correspondence(body, body.topology_hash, corners, faces, joints)
+
+
+#: anny phenotypes far from the default body (adults at the extremes of gender, weight, muscle,
+#: age and height)
+FAR_BODIES = {"heavy woman": {"gender": 1.0, "weight": 1.0, "muscle": 0.0},
+              "slim short man": {"gender": 0.0, "weight": 0.0, "height": 0.0},
+              "heavy old man": {"gender": 0.0, "weight": 1.0, "age": 1.0, "height": 1.0}}
+
+
+def test_bodies_of_other_shapes_are_dressed_whole(body, anny_cache):
+    """Fit v2: on phenotypes far from the default body (remeshed to another topology), the
+    share of clothed vertices per region (moved more than 2 mm at the rest pose) is at least
+    95 % of the default body's in every region an outfit covers, in every outfit, and no
+    clothing points into the body. Without the registration (the skeleton alignment alone) the
+    heavy woman's torso is half bare."""
+    pytest.importorskip("anny")
+    from capenet.body.anny_body import build_default_body
+    from capenet.body.standins import remesh
+    from cape_addon.core.bundle import load_bundle
+    from cape_addon.core.dressing import clamp_outside, rest_pose_features
+    from cape_addon.core.fit import REGIONS
+    from cape_addon.core.geometry import vertex_normals
+    from cape_addon.core.runtime import Decoder, outfit_one_hot
+
+    b = load_bundle(os.path.join(ROOT, "models", "cape-anny-default"))
+    dec = Decoder(b)
+    feats = rest_pose_features(len(b.condition_joints))
+    offsets = {o: clamp_outside(dec.decode(np.zeros((1, b.latent_size), np.float32), feats, outfit_one_hot(b, o)),
+                                b.body.normals) for o in b.outfits}
+
+    def shares(target, register=True):
+        joints = {n: target.joints[i] for i, n in enumerate(SMPL_JOINT_NAMES)}
+        fit = fit_correspondence(b.body, b.body.topology_hash, target.vertices, target.faces, joints, target.weights,
+                                 list(SMPL_JOINT_NAMES), register=register)
+        own = target.weights.argmax(1)
+        n = vertex_normals(target.vertices, target.faces)
+        out = {}
+        for o, off in offsets.items():
+            d = fit.transfer(off, b.body.faces)[0]
+            moved = np.linalg.norm(d, axis=1) > 2e-3
+            assert (np.einsum("vk,vk->v", d[moved], n[moved]) < -1e-3).mean() == 0.0, o  # nothing inward
+            out[o] = {r: moved[np.isin(own, [SMPL_JOINT_NAMES.index(j) for j in js])].mean() for r, js in REGIONS.items()}
+        return out, fit
+
+    ref, _ = shares(remesh(b.body, 12000))
+    short = []
+    for name, phenotype in FAR_BODIES.items():
+        target = remesh(build_default_body(phenotype), 12000)
+        got, fit = shares(target)
+        # the regions the outfit covers on the default body (a sleeve or leg that ends half-way
+        # covers another share of a region whose skin weights reach elsewhere on another body:
+        # the hem lands at the same place along the bone, measured apart in docs/user-guide.md)
+        short += [(name, o, r, round(got[o][r] / ref[o][r], 3)) for o in offsets for r in REGIONS
+                  if ref[o][r] >= 0.85 and got[o][r] < 0.95 * ref[o][r]]
+        assert set(fit.info["regions"]) == set(REGIONS) and fit.info["registered"]
+        if name == "heavy woman":
+            # displacements carried in the registered surface's own frame: the bundle body's
+            # outward normal arrives along the target's (torso, 5th percentile of the cosine:
+            # 0.88; with the bones' maps alone 0.86)
+            moved = fit.transfer(0.005 * b.body.normals[None], b.body.faces)[0]
+            n = vertex_normals(target.vertices, target.faces)
+            torso = fit.valid & np.isin(target.weights.argmax(1), [SMPL_JOINT_NAMES.index(j) for j in REGIONS["torso"]])
+            cos = (moved[torso] * n[torso]).sum(1) / np.linalg.norm(moved[torso], axis=1)
+            assert np.percentile(cos, 5) > 0.87 and cos.mean() > 0.95, (np.percentile(cos, 5), cos.mean())
+            before, _ = shares(target, register=False)
+            assert before["longlong"]["torso"] < 0.7 * ref["longlong"]["torso"], before["longlong"]["torso"]
+    assert not short, short

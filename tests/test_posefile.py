@@ -1,4 +1,5 @@
-"""Pose files at another frame rate (cape_addon.core.posefile.resample): rotations by slerp,
+"""Pose files: reading them (cape_addon.core.posefile.read_pose_file: every defect named with the file and
+the key) and playing them at another frame rate (resample): rotations by slerp,
 translation linearly, the same duration, the first and last frames exact."""
 import numpy as np
 import pytest
@@ -76,3 +77,37 @@ def test_same_rate_is_a_copy():
     out = resample(src, 30)
     np.testing.assert_array_equal(out.poses, src.poses)
     assert out.poses is not src.poses
+
+
+def _npz(path, **arrays):
+    np.savez(path, **arrays)
+    return str(path)
+
+
+def _huge_npz(path):
+    """An .npz whose 'poses' header declares 10^12 × 156 float64 values (1.1 PiB) with no data."""
+    import io
+    import zipfile
+
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": "<f8", "fortran_order": False, "shape": (10**12, 156)})
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("poses.npy", buf.getvalue())
+    return str(path)
+
+
+@pytest.mark.parametrize("make,fragment", [
+    (lambda p: _npz(p, poses=np.array(["1 2 3 4"])), "'poses' must hold numbers ((frames, ≥72) axis-angle values), got <U7"),
+    (lambda p: _npz(p, poses=np.zeros((4, 72)), trans=np.array(["a", "b", "c"])), "'trans' must hold numbers ((4, 3) metres)"),
+    (lambda p: _npz(p, poses=np.zeros((4, 72)), mocap_framerate=np.array("fast")), "'mocap_framerate' must be a frame rate"),
+    (_huge_npz, "'poses' declares (1000000000000, 156) float64 values (1,162,291 GiB), beyond the 1 GiB"),
+    (lambda p: _npz(p, poses=np.where(np.arange(156) == 100, np.nan, 0.0)[None].repeat(3, 0)),
+     "'poses' contains NaN or infinity (first at frame 0, value 100)"),  # a SMPL-H hand column, unused but refused
+])
+def test_a_bad_pose_file_names_the_file_the_key_and_what_was_expected(tmp_path, make, fragment):
+    from cape_addon.core.posefile import PoseFileError, read_pose_file
+
+    path = make(tmp_path / "walk.npz")
+    with pytest.raises(PoseFileError) as err:
+        read_pose_file(path)
+    assert str(err.value).startswith("walk.npz: ") and fragment in str(err.value), str(err.value)

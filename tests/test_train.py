@@ -128,6 +128,20 @@ def test_train_resume_plot_export(tiny_data, tmp_path, monkeypatch):
     for key in ("ae_mean_mm", "ae_sd_mm", "ae_median_mm", "posedep_mean_mm", "posedep_anchored_mean_mm"):
         assert np.isfinite(rep["cape"][key]), key
     assert rep["pca"]["ae_mean_mm"] > 0 and rep["rigid"]["posedep_mean_mm"] > 0 and rep["test_frames"] == 48
+    # it measures the test phase (the tiny set's val phase has as many frames, and alike): the
+    # rigid baseline (each sequence's middle frame reused for all) recomputed here on the test
+    # frames, and on the val frames, which must differ
+    from capenet.data.layout import read_dataset
+
+    def rigid_mm(phase):
+        d = read_dataset(str(data), phase)
+        disp, seq = np.asarray(d.disp), np.asarray(d.seq)
+        e = [np.linalg.norm(disp[seq == k] - disp[seq == k][(seq == k).sum() // 2], axis=-1).mean(1) for k in np.unique(seq)]
+        return float(np.concatenate(e).mean() * 1000)
+
+    test_mm, val_mm = rigid_mm("test"), rigid_mm("val")
+    assert abs(rep["rigid"]["posedep_mean_mm"] - test_mm) < 1e-4 * test_mm, (rep["rigid"], test_mm)
+    assert abs(val_mm - test_mm) > 1e-2 * test_mm, (val_mm, test_mm)
     assert 0 <= rep["samples"]["inside_fraction"] <= 1
     assert {"cape_below_pca", "cape_below_rigid", "cape_anchored_below_rigid", "cape_15pct_below_pca_on_clothing",
             "label_adherence_97pct", "inside_raw_at_most_1pct"} <= set(rep["checks"])
@@ -590,6 +604,28 @@ def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
     assert len(by["dynamics_zero"]) == len(by["cape"]) == len(by["offset_frames"])
     assert set(rep["folds"]) >= {"simulator", "reconstruction", "samples"} and rep["folds"]["simulator"] > 0
     assert rep["style"]["data_sd_mm"] > 0 and rep["style"]["samples_sd_mm"] >= 0
+    # stage two (capenet.dynfit): the head alone, from zero, fitted to the frozen pose-only
+    # network's residuals finds the lag again; the rest of the network is bit for bit unchanged
+    from capenet.dynfit import main as dynfit_main
+
+    out = tmp_path / "run" / "dynfit.pt"
+    assert dynfit_main(["--checkpoint", str(tmp_path / "run" / "best.pt"), "--data", str(data), "--out", str(out),
+                        "--epochs", "60", "--patience", "10", "--lr", "3e-3", "--threads", "1"]) == 0
+    rep2 = json.loads(out.with_suffix(".json").read_text())
+    assert rep2["best"]["val_mm"] < 0.6 * rep2["val_pose_only_mm"], rep2["best"]
+    a, b2 = torch.load(tmp_path / "run" / "best.pt", weights_only=False)["model"], torch.load(out, weights_only=False)["model"]
+    changed = {k for k in a if not torch.equal(a[k], b2[k])}
+    assert changed and all(k.startswith("decoder.dynamic.") for k in changed), changed
+    fitted, _ = load_checkpoint(str(out), hier)  # the written head, on the decoder's own inputs
+    mid = np.concatenate([np.full((val.seq == k).sum(), np.flatnonzero(val.seq == k)[(val.seq == k).sum() // 2])
+                          for k in np.unique(val.seq)])  # each sequence's middle frame's code, as dynfit validates
+    with torch.no_grad():
+        z = fitted.encoder(x)[0][mid]
+        e = {}
+        for a_ in (0.0, 1.0):
+            pose[:, -1] = a_
+            e[a_] = float((fitted.decoder(z, pose, outfit) - x).norm(dim=-1).mean()) * 1000
+    assert e[1.0] < 0.6 * e[0.0], e
 
 
 def test_tensorboard_events_hold_the_losses_validation_lr_and_pictures(tiny_data, tmp_path):

@@ -10,7 +10,7 @@ import numpy as np
 
 from ..core.atomic import replaced
 from ..core.dressing import DressError, frame_range
-from . import scene
+from . import ahead, scene
 from .dresser import (_BAKING, decode_frames, make_dresser, motion_for, outfit_vector, set_z, settings_signature,
                       wants_motion, z_vector)
 from .preview import set_live
@@ -37,8 +37,10 @@ class BakeJob:
         self.scene = context.scene
         self.obj = obj
         self.frames = frame_range(start, end)
+        scene.check_names_free(obj, [f"{scene.BAKE_PREFIX}{f}" for f in self.frames])
         self.dresser, self.arm = make_dresser(obj)
         outfit_vector(obj, self.dresser.bundle)  # fail now, not after posing every frame
+        ahead.drop()  # the bake has the cores now
         self.names = self.dresser.pose_bones
         self.frame0 = (self.scene.frame_current, self.scene.frame_subframe)
         self.pre: list[int] = []  # frames before the range posed for the window (not baked)
@@ -171,13 +173,70 @@ def alembic_target(filepath: str) -> str:
     return os.path.abspath(bpy.path.abspath(filepath))
 
 
+#: characters Blender's Alembic exporter cannot have in the .blend's path: it writes that path
+#: into the archive's description, a token map separated by ``;`` and ``=``, and aborts the
+#: whole process on them (Alembic::Util::Exception, "contains separator characters")
+ALEMBIC_UNSAFE = frozenset(";=")
+
+
 def export_alembic(context, obj, filepath: str) -> tuple[int, int]:
-    """Write the dressed object over its baked range to an Alembic file."""
+    """Write the dressed object over its baked range to an Alembic file. From a .blend whose
+    path holds ``;`` or ``=`` (:data:`ALEMBIC_UNSAFE`), the export runs in a child Blender on a
+    copy of the file saved under a safe name (:func:`_export_in_child`), never in this process."""
     def write(tmp, s):
-        bpy.ops.wm.alembic_export(filepath=tmp, start=s.baked_start, end=s.baked_end, selected=True, flatten=False,
-                                  uvs=True, normals=True, face_sets=True, apply_subdiv=False, export_hair=False,
-                                  export_particles=False, as_background_job=False, evaluation_mode="RENDER")
+        kw = dict(filepath=tmp, start=s.baked_start, end=s.baked_end, selected=True, flatten=False, uvs=True,
+                  normals=True, face_sets=True, apply_subdiv=False, export_hair=False, export_particles=False,
+                  as_background_job=False, evaluation_mode="RENDER")
+        if ALEMBIC_UNSAFE & set(bpy.data.filepath):
+            _export_in_child(obj, "alembic_export", kw)
+        else:
+            bpy.ops.wm.alembic_export(**kw)
     return _export_baked(context, obj, filepath, "Alembic", write)
+
+
+_CHILD_EXPORT = """
+import json, sys
+import bpy
+a = json.loads(sys.argv[-1])
+bpy.ops.wm.open_mainfile(filepath=a["blend"], load_ui=False, use_scripts=a["scripts"])
+for o in bpy.context.view_layer.objects:
+    o.select_set(o.name == a["object"])
+bpy.context.view_layer.objects.active = bpy.data.objects[a["object"]]
+sys.exit(0 if getattr(bpy.ops.wm, a["op"])(**a["kwargs"]) == {"FINISHED"} else 3)
+"""
+
+
+def _export_in_child(obj, op: str, kwargs: dict) -> None:
+    """Run ``bpy.ops.wm.<op>(**kwargs)`` with ``obj`` alone selected in another Blender process
+    (this one's binary, or this Python in module mode), on a copy of the open file saved to a
+    temporary folder: what this process holds, unsaved changes included, without changing the
+    user's file, its path or its unsaved state. Raises RuntimeError with the child's last lines
+    when it fails."""
+    import json
+    import shutil
+    import subprocess
+    import sys
+    import tempfile
+
+    folder = tempfile.mkdtemp(prefix="cape-export-")
+    try:
+        copy = os.path.join(folder, "scene.blend")
+        if ALEMBIC_UNSAFE & set(copy):
+            raise RuntimeError(f"the temporary folder {folder} has ';' or '=' in its path too: set TMPDIR to another folder")
+        bpy.ops.wm.save_as_mainfile(filepath=copy, copy=True, compress=False, relative_remap=False)
+        arg = json.dumps({"blend": copy, "object": obj.name, "op": op, "kwargs": kwargs,
+                          "scripts": bool(bpy.context.preferences.filepaths.use_scripts_auto_execute)})
+        binary = bpy.app.binary_path
+        if binary and not os.path.basename(binary).lower().startswith("python"):
+            cmd = [binary, "-b", "--factory-startup", "--python-expr", _CHILD_EXPORT, "--", arg]
+        else:  # Blender as a Python module (bpy from PyPI)
+            cmd = [sys.executable, "-c", _CHILD_EXPORT, arg]
+        run = subprocess.run(cmd, capture_output=True, text=True)
+        if run.returncode != 0 or not os.path.isfile(kwargs["filepath"]):
+            tail = " | ".join((run.stdout + run.stderr).strip().splitlines()[-3:])
+            raise RuntimeError(f"the export in a separate Blender (the .blend's path has ';' or '=') failed: {tail}")
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 #: the file names a USD export may have (the exporter picks the format by it)

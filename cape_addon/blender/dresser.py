@@ -12,14 +12,11 @@ import bpy
 import numpy as np
 
 from ..core.bonemap import auto_bone_map, required_joints
-from ..core.bundle import BundleError, RuntimeMissing
 from ..core.dressing import Dresser, DressError, check_bone_map
+from ..core.materials import BOTTOM, TOP
 from ..core.runtime import outfit_one_hot, sample_z
 from . import scene, state
-
-#: errors that operators turn into a status-bar report
-
-USER_ERRORS = (DressError, BundleError, RuntimeMissing, ValueError)
+from .report import USER_ERRORS  # noqa: F401 (the add-on's own exception types: what operators report as the user's)
 
 _MUTED: set[int] = set()  # objects whose z is being rewritten (one decode per change)
 #: the bakes driving frame changes now (the live handler stands aside meanwhile); weak, so a job
@@ -111,6 +108,7 @@ def make_dresser(obj, allow_fit: bool = False) -> tuple[Dresser, object]:
     from . import fitting
 
     arm = scene.armature_of(obj)
+    scene.check_own_mesh(obj)
     bundle = state.bundle_for(obj)
     joints = required_joints(bundle.condition_joints)
     mapping, detected = resolve_bone_map(obj, arm, joints)
@@ -147,6 +145,7 @@ def make_dresser(obj, allow_fit: bool = False) -> tuple[Dresser, object]:
 #: it on every frame change; reading the vertex-group weights alone takes tens of ms)
 _DRESSERS: dict[int, tuple] = {}
 _TOKENS = itertools.count(1)
+GARMENT_GROUPS = (TOP, BOTTOM)
 
 
 def _dresser_signature(obj, arm, bundle) -> tuple:
@@ -160,7 +159,8 @@ def _dresser_signature(obj, arm, bundle) -> tuple:
     return (id(bundle), arm.as_pointer(), me.as_pointer(), len(me.vertices), len(me.polygons), len(me.loops),
             hash(rest.tobytes()), hash(bones.tobytes()), scene.arm_to_mesh(obj, arm).tobytes(),
             tuple(b.name for b in arm.data.bones), tuple(b.use_deform for b in arm.data.bones),
-            tuple(g.name for g in obj.vertex_groups), tuple(sorted(bone_map_dict(obj.cape).items())), obj.cape.fit_info,
+            tuple(g.name for g in obj.vertex_groups if g.name not in GARMENT_GROUPS),  # not the garments' own (Dress adds them)
+            tuple(sorted(bone_map_dict(obj.cape).items())), obj.cape.fit_info,
             state.threads(),
             (mod.use_vertex_groups, mod.use_bone_envelopes, mod.use_deform_preserve_volume, mod.use_multi_modifier,
              mod.vertex_group) if mod else None)
@@ -169,6 +169,7 @@ def _dresser_signature(obj, arm, bundle) -> tuple:
 def cached_dresser(obj) -> tuple[Dresser, object]:
     """:func:`make_dresser`, reusing the last one built for ``obj`` while its signature holds."""
     arm = scene.armature_of(obj)
+    scene.check_own_mesh(obj)
     bundle = state.bundle_for(obj)
     hit = _DRESSERS.get(obj.as_pointer())
     if hit is not None and hit[0] == _dresser_signature(obj, arm, bundle):
@@ -206,21 +207,33 @@ def wants_motion(obj, dresser) -> bool:
     return dresser.motion is not None and obj.cape.dynamics > 0
 
 
-def motion_for(obj, dresser, arm, frames) -> tuple[np.ndarray | None, str]:
+def action_source(dresser, arm):
+    """(:class:`.poses.ActionPoses` of the Dresser's bones, its fingerprint), or (None, why) where
+    the armature's pose is not its action (constraints, drivers, NLA)."""
+    from .poses import ActionPoses
+
+    src = ActionPoses(arm, dresser.pose_bones)
+    if src.reason is not None:
+        return None, src.reason
+    return src, src.fingerprint()
+
+
+def motion_for(obj, dresser, arm, frames, source=None) -> tuple[np.ndarray | None, str]:
     """The motion input (len(frames), size) of the given (increasing) frames, from the
     armature's action (:class:`.poses.ActionPoses`, no frame change), and "" ; or (None, why)
     where the window cannot be read that way (constraints, drivers, NLA), or (None, "") where
-    no window is wanted (:func:`wants_motion`)."""
-    from .poses import ActionPoses, scene_fps
+    no window is wanted (:func:`wants_motion`). ``source``: :func:`action_source`'s result,
+    where the caller has it."""
+    from .poses import scene_fps
 
     if not wants_motion(obj, dresser):
         return None, ""
-    src = ActionPoses(arm, dresser.pose_bones[:len(dresser.joints)])
-    if src.reason is not None:
-        return None, f"the armature has {src.reason}"
+    src, fp = source if source is not None else action_source(dresser, arm)
+    if src is None:
+        return None, f"the armature has {fp}"
     fps = scene_fps(bpy.context.scene)
     frames = np.asarray(frames, np.float64)
-    memo = (src.fingerprint(), dresser.cache_token, fps, frames.tobytes())
+    memo = (fp, dresser.cache_token, fps, frames.tobytes())
     hit = _MOTIONS.get(memo)
     if hit is not None:  # the same action, Dresser and frames: the same window (the live preview replaying)
         return hit, ""

@@ -1,31 +1,35 @@
 """The persistent handlers: the live preview's frame change; forgetting cached dressers when
 another file is loaded (their object pointers would be stale); and saving files that play
 their bake without the extension (the live preview key is stored muted, see
-:func:`dress.store_for_save`)."""
+:func:`preview.store_for_save`)."""
 import bpy
 
-from . import dress
+from . import ahead, dresser, preview, scene
 
 
 @bpy.app.handlers.persistent
 def cape_frame_change_post(scn, depsgraph=None):
-    dress.frame_changed(scn, depsgraph)
+    preview.frame_changed(scn, depsgraph)
 
 
 @bpy.app.handlers.persistent
 def cape_load_post(*_args):
-    dress.forget_dressers()
-    dress.restore_after_save(bpy.data.objects)  # a live preview stored muted shows again
+    ahead.stop()  # the frames queued belong to the objects of the file before
+    dresser.forget_dressers()
+    for obj in bpy.data.objects:
+        if obj.type == "MESH":
+            scene.adopt_unmarked(obj)  # a file dressed before the keys were marked
+    preview.restore_after_save(bpy.data.objects)  # a live preview stored muted shows again
 
 
 @bpy.app.handlers.persistent
 def cape_save_pre(*_args):
-    _SAVING[:] = dress.store_for_save(bpy.data.objects)
+    _SAVING[:] = preview.store_for_save(bpy.data.objects)
 
 
 @bpy.app.handlers.persistent
 def cape_save_post(*_args):
-    dress.restore_after_save([o for o in bpy.data.objects if o.as_pointer() in _SAVING])
+    preview.restore_after_save([o for o in bpy.data.objects if o.as_pointer() in _SAVING])
     _SAVING.clear()
 
 
@@ -38,6 +42,10 @@ def register():
     for lst, fn in _HANDLERS:
         if fn not in lst:
             lst.append(fn)
+    # enabled while a file is open (not at start-up, where Blender restricts bpy.data and
+    # load_post follows): that file gets what opening it would have done
+    if isinstance(bpy.data, bpy.types.BlendData):
+        cape_load_post()
 
 
 def unregister():
@@ -45,4 +53,5 @@ def unregister():
         for h in list(lst):
             if getattr(h, "__name__", "") == fn.__name__:
                 lst.remove(h)
-    dress.forget_dressers()
+    ahead.stop()  # the worker thread goes with the extension
+    dresser.forget_dressers()

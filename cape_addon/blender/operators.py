@@ -6,7 +6,7 @@ import random
 import bpy
 from bpy.props import BoolProperty, IntProperty, StringProperty
 
-from . import dress, scene, state
+from . import bake, body, dresser, encode, preview, report, scene, state
 
 
 #: "not given" for integer operator properties (frames may be negative, so -1 will not do)
@@ -19,7 +19,12 @@ def _mesh(context):
 
 
 def _report_error(op, exc) -> set:
-    op.report({"ERROR"}, str(exc))
+    """One error report: the message of a user error, or, for anything else (a bug), a line
+    naming the report file that holds its traceback (:mod:`.report`)."""
+    if isinstance(exc, dresser.USER_ERRORS):
+        op.report({"ERROR"}, str(exc))
+    else:
+        op.report({"ERROR"}, report.internal_error(exc, type(op).bl_idname))
     return {"CANCELLED"}
 
 
@@ -41,7 +46,7 @@ class _Runs:
     def execute(self, context):
         try:
             said = self.run(context, *self._targets(context))
-        except dress.USER_ERRORS as exc:
+        except Exception as exc:  # noqa: BLE001 (user errors say why; anything else is reported as a bug)
             return _report_error(self, exc)
         if said:
             level, text = ("INFO", said) if isinstance(said, str) else said
@@ -57,13 +62,17 @@ class _OnMesh(_Runs):
     ``run(context, obj)`` gets that object."""
 
     any_mode = False
+    edits_mesh = True  # changes the mesh data (shape keys, fit, materials): refused on a shared mesh
 
     @classmethod
     def poll(cls, context):
         return _mesh(context) is not None and (cls.any_mode or context.mode == "OBJECT")
 
     def _targets(self, context) -> tuple:
-        return (_mesh(context),)
+        obj = _mesh(context)
+        if self.edits_mesh:
+            scene.check_own_mesh(obj)
+        return (obj,)
 
 
 class CAPE_OT_add_body(_Runs, bpy.types.Operator):
@@ -80,7 +89,7 @@ class CAPE_OT_add_body(_Runs, bpy.types.Operator):
     def run(self, context):
         path = bpy.path.abspath(self.bundle_path) if self.bundle_path else state.bundle_dir_for(None)
         bundle = state.get_bundle(path, networks=False)
-        obj, arm = dress.add_body(context, bundle)
+        obj, arm = body.add_body(context, bundle)
         if self.bundle_path:
             obj.cape.bundle_path = path
         return f"Added {obj.name} rigged to {arm.name} ({bundle.name})"
@@ -90,9 +99,10 @@ class CAPE_OT_detect_bones(_OnMesh, bpy.types.Operator):
     """Fill the bone map from the armature's bone names (SMPL-style names)"""
     bl_label = "Detect Bones"
     any_mode = True
+    edits_mesh = False  # the bone map is the object's setting
 
     def run(self, context, obj):
-        missing = dress.detect_bone_map(obj, overwrite=True)
+        missing = dresser.detect_bone_map(obj, overwrite=True)
         if missing:
             return "WARNING", f"No bone found for {', '.join(missing)}: pick them in the bone map"
         return "All joints mapped"
@@ -112,7 +122,7 @@ class CAPE_OT_dress(_OnMesh, bpy.types.Operator):
         try:
             bundle = state.bundle_for(obj)
             needs_fit = not fitting.same_topology(obj, bundle) and fitting.stored_fit(obj, bundle) is None
-        except dress.USER_ERRORS as exc:
+        except dresser.USER_ERRORS as exc:
             return _report_error(self, exc)
         if needs_fit:  # offer the fit
             self.fit = True
@@ -123,7 +133,7 @@ class CAPE_OT_dress(_OnMesh, bpy.types.Operator):
         return self.execute(context)
 
     def run(self, context, obj):
-        d = dress.dress(obj, allow_fit=self.fit)
+        d = preview.dress(obj, allow_fit=self.fit)
         note = "" if d.bundle.trained else " (placeholder bundle: untrained network)"
         if d.fit is not None:
             note += f"; through the fit ({d.fit.info['invalid']} of {d.fit.info['vertices']} vertices left bare)"
@@ -139,14 +149,14 @@ class CAPE_OT_fit(_OnMesh, bpy.types.Operator):
 
         bundle = state.bundle_for(obj)
         if fitting.same_topology(obj, bundle):
-            raise dress.DressError(f"{obj.name} already has the bundle body's topology: no fit needed")
+            raise dresser.DressError(f"{obj.name} already has the bundle body's topology: no fit needed")
         arm = scene.armature_of(obj)
-        mapping, detected = dress.resolve_bone_map(obj, arm, dress.required_joints(bundle.condition_joints))
-        dress.check_bone_map(mapping, {b.name for b in arm.data.bones}, bundle.condition_joints)
+        mapping, detected = dresser.resolve_bone_map(obj, arm, dresser.required_joints(bundle.condition_joints))
+        dresser.check_bone_map(mapping, {b.name for b in arm.data.bones}, bundle.condition_joints)
         fit = fitting.fit_mesh(obj, bundle, mapping)
         if detected:
-            dress.set_bone_map(obj.cape, mapping, dress.required_joints(bundle.condition_joints))
-        dress.refresh_preview(obj)
+            dresser.set_bone_map(obj.cape, mapping, dresser.required_joints(bundle.condition_joints))
+        preview.refresh_preview(obj)
         i = fit.info
         return (f"Fitted {obj.name}: {i['vertices'] - i['invalid']} of {i['vertices']} vertices dressed; "
                 f"{i['invalid']} left bare ({i['no_clothing_region']} hands/head/feet, {i['too_far']} too far, "
@@ -161,6 +171,8 @@ class CAPE_OT_import_pose(_Runs, bpy.types.Operator):
     filter_glob: StringProperty(default="*.npz", options={"HIDDEN"})
     frame_start: IntProperty(name="Start Frame", default=UNSET, description="First frame (default: the scene's start)")
     translation: BoolProperty(name="Translation", default=True, description="Key the root translation (relative to the first frame)")
+    scene_range: BoolProperty(name="Set Frame Range", default=False,
+                              description="Set the scene's frame range to the keyed motion (as Blender's BVH importer can)")
 
     @classmethod
     def poll(cls, context):
@@ -183,18 +195,22 @@ class CAPE_OT_import_pose(_Runs, bpy.types.Operator):
         fps = scn.render.fps / (scn.render.fps_base or 1.0)
         seq = resample(seq, fps)
         # every SMPL joint the rig has (more than the conditioning ones: the whole body moves)
-        mapping = dress.auto_bone_map([b.name for b in arm.data.bones], list(SMPL_JOINT_NAMES))
+        mapping = dresser.auto_bone_map([b.name for b in arm.data.bones], list(SMPL_JOINT_NAMES))
         if obj.type == "MESH":
-            mapping.update(dress.resolve_bone_map(obj, arm, list(SMPL_JOINT_NAMES))[0])
+            mapping.update(dresser.resolve_bone_map(obj, arm, list(SMPL_JOINT_NAMES))[0])
         missing = [j for j in ("Pelvis", "L_Hip", "R_Hip", "Spine1", "L_Shoulder", "R_Shoulder") if j not in mapping]
         if missing:
-            raise dress.DressError(f"{arm.name}: no bones found for {', '.join(missing)} (SMPL, SMPL-X or MakeHuman names)")
+            raise dresser.DressError(f"{arm.name}: no bones found for {', '.join(missing)} (SMPL, SMPL-X or MakeHuman names)")
         bundle = state.bundle_for(obj if obj.type == "MESH" else None, networks=False)
         start = self.frame_start if self.frame_start != UNSET else context.scene.frame_start
         last = animate.apply_motion(arm, bundle, seq.poses, seq.trans if self.translation else None, mapping,
                                     frame_start=start, relative_translation=True)
+        ranged = ""
+        if self.scene_range and (scn.frame_start, scn.frame_end) != (start, last):
+            ranged = f"; the scene's frame range {scn.frame_start}–{scn.frame_end} is now {start}–{last}"
+            scn.frame_start, scn.frame_end = start, last
         return (f"Keyed {len(seq.poses)} frames ({start}–{last}) on {arm.name} from {self.filepath} "
-                f"({len(mapping)} SMPL joints mapped, resampled to {fps:g} fps)")
+                f"({len(mapping)} SMPL joints mapped, resampled to {fps:g} fps){ranged}")
 
 
 class CAPE_OT_resample(_OnMesh, bpy.types.Operator):
@@ -205,6 +221,7 @@ class CAPE_OT_resample(_OnMesh, bpy.types.Operator):
     seed: IntProperty(name="Seed", default=-1, min=-1, description="Seed to use (-1: a new random one)")
 
     def run(self, context, obj):
+        state.bundle_for(obj, networks=False)  # a broken bundle: its message, and the seed stays
         seed = self.seed if self.seed >= 0 else random.SystemRandom().randrange(0, 2**31 - 1)
         obj.cape.seed = seed  # its update draws z and refreshes the preview once
         return ("WARNING", obj.cape.status) if obj.cape.status else None
@@ -227,7 +244,7 @@ class CAPE_OT_bake(_OnMesh, bpy.types.Operator):
         return a, b
 
     def _start(self, context, obj):
-        self._job = dress.BakeJob(context, obj, *self._range(obj))
+        self._job = bake.BakeJob(context, obj, *self._range(obj))
 
     def run(self, context, obj):
         self._start(context, obj)
@@ -257,7 +274,7 @@ class CAPE_OT_bake(_OnMesh, bpy.types.Operator):
     def invoke(self, context, event):
         try:
             self._start(context, _mesh(context))
-        except dress.USER_ERRORS as exc:
+        except Exception as exc:  # noqa: BLE001
             return _report_error(self, exc)
         wm = context.window_manager
         wm.progress_begin(0, 100)
@@ -276,7 +293,7 @@ class CAPE_OT_bake(_OnMesh, bpy.types.Operator):
             return {"PASS_THROUGH"}
         try:
             done = self._job.step(0.1)
-        except dress.USER_ERRORS as exc:
+        except Exception as exc:  # noqa: BLE001 (the job has let go of everything: nothing changed)
             self._end(context)
             return _report_error(self, exc)
         wm.progress_update(int(self._job.progress * 100))
@@ -307,7 +324,7 @@ class CAPE_OT_encode(_OnMesh, bpy.types.Operator):
 
     def run(self, context, obj):
         src = bpy.data.objects.get(self.source) if self.source else obj.cape.encode_source
-        z, strength = dress.encode_from(obj, src)
+        z, strength = encode.encode_from(obj, src)
         return f"Encoded {src.name}: strength {strength:.2f}"
 
 
@@ -317,33 +334,34 @@ class CAPE_OT_clear(_OnMesh, bpy.types.Operator):
 
     def run(self, context, obj):
         n = len(scene.our_keys(obj))
-        dress.clear(obj)
+        encode.clear(obj)
         return f"Removed {n} CAPE shape keys from {obj.name}"
 
 
 class _Export(_OnMesh):
     """Mixin: export the baked object to ``filepath`` (default: the panel's ``path_setting``)
-    through ``dress.<exporter>``."""
+    through ``bake.<exporter>``."""
 
     bl_options = {"REGISTER"}
+    edits_mesh = False
     path_setting = exporter = ""
 
     filepath: StringProperty(name="File", subtype="FILE_PATH", default="", description="Default: the panel's path")
 
     def run(self, context, obj):
         path = self.filepath or getattr(obj.cape, self.path_setting)
-        a, b = getattr(dress, self.exporter)(context, obj, path)
-        return f"Wrote {dress.alembic_target(path)} (frames {a}–{b})"
+        a, b = getattr(bake, self.exporter)(context, obj, path)
+        return f"Wrote {bake.alembic_target(path)} (frames {a}–{b})"
 
 
 class CAPE_OT_export_alembic(_Export, bpy.types.Operator):
-    """Export the dressed object over its baked range to Alembic"""
+    """Export the dressed object over its baked range to Alembic (writes a file: not undoable; the previous file is replaced only when the new one is complete)"""
     bl_label = "Export Alembic"
     path_setting, exporter = "alembic_path", "export_alembic"
 
 
 class CAPE_OT_export_usd(_Export, bpy.types.Operator):
-    """Export the dressed object over its baked range to USD (one time sample per frame)"""
+    """Export the dressed object over its baked range to USD, one time sample per frame (writes a file: not undoable; the previous file is replaced only when the new one is complete)"""
     bl_label = "Export USD"
     path_setting, exporter = "usd_path", "export_usd"
 

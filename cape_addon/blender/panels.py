@@ -1,7 +1,7 @@
 """The N-panel (3D viewport sidebar, tab "CAPE"). Layout only."""
 import bpy
 
-from . import dress, scene, state
+from . import dresser, scene, state
 
 
 class _Base:
@@ -53,7 +53,7 @@ class CAPE_PT_main(_Base, bpy.types.Panel):
         try:
             arm = scene.armature_of(obj)
             box.label(text=f"Armature: {arm.name}", icon="ARMATURE_DATA")
-        except dress.USER_ERRORS as exc:
+        except dresser.USER_ERRORS as exc:
             box.label(text=str(exc), icon="ERROR")
         if obj.cape.status:
             box.label(text=obj.cape.status, icon="ERROR")
@@ -86,8 +86,11 @@ class CAPE_PT_model(_Sub, bpy.types.Panel):
                 else:
                     i = fit.info
                     row.label(text=f"Fitted: {i['vertices'] - i['invalid']}/{i['vertices']} vertices dressed", icon="CHECKMARK")
+                    bare = [f"{r} {v['bare']}" for r, v in i.get("regions", {}).items() if v["bare"]]
+                    if bare:  # the garment regions with vertices left bare (the fit's report)
+                        _wrapped(col.column(align=True), "Bare: " + ", ".join(bare), icon="INFO")
                 col.operator("cape.fit", icon="MOD_SHRINKWRAP", text="Fit to Mesh" if fit is None else "Refit to Mesh")
-        except dress.USER_ERRORS as exc:
+        except dresser.USER_ERRORS as exc:
             col.label(text=str(exc), icon="ERROR")
         col.prop(obj.cape, "bundle_path")
 
@@ -105,7 +108,7 @@ class CAPE_PT_bone_map(_Base, bpy.types.Panel):
         row.operator("cape.import_pose", icon="ARMATURE_DATA", text="Import Pose File")
         try:
             arm = scene.armature_of(obj)
-        except dress.USER_ERRORS:
+        except dresser.USER_ERRORS:
             arm = None
         col = layout.column(align=True)
         for it in obj.cape.bone_map:
@@ -175,9 +178,9 @@ class CAPE_PT_bake(_Sub, bpy.types.Panel):
         if s.baked:
             col.label(text=f"Baked frames {s.baked_start}–{s.baked_end}", icon="CHECKMARK")
             try:
-                if dress.settings_signature(obj, state.bundle_for(obj, networks=False)) != s.baked_settings:
+                if dresser.settings_signature(obj, state.bundle_for(obj, networks=False)) != s.baked_settings:
                     col.label(text="Settings changed since the bake: re-bake", icon="ERROR")
-            except dress.USER_ERRORS:
+            except dresser.USER_ERRORS:
                 pass
         col.separator()
         col.prop(s, "alembic_path")

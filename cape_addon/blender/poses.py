@@ -38,6 +38,8 @@ def why_not_from_action(arm) -> str | None:
     """Why the armature's pose at other frames cannot be read from its action's F-curves, or
     None where it can (also for an armature without animation: its pose is then the same on
     every frame)."""
+    if arm.data.pose_position != "POSE":
+        return "its rest position shown (Pose Position: Rest Position)"
     adt = arm.animation_data
     for pb in arm.pose.bones:
         for c in pb.constraints:
@@ -83,19 +85,21 @@ class ActionPoses:
         options and current channel values (for channels without an F-curve), and each of its
         F-curves' keys (points, handles, interpolation), extrapolation and modifiers. Equal
         fingerprints give equal poses at every frame (so poses computed once can be reused)."""
-        from ..core.framecache import frame_key
+        import hashlib
 
-        parts: list = [self.reason]
+        h = hashlib.blake2b(digest_size=20)
+        parts: list = [self.reason]  # the scalars, hashed once at the end; the key arrays as they come
         bones = self.arm.pose.bones
         for name in self.chain:
             pb = bones[name]
             b = pb.bone
             parts += [name, pb.rotation_mode, b.use_inherit_rotation, b.inherit_scale, b.use_local_location,
-                      b.use_connect, *(tuple(getattr(pb, a)) for a in CHANNELS)]
+                      b.use_connect]
             for attr in CHANNELS:
-                for fc in self.curves[name, attr]:
-                    if fc is None:
-                        parts.append(None)
+                current = getattr(pb, attr)
+                for i, fc in enumerate(self.curves[name, attr]):
+                    if fc is None:  # the channel's own value is the pose (an animated one is the frame's)
+                        parts.append(float(current[i]))
                         continue
                     kp = fc.keyframe_points
                     n = len(kp)
@@ -106,11 +110,14 @@ class ActionPoses:
                     kinds = np.empty(2 * n, np.int32)
                     kp.foreach_get("interpolation", kinds[:n])
                     kp.foreach_get("easing", kinds[n:])
-                    parts += [buf, kinds, fc.extrapolation]
+                    h.update(buf.tobytes())
+                    h.update(kinds.tobytes())
+                    parts += [n, fc.extrapolation]
                     for m in fc.modifiers:
                         parts.append(tuple((p.identifier, getattr(m, p.identifier)) for p in m.bl_rna.properties
                                            if p.type in ("FLOAT", "INT", "BOOLEAN", "ENUM") and not getattr(p, "is_array", False)))
-        return frame_key(*parts)
+        h.update(repr(parts).encode())
+        return h.digest()
 
     def _value(self, pb, attr: str, frame: float):
         current = getattr(pb, attr)

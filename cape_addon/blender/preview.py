@@ -2,25 +2,31 @@
 changes and setting changes; its bookkeeping around saves; garments as materials per dressing."""
 from __future__ import annotations
 
+import logging
+
 from ..core.dressing import Dresser
 from ..core.framecache import frame_key
 from ..core.runtime import sample_z
-from . import scene, state
+from . import ahead, report, scene, state
 from .dresser import (
-    _BAKING, _MUTED, USER_ERRORS, cached_dresser, current_pose, decode_frames, make_dresser, motion_for, outfit_vector,
-    quietly, set_z, z_vector,
+    _BAKING, _MUTED, USER_ERRORS, action_source, cached_dresser, current_pose, decode_frames, make_dresser, motion_for,
+    outfit_vector, quietly, set_z, z_vector,
 )
+
+log = logging.getLogger(__name__)
+
 
 # ------------------------------------------------------------------ preview
 def has_preview(obj) -> bool:
-    keys = obj.data.shape_keys
-    return keys is not None and scene.PREVIEW_KEY in keys.key_blocks
+    """Whether ``obj`` has the live preview key the extension made (:func:`.scene.owns`)."""
+    return scene.owns(obj, scene.PREVIEW_KEY)
 
 
 def dress(obj, depsgraph=None, allow_fit: bool = False) -> Dresser:
     """Write the preview shape key for the current pose (creating Basis and key if needed).
     Validates first: on error nothing is changed (``allow_fit``: fit a mesh of another topology
     first if it has no fit yet)."""
+    scene.check_names_free(obj, [scene.PREVIEW_KEY])
     d, arm = make_dresser(obj, allow_fit=allow_fit)
     coords = _decode_current(obj, d, arm, depsgraph)
     if len(obj.cape.z) != d.bundle.latent_size:
@@ -37,28 +43,62 @@ def dress(obj, depsgraph=None, allow_fit: bool = False) -> Dresser:
 def _decode_current(obj, dresser, arm, depsgraph=None):
     """(1, V, 3) shape-key coordinates of the current frame: its pose from the depsgraph, its
     motion window from the action (:func:`.dresser.motion_for`); where the window cannot be had,
-    Dynamics 0, and ``obj.cape.motion_status`` says why."""
+    Dynamics 0, and ``obj.cape.motion_status`` says why. Through the frame cache; for a rig
+    driven by its action, the frames ahead are decoded meanwhile (:mod:`.ahead`)."""
     import bpy
 
     scn = bpy.context.scene
-    motion, why = motion_for(obj, dresser, arm, [scn.frame_current + scn.frame_subframe])
+    frame = scn.frame_current + scn.frame_subframe
+    source = action_source(dresser, arm)
+    motion, why = motion_for(obj, dresser, arm, [frame], source=source)
     if obj.cape.motion_status != why:
         obj.cape.motion_status = why
-    posed = current_pose(dresser, arm, depsgraph)
     cache = state.frame_cache()
     if cache.cap <= 0:
-        return decode_frames(obj, dresser, posed, motion=motion)
+        return decode_frames(obj, dresser, current_pose(dresser, arm, depsgraph), motion=motion)
     s = obj.cape
     # everything the frame depends on: the Dresser (bundle, fit, bone map, rest shape, skin),
-    # the settings, the pose of every bone read and the motion window
-    key = frame_key(obj.as_pointer(), dresser.cache_token, s.outfit, z_vector(s, dresser.bundle.latent_size),
-                    round(s.strength, 9), s.keep_outside, round(s.dynamics, 9), posed,
-                    motion if motion is not None else "no motion")
+    # the settings, and the pose: for an action-driven rig the action (its fingerprint) and the
+    # frame, else every bone read and the motion window
+    settings = (obj.as_pointer(), dresser.cache_token, s.outfit, z_vector(s, dresser.bundle.latent_size),
+                round(s.strength, 9), s.keep_outside, round(s.dynamics, 9))
+    src, fp = source
+    if src is None:
+        posed = current_pose(dresser, arm, depsgraph)
+        key = frame_key(*settings, posed, motion if motion is not None else "no motion")
+        coords = cache.get(key)
+        if coords is None:
+            coords = decode_frames(obj, dresser, posed, motion=motion)
+            cache.put(key, coords)
+        return coords
+    prefix = frame_key(*settings, fp)
+    key_of = lambda f: frame_key(prefix, float(f))  # noqa: E731
+    ahead.harvest(cache)
+    key = key_of(frame)
     coords = cache.get(key)
     if coords is None:
-        coords = decode_frames(obj, dresser, posed, motion=motion)
+        coords = ahead.take(key)  # the worker is on it: wait
+        if coords is None:
+            coords = decode_frames(obj, dresser, current_pose(dresser, arm, depsgraph), motion=motion)
         cache.put(key, coords)
+    if scn.frame_subframe == 0 and ahead.wanted(prefix, frame):
+        last = scn.frame_end if scn.frame_end >= frame else frame + ahead.AHEAD_FRAMES
+        coming = [float(f) for f in range(int(frame) + 1, int(min(frame + ahead.AHEAD_FRAMES, last)) + 1)]
+        ahead.schedule(prefix, key_of, [f for f in coming if key_of(f) not in cache], frame + ahead.AHEAD_FRAMES,
+                       lambda part: _ahead_inputs(obj, dresser, arm, source, part))
     return coords
+
+
+def _ahead_inputs(obj, dresser, arm, source, frames: list[float]):
+    """What the worker needs to decode ``frames`` (read now, on the main thread): the Dresser and
+    the keyword arguments of :meth:`Dresser.coordinates` (decode_frames' own). ``source``:
+    :func:`.dresser.action_source`'s (ActionPoses, fingerprint)."""
+    s = obj.cape
+    src = source[0]
+    motion, _ = motion_for(obj, dresser, arm, frames, source=source)
+    return dresser, {"z": z_vector(s, dresser.bundle.latent_size), "outfit_one_hot": outfit_vector(obj, dresser.bundle),
+                     "posed": src.at(frames), "strength": s.strength, "keep_outside": s.keep_outside, "motion": motion,
+                     "dynamics": s.dynamics if motion is not None else 0.0}
 
 
 def split_garments(obj, dresser) -> None:
@@ -79,24 +119,24 @@ def refresh_preview(obj, depsgraph=None) -> None:
         coords = _decode_current(obj, d, arm, depsgraph)
         scene.write_key(obj, scene.PREVIEW_KEY, coords)
         obj.cape.status = ""
-    except USER_ERRORS as exc:
-        if obj.cape.status != str(exc):
-            obj.cape.status = str(exc)
-            print(f"CAPE: {obj.name}: {exc}")
+    except Exception as exc:  # noqa: BLE001 (a frame handler must not raise: the status says why)
+        said = str(exc) if isinstance(exc, USER_ERRORS) else None
+        if said is None:  # a bug: one report (its traceback in a file) until the status clears
+            if not obj.cape.status.startswith("CAPE internal error"):
+                obj.cape.status = report.internal_error(exc, "the live preview")
+        elif obj.cape.status != said:
+            obj.cape.status = said
+            log.warning("%s: %s", obj.name, said)
 
 
 def mute_bake(obj, mute: bool) -> None:
-    keys = obj.data.shape_keys
-    if keys is None:
-        return
-    for kb in keys.key_blocks:
-        if kb.name.startswith(scene.BAKE_PREFIX):
-            kb.mute = mute
+    """Mute (or unmute) the extension's bake keys; a user's key is never touched."""
+    for name in scene.our_keys(obj, include_preview=False):
+        obj.data.shape_keys.key_blocks[name].mute = mute
 
 
 def _baked(obj) -> bool:
-    keys = obj.data.shape_keys
-    return keys is not None and any(kb.name.startswith(scene.BAKE_PREFIX) for kb in keys.key_blocks)
+    return bool(scene.our_keys(obj, include_preview=False))
 
 
 def store_for_save(objects) -> list[int]:
@@ -152,7 +192,7 @@ def on_live_changed(obj) -> None:
             dress(obj)
         except USER_ERRORS as exc:
             obj.cape.status = str(exc)
-            print(f"CAPE: {obj.name}: {exc}")
+            log.warning("%s: %s", obj.name, exc)
             set_live(obj, False)
     else:
         remove_preview(obj)

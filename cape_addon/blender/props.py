@@ -23,27 +23,27 @@ def _outfit_items(self, context):
 
 
 def _changed(self, context):
-    from . import dress
+    from . import preview
 
-    dress.on_setting_changed(self.id_data)
+    preview.on_setting_changed(self.id_data)
 
 
 def _seed_changed(self, context):
-    from . import dress
+    from . import preview
 
-    dress.on_seed_changed(self.id_data)
+    preview.on_seed_changed(self.id_data)
 
 
 def _z_changed(self, context):
-    from . import dress
+    from . import preview
 
-    dress.on_setting_changed(self.id_data)
+    preview.on_setting_changed(self.id_data)
 
 
 def _live_changed(self, context):
-    from . import dress
+    from . import preview
 
-    dress.on_live_changed(self.id_data)
+    preview.on_live_changed(self.id_data)
 
 
 def _is_mesh(self, obj):

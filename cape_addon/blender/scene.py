@@ -1,6 +1,8 @@
 """Reading and writing Blender data as numpy arrays (meshes, bones, shape keys, keyframes)."""
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from ..core.dressing import DressError
@@ -21,6 +23,28 @@ def armature_of(obj):
                 raise DressError(f"the Armature modifier '{mod.name}' of {obj.name} has no armature object")
             return mod.object
     raise DressError(f"{obj.name} has no Armature modifier: rig it to an armature first (or use Add Body)")
+
+
+def _listed(names: list[str], most: int = 3) -> str:
+    """``a, b, c and 4 more``: the first ``most`` names of a list for a message."""
+    more = f" and {len(names) - most} more" if len(names) > most else ""
+    return ", ".join(names[:most]) + more
+
+
+def check_own_mesh(obj) -> None:
+    """Raise DressError where ``obj``'s mesh data is shared with other objects (a linked
+    duplicate, Alt+D): the shape keys, the fit and the materials live on the mesh, so dressing
+    one object would silently change the others."""
+    import bpy
+
+    me = obj.data
+    if me.users - int(me.use_fake_user) <= 1:
+        return
+    others = sorted(o.name for o in bpy.data.objects if o.data == me and o != obj)
+    if others:
+        raise DressError(f"{obj.name}'s mesh '{me.name}' is shared with {_listed(others)} (a linked "
+                         "duplicate): CAPE would change them too. Make it single-user first (Object ▸ Relations ▸ "
+                         "Make Single User ▸ Object & Data)")
 
 
 def triangles(mesh) -> np.ndarray | None:
@@ -145,25 +169,99 @@ def ensure_basis(obj, settings):
     return obj.data.shape_keys.reference_key
 
 
+#: ID property on the mesh's shape-key datablock: name → signature of every key the extension
+#: made (:func:`owns`). Shape keys themselves hold no custom properties, and a name alone is not
+#: a mark: a user's own key may be called CAPE_preview.
+OWNED = "cape_owned"
+_SAMPLES = 8  # vertices whose coordinates sign a key
+
+
+@functools.lru_cache(maxsize=64)
+def _rows(n: int) -> np.ndarray:
+    return np.unique(np.linspace(0, n - 1, _SAMPLES).astype(np.int64))
+
+
+def _signature(co: np.ndarray) -> str:
+    import hashlib
+
+    return hashlib.blake2b(np.ascontiguousarray(co, np.float32).tobytes(), digest_size=8).hexdigest()
+
+
+def _key_signature(kb) -> str:
+    data = kb.data
+    return _signature(np.array([data[int(i)].co for i in _rows(len(data))], np.float32))
+
+
+def owns(obj, name: str) -> bool:
+    """Whether the shape key ``name`` of ``obj`` is one the extension made: recorded in the
+    mesh's :data:`OWNED` mark, and its coordinates still those it wrote (a key the user removed
+    and re-created under that name, or painted over, is the user's)."""
+    keys = obj.data.shape_keys
+    if keys is None:
+        return False
+    kb = keys.key_blocks.get(name)
+    rec = keys.get(OWNED)
+    return kb is not None and rec is not None and rec.get(name) == _key_signature(kb)
+
+
+def _mark(keys, name: str, co: np.ndarray) -> None:
+    rec = keys.get(OWNED)
+    if rec is None:
+        keys[OWNED] = {}
+        rec = keys[OWNED]
+    co = co.reshape(-1, 3)
+    rec[name] = _signature(co[_rows(len(co))])
+
+
+def check_names_free(obj, names) -> None:
+    """Raise DressError where a shape key the extension would write under one of ``names`` is
+    there already and is not its own: never overwritten, never deleted."""
+    keys = obj.data.shape_keys
+    if keys is None:
+        return
+    taken = [n for n in names if n in keys.key_blocks and not owns(obj, n)]
+    if taken:
+        raise DressError(f"{obj.name} has its own shape key{'s' if len(taken) > 1 else ''} named "
+                         f"{_listed([repr(t) for t in taken])}, a name the extension uses: rename "
+                         f"{'them' if len(taken) > 1 else 'it'} first (CAPE never changes a key it did not make)")
+
+
+def adopt_unmarked(obj) -> None:
+    """A file dressed before keys were marked (no :data:`OWNED` record): the keys named like the
+    extension's on an object whose settings say it was dressed or baked become its own, once."""
+    keys = obj.data.shape_keys if obj.type == "MESH" else None
+    if keys is None or OWNED in keys or not (obj.cape.baked or obj.cape.live):
+        return
+    for kb in keys.key_blocks:
+        if kb.name.startswith(BAKE_PREFIX) or kb.name == PREVIEW_KEY:
+            _mark(keys, kb.name, key_coords(kb))
+
+
 def write_key(obj, name: str, coords: np.ndarray, value: float = 1.0):
-    """Create or overwrite the shape key ``name`` with absolute coordinates (V, 3)."""
-    kbs = obj.data.shape_keys.key_blocks
-    kb = kbs.get(name)
+    """Create or overwrite the extension's shape key ``name`` with absolute coordinates (V, 3);
+    DressError where a key of that name is not the extension's (:func:`check_names_free`)."""
+    check_names_free(obj, [name])
+    keys = obj.data.shape_keys
+    kb = keys.key_blocks.get(name)
     if kb is None:
         kb = obj.shape_key_add(name=name, from_mix=False)
-        kb.relative_key = obj.data.shape_keys.reference_key
-    kb.data.foreach_set("co", np.ascontiguousarray(coords, dtype=np.float32).ravel())
+        kb.relative_key = keys.reference_key
+    co = np.ascontiguousarray(coords, dtype=np.float32).reshape(-1, 3)
+    kb.data.foreach_set("co", co.ravel())
+    _mark(keys, name, co)
     kb.value = value
     obj.data.update()
     return kb
 
 
 def our_keys(obj, include_preview: bool = True) -> list[str]:
+    """The names of the shape keys the extension made on ``obj`` (:func:`owns`): its bake keys,
+    and with ``include_preview`` the live preview key."""
     keys = obj.data.shape_keys
-    if keys is None:
+    if keys is None or OWNED not in keys:
         return []
     return [kb.name for kb in keys.key_blocks
-            if kb.name.startswith(BAKE_PREFIX) or (include_preview and kb.name == PREVIEW_KEY)]
+            if (kb.name.startswith(BAKE_PREFIX) or (include_preview and kb.name == PREVIEW_KEY)) and owns(obj, kb.name)]
 
 
 def _fcurve_key_name(fc) -> str | None:
@@ -186,10 +284,13 @@ def remove_keys(obj, settings, names: list[str]) -> None:
     if fcurves is not None:
         for fc in [fc for fc in fcurves if _fcurve_key_name(fc) in names]:
             fcurves.remove(fc)
+    rec = keys.get(OWNED)
     for name in names:
         kb = keys.key_blocks.get(name)
         if kb is not None:
             obj.shape_key_remove(kb)
+        if rec is not None and name in rec:
+            del rec[name]
     if settings.created_action:
         act = bpy.data.actions.get(settings.created_action)
         if act is not None and compat.action_is_empty(act):
@@ -214,10 +315,13 @@ def key_per_frame(obj, settings, frames: list[int], coords: np.ndarray) -> None:
 
     keys = obj.data.shape_keys
     names = [f"{BAKE_PREFIX}{f}" for f in frames]
+    check_names_free(obj, names)
     for name, co in zip(names, coords):
         kb = obj.shape_key_add(name=name, from_mix=False)
         kb.relative_key = keys.reference_key
-        kb.data.foreach_set("co", np.ascontiguousarray(co, dtype=np.float32).ravel())
+        co = np.ascontiguousarray(co, dtype=np.float32).reshape(-1, 3)
+        kb.data.foreach_set("co", co.ravel())
+        _mark(keys, name, co)
         kb.value = 0.0
     fcurves, action, created = compat.key_fcurves(keys, create=True)
     if created:

@@ -28,6 +28,32 @@ def _remove(p: str) -> None:
         os.remove(p)
 
 
+def why_not_writable(path: str) -> str | None:
+    """Why an output ``path`` cannot be written the way :func:`replaced` writes it, or None:
+    a temporary file is created (and removed at once) in its folder, or, where the folder does
+    not exist yet, in the nearest folder above it (where the missing ones would be made). The
+    probe, not permission bits: they do not tell for root, read-only mounts or /proc."""
+    import tempfile
+
+    path = os.path.abspath(os.fspath(path))
+    if os.path.isdir(path):
+        return f"{path} is a folder: give a file name"
+    if os.path.lexists(path) and not os.path.isfile(path):
+        return f"{path} is not a regular file"
+    up = os.path.dirname(path)
+    while not os.path.exists(up):
+        up = os.path.dirname(up)
+    if not os.path.isdir(up):
+        return f"{path} lies under the file {up}, not a folder"
+    try:
+        fd, probe = tempfile.mkstemp(dir=up, prefix=".cape-probe-")
+    except OSError as exc:
+        return f"cannot write in {up} ({exc.strerror or exc})"
+    os.close(fd)
+    os.remove(probe)
+    return None
+
+
 @contextmanager
 def replaced(path: str, what: str = "output"):
     """Yield a temporary path beside ``path`` to write a file or a folder to; on a clean exit it

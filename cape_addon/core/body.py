@@ -29,6 +29,7 @@ import numpy as np
 
 from .npzio import load_npz, save_npz
 from .rotations import axis_angle_to_matrix, change_of_frame
+from .errors import InputError
 
 SMPL_JOINT_NAMES: tuple[str, ...] = (
     "Pelvis", "L_Hip", "R_Hip", "Spine1", "L_Knee", "R_Knee", "Spine2", "L_Ankle", "R_Ankle",
@@ -180,7 +181,7 @@ def smpl_pose_to_rotmats(pose: np.ndarray, smpl_to_body: np.ndarray) -> np.ndarr
     if p.ndim == 1:
         p = p[None]
     if p.shape[-1] != 72:
-        raise ValueError(f"SMPL pose must have 72 values per frame, got {p.shape[-1]}")
+        raise InputError(f"SMPL pose must have 72 values per frame, got {p.shape[-1]}")
     R = axis_angle_to_matrix(p.reshape(p.shape[0], 24, 3))
     return change_of_frame(R, smpl_to_body)
 
@@ -199,7 +200,7 @@ def forward_kinematics(joints: np.ndarray, parents: np.ndarray, rotmats: np.ndar
     R = np.asarray(rotmats, dtype=np.float64)
     B, J = R.shape[0], R.shape[1]
     if J != joints.shape[0]:
-        raise ValueError(f"{J} rotations for {joints.shape[0]} joints")
+        raise InputError(f"{J} rotations for {joints.shape[0]} joints")
     G = np.zeros((B, J, 4, 4))
     G[..., 3, 3] = 1.0
     for j in range(J):

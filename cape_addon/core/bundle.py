@@ -28,6 +28,7 @@ import numpy as np
 
 from .atomic import replaced
 from .body import Body
+from .errors import CapeError
 
 FORMAT = "cape-bundle"
 FORMAT_VERSION = 1
@@ -42,7 +43,7 @@ REQUIRED_KEYS = (
 )
 
 
-class BundleError(ValueError):
+class BundleError(CapeError):
     """A model bundle failed validation; the message names the bundle and the defect."""
 
 
@@ -154,6 +155,12 @@ def _err(path: str, msg: str) -> BundleError:
     return BundleError(f"bundle {path!r}: {msg}")
 
 
+#: the largest sizes a manifest may declare: a hundredfold the shipped model's and more, far
+#: below what would exhaust memory when the add-on allocates from them (z of a seed, the
+#: condition of a batch, the offsets of a frame)
+LIMITS = {"latent_size": 4096, "vertex_count": 2_000_000, "outfits": 256, "condition_joints": 256}
+
+
 def read_manifest(path: str) -> dict:
     """Read and check ``bundle.json`` (keys, types, version); no other file is opened."""
     mpath = os.path.join(path, MANIFEST)
@@ -193,6 +200,11 @@ def read_manifest(path: str) -> dict:
         raise _err(path, "outfits must be a non-empty list of names")
     if m["latent_size"] < 1 or m["vertex_count"] < 3:
         raise _err(path, "latent_size and vertex_count must be positive")
+    for key, most in LIMITS.items():  # before anything is allocated from them (a style code, a batch)
+        n = m[key] if isinstance(m[key], int) else len(m[key])
+        if n > most:
+            raise _err(path, f"{MANIFEST}: {key} {'is' if isinstance(m[key], int) else 'has'} {n:,}, "
+                             f"beyond the {most:,} this add-on accepts (a damaged or foreign manifest)")
     if "motion" in m:  # the decoder's motion input (cape_addon.core.conditioning)
         from .conditioning import MotionSpec, MotionSpecError
 

@@ -42,13 +42,14 @@ import numpy as np
 
 from .body import SMPL_JOINT_NAMES
 from .rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from .errors import CapeError, InputError
 
 #: the largest window a manifest may declare (seconds) and the most samples in it
 MAX_WINDOW_S = 5.0
 MAX_SAMPLES = 64
 
 
-class MotionSpecError(ValueError):
+class MotionSpecError(CapeError):
     """A manifest's motion declaration is malformed."""
 
 
@@ -193,17 +194,17 @@ def condition_sequence(bundle, rotmats: np.ndarray, translation: np.ndarray | No
     """
     rotmats = np.asarray(rotmats, np.float64)
     if rotmats.ndim != 4 or rotmats.shape[1:] != (24, 3, 3):
-        raise ValueError(f"rotmats must be (T, 24, 3, 3), got {rotmats.shape}")
+        raise InputError(f"rotmats must be (T, 24, 3, 3), got {rotmats.shape}")
     T = len(rotmats)
     if T == 0:
-        raise ValueError("the pose sequence is empty")
+        raise InputError("the pose sequence is empty")
     translation = np.zeros((T, 3)) if translation is None else np.asarray(translation, np.float64)
     if translation.shape != (T, 3):
-        raise ValueError(f"translation must be ({T}, 3), got {translation.shape}")
+        raise InputError(f"translation must be ({T}, 3), got {translation.shape}")
     if not (np.isfinite(rotmats).all() and np.isfinite(translation).all()):
-        raise ValueError("the pose sequence contains NaN or infinity")
+        raise InputError("the pose sequence contains NaN or infinity")
     if not (np.isfinite(fps) and fps > 0):
-        raise ValueError(f"fps must be a positive number, got {fps!r}")
+        raise InputError(f"fps must be a positive number, got {fps!r}")
     sel = np.arange(T) if frames is None else np.asarray(frames, np.int64)
     joints = [SMPL_JOINT_NAMES.index(j) for j in _condition_joints(bundle)]
     R = rotmats[sel][:, joints]

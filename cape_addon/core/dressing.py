@@ -19,6 +19,7 @@ from .pose import bone_deltas, orthonormalize, rest_offsets, similarity_fit, smp
 from .runtime import Decoder
 from .geometry import vertex_normals
 from .skinning import Skin
+from .errors import CapeError
 
 #: the largest displacement scale (Strength) accepted: beyond it the clothing leaves the body
 MAX_STRENGTH = 10.0
@@ -46,7 +47,7 @@ MAX_BAKE_FRAMES = 5000
 MAX_FRAME = 1048574
 
 
-class DressError(ValueError):
+class DressError(CapeError):
     """The target cannot be dressed; the message says why and what to do."""
 
 
@@ -216,17 +217,19 @@ class Dresser:
         return condition_sequence(self.bundle, rot, trans, fps, frames)["motion"]
 
     def coordinates(self, z, outfit_one_hot, posed: np.ndarray, strength: float = 1.0, keep_outside: bool = True,
-                    progress=None, motion: np.ndarray | None = None, dynamics: float = 1.0) -> np.ndarray:
+                    progress=None, motion: np.ndarray | None = None, dynamics: float = 1.0,
+                    decoder: Decoder | None = None) -> np.ndarray:
         """(B, len(pose_bones), 4, 4) posed bone matrices → (B, V, 3) float32 absolute shape-key
         coordinates (rest + :meth:`offsets`, mesh data units). ``motion``: (B, size) the
-        frames' motion input (:meth:`motion_input`), for a bundle with one."""
+        frames' motion input (:meth:`motion_input`), for a bundle with one. ``decoder``: another
+        :class:`Decoder` of the same bundle (a worker thread's), else the Dresser's own."""
         off = self.offsets(z, outfit_one_hot, self.pose_features(posed), strength, progress, keep_outside=keep_outside,
-                           posed=posed, motion=motion, dynamics=dynamics)
+                           posed=posed, motion=motion, dynamics=dynamics, decoder=decoder)
         return self.rest_vertices.astype(np.float32)[None] + off
 
     def offsets(self, z, outfit_one_hot, features, strength: float = 1.0, progress=None,
                 keep_outside: bool = True, posed: np.ndarray | None = None, motion: np.ndarray | None = None,
-                dynamics: float = 1.0) -> np.ndarray:
+                dynamics: float = 1.0, decoder: Decoder | None = None) -> np.ndarray:
         """Decode and bring into mesh coordinates: (B, V, 3) float32, mesh data units.
 
         ``keep_outside``: remove the inward part of every displacement against the bundle
@@ -236,8 +239,8 @@ class Dresser:
         """
         strength = check_strength(strength)
         dynamics = check_dynamics(dynamics)
-        d = self.decoder.decode(z, features, outfit_one_hot, progress=progress, motion=motion,
-                                dynamics=dynamics)  # bundle frame, metres
+        d = (decoder or self.decoder).decode(z, features, outfit_one_hot, progress=progress, motion=motion,
+                                             dynamics=dynamics)  # bundle frame, metres
         if keep_outside:
             d = clamp_outside(d, self.bundle.body.normals)
         if self.fit is not None:

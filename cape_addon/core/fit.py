@@ -10,13 +10,17 @@ Fit (:func:`fit_correspondence`):
    girth ratio (mean distance of the bone's skin to the bone axis, target over bundle); the
    bundle body is deformed by blending these maps with its skinning weights, so arm length,
    height and girth follow the target;
-3. every target vertex gets its closest point on that aligned body (triangle + barycentric
-   weights) and the blended linear map there: the local frame change (rotation and scale) that
-   carries a displacement decoded on the bundle's own body onto the target.
+3. the aligned body is registered onto the target's surface (:func:`register_body`: a smooth
+   non-rigid ICP, stiff to supple), reaching breasts, belly and back the bones cannot tell;
+4. every target vertex gets its closest point on that registered body (triangle + barycentric
+   weights) and the local frame change there: the blended linear map of the bones (rotation and
+   scale), turned with the registered surface's normal, which carries a displacement decoded on
+   the bundle's own body onto the target.
 
 Vertices without a good correspondence get zero displacement: farther than ``max_distance``
-from the aligned body, normals more than ``max_normal_angle`` apart, or where the bundle body
-never wears clothing (hands, head, feet).
+from the registered body, normals more than ``max_normal_angle`` apart, or where the bundle
+body never wears clothing (hands, head, feet). ``Fit.info["regions"]`` says per body region how
+many are bare and why.
 
 Per frame (:meth:`Fit.transfer`): ``d_target = M · Σ_k w_k d_bundle[tri_k]`` on valid vertices.
 """
@@ -27,9 +31,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .body import SMPL_JOINT_NAMES, SMPL_PARENTS, Body
-from .geometry import closest_points_on_mesh, vertex_normals
+from .geometry import closest_points_on_mesh, knn, mesh_edges, vertex_normals
 from .pose import similarity_fit
 from .rotations import rotation_between
+from .errors import CapeError
 
 #: joints whose skin the bundle never dresses (a target vertex landing there gets no clothing)
 NO_CLOTHING = ("Head", "L_Hand", "R_Hand", "L_Foot", "R_Foot", "L_Wrist", "R_Wrist")
@@ -42,7 +47,7 @@ CHAIN_CHILD = {
 }
 
 
-class FitError(ValueError):
+class FitError(CapeError):
     """The target cannot be fitted; the message says why."""
 
 
@@ -172,24 +177,127 @@ def align_body(body: Body, target_joints: dict[str, np.ndarray], target_vertices
     return Vals, Mv, (s, R, t)
 
 
+#: the body regions a fit reports on, by the SMPL joints whose skin they are
+REGIONS = {"torso": ("Pelvis", "Spine1", "Spine2", "Spine3"), "upper arms": ("L_Shoulder", "R_Shoulder"),
+           "forearms": ("L_Elbow", "R_Elbow"), "thighs": ("L_Hip", "R_Hip"), "shins": ("L_Knee", "R_Knee")}
+
+
+def _region_report(body, tri, bary, dist_m, valid, far, bent, bare) -> dict:
+    """Per region of the target (each target vertex by the bundle joint whose skin it lands on):
+    vertices, those left bare and why, and the residual distance (mm, bundle metres)."""
+    owner = np.einsum("vk,vkj->vj", bary, body.weights[body.faces[tri]]).argmax(1)
+    out = {}
+    for name, joints in REGIONS.items():
+        m = np.isin(owner, [SMPL_JOINT_NAMES.index(j) for j in joints])
+        if not m.any():
+            continue
+        out[name] = {"vertices": int(m.sum()), "bare": int((m & ~valid).sum()), "too_far": int((m & far).sum()),
+                     "normals_disagree": int((m & bent & ~far).sum()), "no_clothing_region": int((m & bare & ~far & ~bent).sum()),
+                     "residual_mm": float(np.median(dist_m[m]) * 1000)}
+    return out
+
+
+def _rotations_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) the smallest rotations taking the directions ``a`` (N, 3) to ``b`` (N, 3)
+    (Rodrigues); the identity where they are opposite or degenerate."""
+    a = a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-12)
+    b = b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-12)
+    v, c = np.cross(a, b), (a * b).sum(1)
+    K = np.zeros((len(a), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    f = np.where(c > -0.999, 1.0 / np.maximum(1.0 + c, 1e-3), 0.0)
+    R = np.eye(3)[None] + K + (K @ K) * f[:, None, None]
+    R[c <= -0.999] = np.eye(3)
+    return R
+
+
+#: the non-rigid registration's stiffness schedule (the weight of the membrane term against
+#: the data term, from stiff to supple) and its sizes: body vertices that pull (handles),
+#: target vertices they pull towards, smoothing iterations per stiffness
+REGISTRATION = {"stiffness": (40.0, 16.0, 6.0, 2.5, 1.0), "handles": 2000, "targets": 5000, "smoothing": 120,
+                "max_distance": 0.08, "min_cos": 0.5}
+
+
+def register_body(Va: np.ndarray, faces: np.ndarray, P: np.ndarray, P_faces: np.ndarray, scale: float = 1.0,
+                  keep: np.ndarray | None = None) -> np.ndarray:
+    """Smooth non-rigid registration of the aligned bundle body onto the target surface (rest
+    pose): a membrane-regularised ICP with a stiffness schedule (Amberg et al. 2007, in the
+    simple form of Laplacian-smoothed point-to-plane steps).
+
+    At each stiffness ``λ``, a subset of the body's vertices (the handles) finds its nearest
+    target vertex and the point of that vertex's tangent plane below it; pairs farther than
+    ``max_distance`` (× ``scale``, the target's units) or with normals more than 60° apart do
+    not pull. The displacement field U of all body vertices then minimises
+    ``Σ_handles |U − D|² + λ Σ_edges |U_i − U_j|²`` (Jacobi iterations, warm-started): the body
+    slides onto breasts, belly or back the skeleton alignment cannot reach, and stays smooth.
+
+    Args:
+        Va: (V, 3) the aligned bundle body (target units); faces: (F, 3) its triangles.
+        P, P_faces: the target mesh (Vt, 3), (Ft, 3).
+        keep: (V,) bool vertices that never pull (where the target is not a body: hands, head).
+    Returns:
+        (V, 3) the registered body, target units.
+    """
+    cfg = REGISTRATION
+    V = len(Va)
+    e = mesh_edges(faces)
+    i, j = np.concatenate([e[:, 0], e[:, 1]]), np.concatenate([e[:, 1], e[:, 0]])  # both directions
+    deg = np.bincount(i, minlength=V).astype(np.float64)
+    handles = np.arange(0, V, max(1, V // cfg["handles"]))
+    if keep is not None:
+        handles = handles[~keep[handles]]
+    Pn = vertex_normals(P, np.asarray(P_faces))
+    sub = np.arange(0, len(P), max(1, len(P) // cfg["targets"]))
+    Ps, Pns = np.asarray(P, np.float64)[sub], Pn[sub]
+    U = np.zeros((V, 3))
+    for lam in cfg["stiffness"]:
+        X = Va + U
+        nn, d2 = knn(X[handles], Ps, 1)
+        q, n = Ps[nn[:, 0]], Pns[nn[:, 0]]
+        Xh = X[handles]
+        t = Xh - ((Xh - q) * n).sum(1)[:, None] * n  # onto the target's tangent plane
+        Nx = vertex_normals(X, faces)[handles]
+        ok = (np.sqrt(d2[:, 0]) < cfg["max_distance"] * scale) & ((Nx * n).sum(1) > cfg["min_cos"])
+        w = np.zeros(V)
+        D = np.zeros((V, 3))
+        w[handles[ok]] = 1.0
+        D[handles[ok]] = t[ok] - Va[handles[ok]]
+        den = (w + lam * deg)[:, None]
+        for _ in range(cfg["smoothing"]):
+            nb = np.stack([np.bincount(i, weights=U[j, c], minlength=V) for c in range(3)], 1)
+            U = (w[:, None] * D + lam * nb) / den
+    return Va + U
+
+
 def fit_correspondence(body: Body, topology_hash: str, target_vertices: np.ndarray, target_faces: np.ndarray,
                        target_joints: dict[str, np.ndarray], target_weights: np.ndarray | None = None,
                        target_joint_order: list[str] | None = None, max_distance: float = 0.03,
-                       max_normal_angle: float = 60.0) -> Fit:
+                       max_normal_angle: float = 60.0, register: bool = True) -> Fit:
     """Fit the bundle body to a target mesh in the rest pose; see the module docstring.
 
     Args:
         target_vertices: (Vt, 3) rest coordinates (mesh units); target_faces: (Ft, 3) triangles.
         target_joints: SMPL joint name → (3,) rest joint position, mesh units.
         max_distance: in metres of the bundle body (scaled into target units).
+        register: after the skeleton alignment, register the body onto the target's surface
+            (:func:`register_body`); the thresholds then apply to the registered body.
     """
     P = np.asarray(target_vertices, np.float64)
     if P.ndim != 2 or P.shape[1] != 3 or not np.isfinite(P).all():
         raise FitError("target vertices must be finite (Vt, 3)")
     Va, Mv, (s, R, _) = align_body(body, target_joints, P, target_weights, target_joint_order)
+    nc = [SMPL_JOINT_NAMES.index(n) for n in NO_CLOTHING]
+    aligned = Va
+    if register:
+        Va = register_body(Va, body.faces, P, target_faces, scale=s, keep=body.weights[:, nc].sum(1) > 0.5)
     tri, bary, dist = closest_points_on_mesh(P, Va, body.faces)
     tv = body.faces[tri]
     M = np.einsum("vk,vkij->vij", bary, Mv[tv])
+    if register:  # the local frame of the registered surface: its normal's turn from the aligned body's
+        n0 = np.einsum("vk,vkd->vd", bary, vertex_normals(aligned, body.faces)[tv])
+        n1 = np.einsum("vk,vkd->vd", bary, vertex_normals(Va, body.faces)[tv])
+        M = _rotations_between(n0, n1) @ M
     # validity: distance, normals, clothing-free regions
     Nt = vertex_normals(P, np.asarray(target_faces))
     Na = vertex_normals(Va, body.faces)
@@ -198,7 +306,6 @@ def fit_correspondence(body: Body, topology_hash: str, target_vertices: np.ndarr
     cos = (Nt * n_at).sum(1)
     far = dist > max_distance * s
     bent = cos < np.cos(np.radians(max_normal_angle))
-    nc = [SMPL_JOINT_NAMES.index(n) for n in NO_CLOTHING]
     w_nc = np.einsum("vk,vk->v", bary, body.weights[tv][:, :, nc].sum(-1))
     bare = w_nc > 0.5
     valid = ~(far | bent | bare)
@@ -211,5 +318,7 @@ def fit_correspondence(body: Body, topology_hash: str, target_vertices: np.ndarr
             "normals_disagree": int((bent & ~far).sum()), "no_clothing_region": int((bare & ~far & ~bent).sum()),
             "max_distance": float(max_distance * s), "max_normal_angle": float(max_normal_angle),
             "mean_distance": float(dist[valid].mean()) if valid.any() else float("nan"), "scale": float(s),
-            "rotation": np.asarray(R).tolist()}
+            "rotation": np.asarray(R).tolist(), "registered": bool(register),
+            "registration_mean_move": float(np.linalg.norm(Va - aligned, axis=1).mean() / s),
+            "regions": _region_report(body, tri, bary, dist / s, valid, far, bent, bare)}
     return Fit(tri, bary.astype(np.float32), M.astype(np.float32), valid, topology_hash, info)

@@ -45,6 +45,10 @@ class FrameCache:
     def __len__(self) -> int:
         return len(self._items)
 
+    def __contains__(self, key: bytes) -> bool:
+        """Whether ``key`` is cached (not counted as a lookup, not made recent)."""
+        return key in self._items
+
     def get(self, key: bytes) -> np.ndarray | None:
         a = self._items.get(key)
         if a is None:

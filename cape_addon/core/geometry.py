@@ -62,6 +62,14 @@ class VertexNormals:
         return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
 
 
+def mesh_edges(faces: np.ndarray) -> np.ndarray:
+    """Unique undirected edges (E, 2) int64 of a triangle list (F, 3), each as (low, high),
+    sorted."""
+    f = np.asarray(faces, dtype=np.int64)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    return np.unique(np.sort(e, axis=1), axis=0)
+
+
 def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals (B?, V, 3) of (B?, V, 3) vertices and (F, 3) triangles."""
     return VertexNormals(F, np.shape(V)[-2])(V)

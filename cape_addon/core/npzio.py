@@ -17,6 +17,15 @@ from .atomic import replaced
 _EPOCH = (1980, 1, 1, 0, 0, 0)
 
 
+def npy_header(fh) -> tuple[tuple, bool, np.dtype]:
+    """(shape, fortran_order, dtype) of the ``.npy`` array whose file ``fh`` is at its start,
+    from the header alone (nothing of the data is read)."""
+    version = np.lib.format.read_magic(fh)
+    if version == (1, 0):
+        return np.lib.format.read_array_header_1_0(fh)
+    return np.lib.format.read_array_header_2_0(fh)
+
+
 def save_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> None:
     """Write ``arrays`` to ``path`` as a compressed npz, deterministically.
 

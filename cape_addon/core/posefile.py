@@ -15,9 +15,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from .rotations import axis_angle_to_matrix, matrix_to_axis_angle, matrix_to_quaternion
+from .errors import CapeError
+from .npzio import npy_header
 
 
-class PoseFileError(ValueError):
+class PoseFileError(CapeError):
     """The pose file is unusable; the message says why."""
 
 
@@ -32,30 +34,68 @@ class PoseSequence:
 FPS_KEYS = ("mocap_framerate", "mocap_frame_rate", "fps", "framerate")
 
 
+#: the most a pose file's arrays may declare, in bytes: 5,000 frames of SMPL-X at 120 fps are
+#: a few MB; a header that declares more is a damaged or hostile file, refused before reading
+MAX_ARRAY_BYTES = 1 << 30
+
+
+def _npz_headers(path: str) -> dict[str, tuple[tuple, np.dtype]]:
+    """{key: (shape, dtype)} of an .npz's arrays, from the .npy headers alone (nothing read)."""
+    out = {}
+    with zipfile.ZipFile(path) as z:
+        for info in z.infolist():
+            if not info.filename.endswith(".npy"):
+                continue
+            with z.open(info) as fh:
+                shape, _, dtype = npy_header(fh)
+            out[info.filename[:-4]] = (tuple(shape), dtype)
+    return out
+
+
+def _numbers(data: dict, key: str, name: str, what: str) -> np.ndarray:
+    a = data[key]
+    if a.dtype.kind not in "biuf":
+        raise PoseFileError(f"{name}: '{key}' must hold numbers ({what}), got {a.dtype} values")
+    return np.asarray(a, dtype=np.float64)
+
+
 def read_pose_file(path: str, default_fps: float = 30.0) -> PoseSequence:
-    """Load and check a pose file; raises :class:`PoseFileError` naming the defect."""
+    """Load and check a pose file; raises :class:`PoseFileError` naming the file, the key and
+    what was expected. Only ``poses``, ``trans`` and the frame-rate key are read, and only
+    after their headers declare sane sizes (:data:`MAX_ARRAY_BYTES`)."""
     name = os.path.basename(path)
     if not os.path.isfile(path):
         raise PoseFileError(f"{path}: no such file")
+    wanted = ("poses", "trans") + FPS_KEYS
     try:
+        headers = _npz_headers(path)
+        for k in wanted:
+            if k in headers:
+                shape, dtype = headers[k]
+                size = int(np.prod(shape, dtype=np.float64) * dtype.itemsize)
+                if size > MAX_ARRAY_BYTES:
+                    raise PoseFileError(f"{name}: '{k}' declares {shape} {dtype} values ({size / 2**30:,.0f} GiB), "
+                                        f"beyond the {MAX_ARRAY_BYTES >> 30} GiB a pose file may hold")
         with np.load(path, allow_pickle=False) as d:
-            data = {k: d[k] for k in d.files}
+            data = {k: d[k] for k in wanted if k in d.files}
+    except PoseFileError:
+        raise
     except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
         raise PoseFileError(f"{name}: not a readable .npz pose file ({exc.__class__.__name__}: {exc})") from exc
     if "poses" not in data:
-        raise PoseFileError(f"{name}: no 'poses' array (found {sorted(data) or 'nothing'})")
-    poses = np.asarray(data["poses"], dtype=np.float64)
+        raise PoseFileError(f"{name}: no 'poses' array (found {sorted(headers) or 'nothing'})")
+    poses = _numbers(data, "poses", name, "(frames, ≥72) axis-angle values")
     if poses.ndim != 2 or poses.shape[1] < 72:
         raise PoseFileError(f"{name}: 'poses' must be (frames, ≥72) axis-angle values, got {poses.shape}")
     if len(poses) == 0:
         raise PoseFileError(f"{name}: 'poses' has no frames")
+    if not np.isfinite(poses).all():  # every column, the hand and face joints not used too
+        bad = np.argwhere(~np.isfinite(poses))[0]
+        raise PoseFileError(f"{name}: 'poses' contains NaN or infinity (first at frame {bad[0]}, value {bad[1]})")
     poses = poses[:, :72]
-    if not np.isfinite(poses).all():
-        bad = int(np.flatnonzero(~np.isfinite(poses).all(1))[0])
-        raise PoseFileError(f"{name}: 'poses' contains NaN or infinity (first at frame {bad})")
     trans = None
     if "trans" in data:
-        trans = np.asarray(data["trans"], dtype=np.float64)
+        trans = _numbers(data, "trans", name, f"({len(poses)}, 3) metres")
         if trans.shape != (len(poses), 3):
             raise PoseFileError(f"{name}: 'trans' must be ({len(poses)}, 3) to match 'poses', got {trans.shape}")
         if not np.isfinite(trans).all():
@@ -63,8 +103,8 @@ def read_pose_file(path: str, default_fps: float = 30.0) -> PoseSequence:
     fps = default_fps
     for k in FPS_KEYS:
         if k in data:
-            v = np.asarray(data[k]).reshape(-1)
-            if v.size != 1 or not np.isfinite(v[0]) or not 0 < float(v[0]) <= 1000:
+            v = data[k].reshape(-1)
+            if v.dtype.kind not in "biuf" or v.size != 1 or not np.isfinite(v[0]) or not 0 < float(v[0]) <= 1000:
                 raise PoseFileError(f"{name}: '{k}' must be a frame rate in (0, 1000], got {data[k]!r}")
             fps = float(v[0])
             break

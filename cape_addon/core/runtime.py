@@ -5,6 +5,7 @@ import numpy as np
 
 from .body import SMPL_TO_ZUP
 from .bundle import Bundle, BundleError
+from .errors import InputError
 
 
 def bundle_to_zup(bundle: Bundle) -> np.ndarray:
@@ -28,7 +29,7 @@ def outfit_one_hot(bundle: Bundle, outfit: str | int, batch: int = 1) -> np.ndar
     names = bundle.outfits
     i = names.index(outfit) if isinstance(outfit, str) else int(outfit)
     if not 0 <= i < len(names):
-        raise ValueError(f"outfit {outfit!r} is not one of {names}")
+        raise InputError(f"outfit {outfit!r} is not one of {names}")
     out = np.zeros((batch, len(names)), np.float32)
     out[:, i] = 1.0
     return out
@@ -41,6 +42,8 @@ class Decoder:
         bundle: a validated :class:`Bundle`.
         threads: onnxruntime intra-op threads (0: onnxruntime's default).
         max_batch: frames per onnxruntime call when decoding a long sequence.
+        spinning: whether the threads of batched calls spin between calls (onnxruntime's
+            default; False for a worker thread that runs beside Blender's own).
 
     One frame at a time (live preview) runs in a session whose threads do not spin between
     calls, so that they leave the cores to Blender between frame changes, and on one thread
@@ -49,10 +52,11 @@ class Decoder:
     docs/performance.md); batches run on ``threads`` threads that spin (onnxruntime's default).
     """
 
-    def __init__(self, bundle: Bundle, threads: int = 0, max_batch: int = 16):
+    def __init__(self, bundle: Bundle, threads: int = 0, max_batch: int = 16, spinning: bool = True):
         self.bundle = bundle
         self.threads = threads
         self.max_batch = max_batch
+        self.spinning = spinning  # batches' threads spin between calls (False: a worker beside Blender)
 
     @property
     def session(self):
@@ -62,7 +66,7 @@ class Decoder:
     def session_for(self, batch: int):
         """The onnxruntime session that decodes ``batch`` frames per call."""
         if batch > 1:
-            return self.bundle.session("decoder", self.threads, spinning=True)
+            return self.bundle.session("decoder", self.threads, spinning=self.spinning)
         return self.bundle.session("decoder", self.threads or 1, spinning=False)
 
     def decode(self, z: np.ndarray, pose: np.ndarray, outfit: np.ndarray, progress=None,
@@ -93,12 +97,12 @@ class Decoder:
                 motion, dynamics = np.zeros((B, spec.size), np.float32), 0.0
             motion = np.asarray(motion, np.float32)
             if motion.shape != (B, spec.size):
-                raise ValueError(f"motion must be ({B}, {spec.size}), got {motion.shape}")
+                raise InputError(f"motion must be ({B}, {spec.size}), got {motion.shape}")
             feeds["motion"] = motion
             feeds["dynamics"] = np.full((B, 1), dynamics, np.float32)
         for name, arr in feeds.items():
             if not np.isfinite(arr).all():
-                raise ValueError(f"{name} contains NaN or infinity")
+                raise InputError(f"{name} contains NaN or infinity")
         out = np.empty((B, self.bundle.vertex_count, 3), np.float32)
         session = self.session_for(min(B, self.max_batch))
         for s in range(0, B, self.max_batch):
@@ -107,7 +111,7 @@ class Decoder:
             if progress is not None:
                 progress(e, B)
         if not np.isfinite(out).all():
-            raise ValueError("the decoder produced NaN or infinite offsets")
+            raise InputError("the decoder produced NaN or infinite offsets")
         return out
 
 
@@ -119,7 +123,7 @@ def check_dynamics(amount) -> float:
     """``amount`` as a float, or ValueError where it is not a number in [0, MAX_DYNAMICS]."""
     a = float(amount)
     if not (np.isfinite(a) and 0.0 <= a <= MAX_DYNAMICS):
-        raise ValueError(f"dynamics must be a number from 0 to {MAX_DYNAMICS:g}, got {amount!r}")
+        raise InputError(f"dynamics must be a number from 0 to {MAX_DYNAMICS:g}, got {amount!r}")
     return a
 
 
@@ -129,8 +133,8 @@ def encode(bundle: Bundle, offsets: np.ndarray, threads: int = 0) -> tuple[np.nd
     if offsets.ndim == 2:
         offsets = offsets[None]
     if offsets.shape[1:] != (bundle.vertex_count, 3):
-        raise ValueError(f"offsets must be (B, {bundle.vertex_count}, 3), got {offsets.shape}")
+        raise InputError(f"offsets must be (B, {bundle.vertex_count}, 3), got {offsets.shape}")
     if not np.isfinite(offsets).all():
-        raise ValueError("offsets contain NaN or infinity")
+        raise InputError("offsets contain NaN or infinity")
     mean, logvar = bundle.session("encoder", threads).run(["mean", "logvar"], {"offsets": offsets})
     return mean, logvar

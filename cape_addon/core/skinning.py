@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from .geometry import VertexNormals
+from .errors import InputError
 
 
 class Skin:
@@ -33,7 +34,7 @@ class Skin:
     def __init__(self, weights, bone_rest, arm_to_mesh, rest_vertices, triangles):
         W = np.asarray(weights, dtype=np.float64)
         if W.ndim != 2 or W.shape[0] != len(rest_vertices) or not np.isfinite(W).all():
-            raise ValueError(f"skin weights must be finite (V, bones) = ({len(rest_vertices)}, n), got {W.shape}")
+            raise InputError(f"skin weights must be finite (V, bones) = ({len(rest_vertices)}, n), got {W.shape}")
         W = np.maximum(W, 0.0)
         total = W.sum(1)
         self.moved = total > 0
@@ -84,7 +85,7 @@ class Skin:
         ``u = Aᵀ n'`` (see the module docstring). Returns (B, V, 3) float32."""
         offsets = np.asarray(offsets)
         if len(posed) != len(offsets):
-            raise ValueError(f"{len(offsets)} frames of offsets but {len(posed)} of bone matrices")
+            raise InputError(f"{len(offsets)} frames of offsets but {len(posed)} of bone matrices")
         out = np.empty(offsets.shape, np.float32)
         for s in range(0, len(offsets), chunk):
             M = self._maps(posed[s:s + chunk])

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from cape_addon.core.body import Body
-from cape_addon.core.geometry import closest_points_on_mesh
+from cape_addon.core.geometry import closest_points_on_mesh, mesh_edges
 
 from ..mesh import DECIMATION_CACHE, cached_decimation
 
@@ -23,8 +23,7 @@ def remesh(body: Body, n_vertices: int, relax: int = 2) -> Body:
     keep, faces = cached_decimation(body.vertices, body.faces, n_vertices, DECIMATION_CACHE)
     V = body.vertices[keep].copy()
     n = len(V)
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    e = np.unique(np.sort(e, 1), axis=0)
+    e = mesh_edges(faces)
     deg = np.bincount(e.ravel(), minlength=n).astype(float)
     for _ in range(relax):
         acc = np.zeros_like(V)

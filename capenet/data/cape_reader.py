@@ -132,6 +132,7 @@ import numpy as np
 from cape_addon.core.body import (
     CONDITION_JOINTS, SMPL_JOINT_NAMES, SMPL_PARENTS, Body, smpl_pose_to_rotmats, topology_hash,
 )
+from cape_addon.core.npzio import npy_header
 
 from .layout import OUTFITS, SequenceSource, write_dataset
 
@@ -530,13 +531,6 @@ def read_frame(path: str, n_vertices: int | None = None, subject: str | None = N
     return pose, v
 
 
-def _npy_header(fh):
-    version = np.lib.format.read_magic(fh)
-    if version == (1, 0):
-        return np.lib.format.read_array_header_1_0(fh)
-    return np.lib.format.read_array_header_2_0(fh)
-
-
 def probe_frame(path: str, n_vertices: int | None = None, subject: str | None = None) -> str | None:
     """The defect of a raw frame file found without reading its vertices, or None: not a zip
     (truncated, not written to the end), a missing key, unexpected shapes or dtypes, a vertex
@@ -551,7 +545,7 @@ def probe_frame(path: str, n_vertices: int | None = None, subject: str | None = 
             with zf.open(members["pose"]) as fh:
                 pose = np.lib.format.read_array(fh, allow_pickle=False)
             with zf.open(members["v_cano"]) as fh:
-                shape, _, dtype = _npy_header(fh)
+                shape, _, dtype = npy_header(fh)
     except Exception as exc:  # BadZipFile, truncated headers, object arrays
         return f"not a readable frame file ({type(exc).__name__}: {exc})"
     if pose.dtype.kind not in "fiu" or pose.size != 72:

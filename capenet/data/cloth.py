@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cape_addon.core.body import Body
-from cape_addon.core.geometry import vertex_normals
+from cape_addon.core.geometry import mesh_edges, vertex_normals
 
 from . import garments as G
 
@@ -213,7 +213,7 @@ class ClothBase:
         sidx = np.stack([keep, keep, keep], 1)
         sw = np.tile([1.0, 0.0, 0.0], (n, 1))
         pos = self.body.vertices[keep].copy()
-        E = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), 1), axis=0)
+        E = mesh_edges(F)
 
         def crossing_edges():
             ins = f >= 0

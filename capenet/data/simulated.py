@@ -331,7 +331,7 @@ class Simulator:
         import bpy
 
         from cape_addon.blender.animate import keyframe_smpl_motion
-        from cape_addon.blender.dress import create_rigged_body
+        from cape_addon.blender.body import create_rigged_body
 
         t0 = time.time()
         body = self.body

@@ -15,7 +15,8 @@ _bl.clean_scene()
 scn = bpy.context.scene
 obj, arm = _bl.add_body_with_motion(12)
 state = _bl.addon("blender.state")
-dress = _bl.addon("blender.dress")
+dresser = _bl.addon("blender.dresser")
+baking = _bl.addon("blender.bake")
 
 
 def check(target, op, fragment, **kw):
@@ -95,6 +96,14 @@ with open(os.path.join(bad2, "bundle.json"), "w") as fh:
     json.dump(man, fh)
 obj.cape.bundle_path = bad2
 check(obj, bpy.ops.cape.bake, "unknown format version 7", frame_start=1, frame_end=4)
+check(obj, bpy.ops.cape.resample, "unknown format version 7", seed=5)  # Resample names the defect, the seed stays
+bad3 = os.path.join(tmp, "huge_latent")
+shutil.copytree(state.default_bundle_dir(), bad3)
+man["format_version"], man["latent_size"] = 1, 10**9
+with open(os.path.join(bad3, "bundle.json"), "w") as fh:
+    json.dump(man, fh)
+obj.cape.bundle_path = bad3
+check(obj, bpy.ops.cape.resample, "latent_size is 1,000,000,000, beyond", seed=5)  # refused before allocating z
 obj.cape.bundle_path = os.path.join(tmp, "no_such_bundle")
 check(obj, bpy.ops.cape.dress, "is not a folder")
 obj.cape.bundle_path = ""
@@ -106,7 +115,7 @@ check(obj, bpy.ops.cape.bake, "is empty (end before start)", frame_start=10, fra
 # NaN in the style code
 assert bpy.ops.cape.dress() == {"FINISHED"}
 bpy.ops.cape.clear()
-dress.set_z(obj, np.full(len(obj.cape.z) or 18, np.nan, np.float32))
+dresser.set_z(obj, np.full(len(obj.cape.z) or 18, np.nan, np.float32))
 check(obj, bpy.ops.cape.dress, "z contains NaN")
 check(obj, bpy.ops.cape.bake, "z contains NaN", frame_start=1, frame_end=3)
 obj.cape.seed = 3
@@ -121,7 +130,7 @@ assert not os.path.exists(os.path.join(tmp, "x.abc"))
 assert bpy.ops.cape.bake(frame_start=1, frame_end=6) == {"FINISHED"}  # an earlier bake to keep
 scn.frame_set(3)
 before = _bl.snapshot(obj)
-job = dress.BakeJob(bpy.context, obj, 1, 12)
+job = baking.BakeJob(bpy.context, obj, 1, 12)
 job.step(0.0)
 job.step(0.0)
 assert 0 < job.progress < 1
@@ -129,7 +138,7 @@ job.cancel()
 after = _bl.snapshot(obj)
 _bl.assert_same(before, after, "cancelled bake")
 assert scn.frame_current == 3
-job2 = dress.BakeJob(bpy.context, obj, 1, 12)
+job2 = baking.BakeJob(bpy.context, obj, 1, 12)
 while job2.phase != "decode":
     job2.step(0.01)
 job2.step(0.0)

@@ -10,15 +10,16 @@ _bl.clean_scene()
 obj, arm = _bl.add_body_with_motion(12)
 _bl.activate(obj)
 assert bpy.ops.cape.dress() == {"FINISHED"}
-dress = _bl.addon("blender.dress")
-d1, _ = dress.cached_dresser(obj)
-assert dress.cached_dresser(obj)[0] is d1  # nothing changed: reused
+dresser = _bl.addon("blender.dresser")
+baking = _bl.addon("blender.bake")
+d1, _ = dresser.cached_dresser(obj)
+assert dresser.cached_dresser(obj)[0] is d1  # nothing changed: reused
 scn = bpy.context.scene
 scn.frame_set(6)
 before = _bl.offsets(obj, "CAPE_preview")
 entry = next(it for it in obj.cape.bone_map if it.joint == "L_Knee")
 entry.bone = "R_Knee"  # one entry edited
-d2, _ = dress.cached_dresser(obj)
+d2, _ = dresser.cached_dresser(obj)
 assert d2 is not d1 and d2.bone_map["L_Knee"] == "R_Knee", "a stale Dresser after editing the bone map"
 scn.frame_set(7)
 scn.frame_set(6)
@@ -28,7 +29,7 @@ print("DRESSER CACHE OK")
 # a BakeJob dropped without cancel() does not leave the live preview suspended
 import gc  # noqa: E402
 
-job = dress.BakeJob(bpy.context, obj, 1, 12)
+job = baking.BakeJob(bpy.context, obj, 1, 12)
 job.step(0.01)
 scn.frame_set(3)
 during = _bl.offsets(obj, "CAPE_preview").copy()

@@ -74,14 +74,16 @@ kp.co[1] = saved + 0.4  # (its handles are automatic: update() moves them along)
 fc.update()
 bundle = _bl.addon("blender.state").bundle_for(obj)
 back = bundle.motion.frames_back(24.0)
-changed = {f: not np.array_equal(preview(f), forward[f]) for f in range(1, 51)}
+# (a frame decoded again, on the spot or ahead by the worker, may differ by float rounding:
+# 1e-6 m is far below what a keyframe's 0.4 rad gives and far above the rounding)
+changed = {f: np.abs(preview(f) - forward[f]).max() > 1e-6 for f in range(1, 51)}
 # the curve moved between its neighbouring keys (14, 16): frames 14 .. 16 + back read it
 expect = {f: 14 <= f <= 16 + back for f in changed}
 wrong = [f for f in changed if f not in (14, 16, 16 + back) and changed[f] != expect[f]]
 assert not wrong, f"frames changed against their window: {wrong} (changed: {[f for f in changed if changed[f]]})"
 assert changed[25] and not changed[40] and not changed[10]
 obj.cape.dynamics = 0.0
-assert np.array_equal(preview(25), static[25]), "at Dynamics 0 a keyframe outside the frame changed it"
+assert np.abs(preview(25) - static[25]).max() < 1e-6, "at Dynamics 0 a keyframe outside the frame changed it"
 obj.cape.dynamics = 1.0
 kp.co[1] = saved
 fc.update()

@@ -21,7 +21,8 @@ scn.render.fps = 30
 N = 10
 core_body = _bl.addon("core.body")
 geometry = _bl.addon("core.geometry")
-dress = _bl.addon("blender.dress")
+dresser = _bl.addon("blender.dresser")
+rigging = _bl.addon("blender.body")
 state = _bl.addon("blender.state")
 names = json.load(open(os.path.join(tmp, "standins.json")))
 
@@ -32,7 +33,7 @@ bundle = state.bundle_for(ref)
 rigs = {"ref": (ref, ref_arm)}
 for key in ("smpl", "smplx"):
     body = core_body.Body.load(os.path.join(tmp, f"standin_{key}.npz"))
-    obj, arm = dress.create_rigged_body(bpy.context, body, names[key], f"{key} stand-in")
+    obj, arm = rigging.create_rigged_body(bpy.context, body, names[key], f"{key} stand-in")
     rigs[key] = (obj, arm)
     assert {b.name for b in arm.data.bones} == set(names[key])
 
@@ -82,11 +83,11 @@ _bl.expect_error(bpy.ops.cape.fit, "already has the bundle body's topology")
 # same joint rotations as the open body, from every armature (1e-5)
 want = core_body.pose_features(bundle.body.smpl_pose_to_rotmats(poses))
 for key, (obj, arm) in rigs.items():
-    dr, a = dress.make_dresser(obj)
+    dr, a = dresser.make_dresser(obj)
     got = []
     for f in range(1, N + 1):
         scn.frame_set(f)
-        got.append(dr.pose_features(dress.current_pose(dr, a))[0])
+        got.append(dr.pose_features(dresser.current_pose(dr, a))[0])
     err = np.abs(np.stack(got) - want).max()
     print(key, "joint rotation error", err)
     assert err < 1e-5, (key, err)
@@ -98,7 +99,7 @@ for key, (obj, arm) in rigs.items():
 faces_ref = np.array([p.vertices[:] for p in ref.data.polygons])
 worst_mean, inside_max, lbs_err = 0.0, 0.0, 0.0
 objB = rigs["smplx"][0]
-dB, _ = dress.cached_dresser(objB)
+dB, _ = dresser.cached_dresser(objB)
 assert dB.skin is not None and dB.skin.n_bones == len(names["smplx"])
 facesB = np.array([p.vertices[:] for p in objB.data.polygons])
 for f in range(1, N + 1):
@@ -114,7 +115,7 @@ for f in range(1, N + 1):
     dressedB = _bl.evaluated_world(objB)
     bareB = _bl.evaluated_world_bare(objB)
     # Keep Outside's skinning reproduces Blender's Armature modifier on this rig
-    mine = dB.skin.pose(dress.current_pose(dB, rigs["smplx"][1])[:, dB.skin_slots])[0]
+    mine = dB.skin.pose(dresser.current_pose(dB, rigs["smplx"][1])[:, dB.skin_slots])[0]
     mine = mine @ np.array(objB.matrix_world)[:3, :3].T + np.array(objB.matrix_world)[:3, 3]
     lbs_err = max(lbs_err, float(np.abs(mine - bareB).max()))
     nB = geometry.vertex_normals(bareB, facesB)
@@ -136,7 +137,7 @@ bpy.ops.wm.save_as_mainfile(filepath=path)
 bpy.ops.wm.open_mainfile(filepath=path)
 _bl.enable()
 objA = bpy.data.objects["smpl stand-in"]
-assert dress.make_dresser(objA)[0].fit is not None
+assert dresser.make_dresser(objA)[0].fit is not None
 _bl.activate(objA)
 assert bpy.ops.cape.clear() == {"FINISHED"}
 assert objA.data.shape_keys is None and "cape_fit_tri" not in objA.data.attributes and not objA.cape.fit_info

@@ -128,4 +128,12 @@ _bl.activate(fitted)
 assert bpy.ops.cape.fit() == {"FINISHED"}
 fitted_draw = draw_all(fitted, "fitted")
 assert ("operator", "cape.fit") in sum(fitted_draw.values(), [])
+# undo: every operator that changes the scene takes part in it; those that only write files
+# (exports) say in their description that they cannot be undone
+ops = _bl.addon("blender.operators")
+for cls in ops.classes:
+    if cls.bl_idname in ("cape.export_alembic", "cape.export_usd"):
+        assert "UNDO" not in cls.bl_options and "not undoable" in cls.__doc__, cls.bl_idname
+    else:
+        assert {"REGISTER", "UNDO"} <= set(cls.bl_options), cls.bl_idname
 print("PANELS OK")

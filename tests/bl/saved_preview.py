@@ -1,6 +1,7 @@
 """A .blend saved with Live Preview on over a bake plays the bake (phase "save" writes it with
 the extension; phase "plain" opens it in a Blender without the extension; phase "ext" opens it
-with the extension: the live preview is back over the bake)."""
+with the extension: the live preview is back over the bake; phase "enable_after" enables the
+extension with the file already open: the same)."""
 import os
 import sys
 
@@ -51,6 +52,17 @@ elif phase == "plain":
     bpy.context.scene.frame_set(3)
     np.testing.assert_allclose(world(obj), np.load(os.path.join(out, "bake3.npy")), atol=1e-5)
     print("PLAIN PLAYS THE BAKE OK")
+elif phase == "enable_after":  # the file is open when the user enables the extension
+    import _bl
+
+    bpy.ops.wm.open_mainfile(filepath=path)
+    _bl.enable()
+    obj = bpy.data.objects["CAPE Body"]
+    kbs = obj.data.shape_keys.key_blocks
+    assert obj.cape.live and not kbs["CAPE_preview"].mute and all(k.mute for k in kbs if k.name.startswith("CAPE_bake_"))
+    bpy.context.scene.frame_set(4)  # and the live preview follows the frames
+    assert not kbs["CAPE_preview"].mute and obj.cape.status == "", obj.cape.status
+    print("ENABLED AFTER OPENING OK")
 else:
     import _bl
 

@@ -3,6 +3,7 @@ round trip, save; clear restores the original exactly."""
 import json
 import os
 import sys
+import threading
 
 import bpy
 import numpy as np
@@ -26,7 +27,8 @@ orig_decode = runtime.Decoder.decode
 
 
 def counting_decode(self, *a, **k):
-    calls.append(1)
+    if threading.current_thread() is threading.main_thread():  # Blender's thread (not decode-ahead's worker)
+        calls.append(1)
     return orig_decode(self, *a, **k)
 
 
@@ -88,7 +90,7 @@ obj.cape.seed = 1  # back to the seed's z
 # ---- live preview follows frame_set, and equals a decode of the motion's own SMPL pose
 calls.clear()
 scn.frame_set(10)
-assert len(calls) == 1, calls
+assert len(calls) <= 1, calls  # decoded now, or already ahead by decode-ahead's worker after Dress
 L10 = _bl.offsets(obj, "CAPE_preview")
 assert np.abs(L10 - A).max() > 1e-4
 state = _bl.addon("blender.state")
@@ -147,7 +149,7 @@ assert bpy.ops.cape.export_alembic() == {"FINISHED"}
 assert os.path.getsize(abc) > 100000
 # the panel's default path in a file never saved means the home folder, not the process's folder
 assert not bpy.data.filepath
-assert _bl.addon("blender.dress").alembic_target("//cape_dressed.abc") == os.path.join(os.path.expanduser("~"), "cape_dressed.abc")
+assert _bl.addon("blender.bake").alembic_target("//cape_dressed.abc") == os.path.join(os.path.expanduser("~"), "cape_dressed.abc")
 ref = {}
 for f in range(1, 25):
     scn.frame_set(f)

@@ -1,0 +1,284 @@
+"""Stage two of a motion model: the dynamic head fitted to what the pose-only network misses.
+
+The end-to-end run (:mod:`capenet.train`) trains the static network and the dynamic head
+together; on this machine's budget (a few epochs) the head stays near its zero start (about
+0.5 mm on a jumping jack), because the static network already explains most of each batch and
+the head's gradient is what is left. Here the static network is frozen and the head alone is
+fitted to its residuals, as Neural Cloth Simulation trains its dynamic branch apart:
+
+1. every frame's code is the encoder's mean of an *anchor* frame of its sequence (the frame
+   itself, and another one: what ``make eval``'s pose dependence decodes, one code per sequence);
+2. the frozen network decodes each (anchor code, frame) at dynamics 0: the pose-only clothing;
+3. the residual, the simulator's displacements minus that, on the outfit's output mask, is the
+   head's target, in millimetres.
+
+The head sees exactly the decoder's inputs (code, pose, motion window, outfit), so the fitted
+model runs unchanged in the add-on and at Dynamics 0 is bit for bit the frozen network. With the
+residuals held in memory an epoch takes seconds, so the head trains for hundreds of epochs and
+the validation split picks the epoch.
+
+Run: ``make dynfit`` (``python -m capenet.dynfit --checkpoint runs/default/best.pt --data
+data/simulated --out runs/default/dynfit.pt``) writes ``dynfit.pt``, a checkpoint like any other
+(``python -m capenet.export --checkpoint runs/default/dynfit.pt ...`` makes a bundle of it;
+``make bundle`` keeps exporting best.pt), ``dynfit.json`` (its curve and numbers) and, beside
+them, the residuals (``dynfit_residuals.npz``, reused while the checkpoint is unchanged).
+What it measured on the v3 simulation: docs/evaluation.md, "Where this model stands".
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import numpy as np
+import torch
+
+from cape_addon.core.atomic import replaced
+
+from .checkpoint import load_state, save_checkpoint
+from .config import config_from_dict
+from .nn.model import CAPE
+
+#: anchors per frame: the frame's own code, and that of another random frame of its sequence
+ANCHORS = 2
+
+
+def _codes(model, split, batch: int = 32) -> np.ndarray:
+    """(N, nz) the encoder's mean for every frame of ``split``."""
+    out = []
+    with torch.no_grad():
+        for s in range(0, len(split), batch):
+            x = torch.from_numpy(np.ascontiguousarray(split.disp[s:s + batch], np.float32))
+            out.append(model.encoder(x)[0].numpy())
+    return np.concatenate(out)
+
+
+def anchors(split, rng, middle: bool = False) -> np.ndarray:
+    """(N, ANCHORS) frame indices whose codes a frame is decoded with: itself, and another random
+    frame of its sequence (with ``middle``, its sequence's middle frame: ``make eval``'s anchor)."""
+    idx = np.arange(len(split))
+    if middle:
+        other = np.empty_like(idx)
+        for s in np.unique(split.seq):
+            rows = idx[split.seq == s]
+            other[rows] = rows[len(rows) // 2]
+    else:
+        other = split.same_sequence(idx, rng)
+    return np.stack([idx, other], 1)
+
+
+def residuals(model, split, codes, anchor, batch: int = 32, log=print):
+    """What the frozen network misses, per (frame, anchor): (inputs (M, n_in) float32,
+    targets (M, V·3) float16 millimetres, masks (M, V) bool), M = N·ANCHORS. The decoder runs at
+    dynamics 0; the target is zero off the outfit's output mask (the decoder zeroes it there)."""
+    dec = model.decoder
+    P, D = dec.cfg.pose_dim, dec.cfg.motion_size
+    N, V = len(split), split.disp.shape[1]
+    M = N * anchor.shape[1]
+    X = np.zeros((M, dec.cfg.nz + P + D + split.outfit.shape[1]), np.float32)
+    T = np.zeros((M, V * 3), np.float16)
+    t0 = time.time()
+    rows = np.repeat(np.arange(N), anchor.shape[1])
+    anc = anchor.reshape(-1)
+    with torch.no_grad():
+        for s in range(0, M, batch):
+            r, a = rows[s:s + batch], anc[s:s + batch]
+            z = torch.from_numpy(codes[a])
+            cond = split.pose[r].copy()
+            cond[:, P + D] = 0.0  # dynamics 0: the pose-only network
+            pose, outfit = torch.from_numpy(cond), torch.from_numpy(split.outfit[r])
+            static = dec(z, pose, outfit).numpy()
+            gt = np.asarray(split.disp[r], np.float32)
+            m = (split.outfit[r] @ dec.out_mask.numpy())[..., None]
+            T[s:s + batch] = ((gt * m - static) * 1000).reshape(len(r), -1)
+            X[s:s + batch] = np.concatenate([codes[a], split.pose[r][:, :P + D], split.outfit[r]], 1)
+            if s // batch % 20 == 0:
+                log(f"  residuals {s + len(r)}/{M} ({time.time() - t0:.0f} s)")
+    return X, T
+
+
+def _head_out(head, x):
+    """The head's output in millimetres, (B, V·3), from its inputs (B, n_in) (what
+    :class:`capenet.nn.model.DynamicHead` computes, before the reshape, times 1000)."""
+    return 10.0 * (head.mlp(x) @ head.basis)
+
+
+def _mask_rows(T, V):
+    return np.abs(T.reshape(len(T), V, 3).astype(np.float32)).max(-1) > 0
+
+
+def evaluate_head(head, X, T, vmask, batch: int = 256) -> tuple[float, float]:
+    """(error with the head, error without it): the mean per-vertex distance in mm over the
+    ``vmask`` vertices (V,) bool, every row."""
+    V = vmask.shape[0]
+    e1 = e0 = 0.0
+    with torch.no_grad():
+        for s in range(0, len(X), batch):
+            t = torch.from_numpy(T[s:s + batch].astype(np.float32)).reshape(-1, V, 3)[:, vmask]
+            y = _head_out(head, torch.from_numpy(X[s:s + batch])).reshape(-1, V, 3)[:, vmask]
+            e1 += float((y - t).norm(dim=-1).mean(1).sum())
+            e0 += float(t.norm(dim=-1).mean(1).sum())
+    return e1 / len(X), e0 / len(X)
+
+
+def _load(args):
+    """(checkpoint state, config, model in eval mode) of a motion model's checkpoint."""
+    from .mesh import HIERARCHY_CACHE, cached_hierarchy
+    from .train import dataset_body
+
+    st = load_state(args.checkpoint)
+    cfg = config_from_dict(st["config"], st.get("config_path", args.checkpoint))
+    if cfg.network.motion_spec() is None:
+        raise SystemExit(f"{args.checkpoint}: a pose-only network (no motion input): nothing to fit")
+    body = dataset_body(args.data)
+    model = CAPE(cached_hierarchy(body.vertices, body.faces, HIERARCHY_CACHE), cfg.network)
+    model.load_state_dict(st["model"])
+    return st, cfg, model.eval()
+
+
+def _residual_sets(args, model, spec, log):
+    """(Xt, Tt, Xv, Tv): training and validation residuals (:func:`residuals`), computed once
+    per checkpoint and kept beside the output (``dynfit_residuals.npz``)."""
+    from .train import training_splits
+
+    cache = os.path.join(os.path.dirname(os.path.abspath(args.out or args.checkpoint)), "dynfit_residuals.npz")
+    key = f"{os.path.getmtime(args.checkpoint)}:{os.path.abspath(args.data)}:{args.seed}"
+    if os.path.isfile(cache) and str(np.load(cache)["key"]) == key:
+        d = np.load(cache)
+        log(f"residuals from {cache}")
+        return d["Xt"], d["Tt"], d["Xv"], d["Tv"]
+    train, val, _ = training_splits(args.data)
+    train.add_motion(spec)
+    val.add_motion(spec)
+    log(f"codes of {len(train)} training and {len(val)} validation frames")
+    rng = np.random.default_rng(args.seed)  # the anchors' own: the epochs draw the same whether cached or not
+    Xt, Tt = residuals(model, train, _codes(model, train), anchors(train, rng), log=log)
+    Xv, Tv = residuals(model, val, _codes(model, val), anchors(val, rng, middle=True), log=log)
+    with replaced(cache, "residual cache") as tmp, open(tmp, "wb") as fh:  # a kill leaves no half cache
+        np.savez(fh, key=np.array(key), Xt=Xt, Tt=Tt, Xv=Xv, Tv=Tv)
+    return Xt, Tt, Xv, Tv
+
+
+def _input_map(cfg, Xt, inputs: str, standardize: bool):
+    """(mean, scale) with x' = (x − mean) · scale the head's training input: standardised
+    (with ``standardize``) and zero on the groups (z, pose, motion, outfit) not in ``inputs``."""
+    n = cfg.network
+    P, D, nz = n.pose_dim, n.motion_size, n.nz
+    groups = {"z": slice(0, nz), "pose": slice(nz, nz + P), "motion": slice(nz + P, nz + P + D),
+              "outfit": slice(nz + P + D, Xt.shape[1])}
+    keep = np.zeros(Xt.shape[1], np.float32)
+    for g in inputs.split(","):
+        keep[groups[g]] = 1.0
+    if not standardize:
+        return np.zeros_like(keep), keep
+    return (Xt.mean(0) * keep).astype(np.float32), (keep / (Xt.std(0) + 1e-6)).astype(np.float32)
+
+
+def _fold_inputs(head, mean, scale) -> None:
+    """Fold x' = (x − mean) · scale into the head's first layer: the head then takes the
+    decoder's own inputs (what the add-on feeds it)."""
+    with torch.no_grad():
+        lin = head.mlp[0]
+        w = lin.weight * torch.from_numpy(scale)
+        lin.bias.sub_(w @ torch.from_numpy(mean))
+        lin.weight.copy_(w)
+
+
+def _epoch(head, opt, Xt, Tt, gmask, V, args, rng) -> float:
+    perm, tot = rng.permutation(len(Xt)), 0.0
+    for s in range(0, len(perm), args.batch):
+        b = np.sort(perm[s:s + args.batch])
+        x = torch.from_numpy(Xt[b])
+        t = torch.from_numpy(Tt[b].astype(np.float32)).reshape(len(b), V, 3)[:, gmask]
+        d = _head_out(head, x).reshape(len(b), V, 3)[:, gmask] - t
+        loss = (d.norm(dim=-1) if args.loss == "l2norm" else d.abs().sum(-1)).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        tot += float(loss.detach()) * len(b)
+    return tot / len(Xt)
+
+
+def fit(args) -> dict:
+    """Fit the head (see the module docstring); returns the report (and writes ``args.out``)."""
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    log = print if args.verbose else (lambda *_: None)
+    st, cfg, model = _load(args)
+    Xt, Tt, Xv, Tv = _residual_sets(args, model, cfg.network.motion_spec(), log)
+    V = Tt.shape[1] // 3
+    head = model.decoder.dynamic
+    garment = _mask_rows(Tv, V).any(0) | _mask_rows(Tt[::7], V).any(0)
+    before, base_val = evaluate_head(head, Xv, Tv, garment)  # the checkpoint's own head, and none
+    log(f"validation: pose-only residual {base_val:.3f} mm, with the checkpoint's head {before:.3f} mm")
+    if args.reinit:
+        for m in head.mlp:
+            if isinstance(m, torch.nn.Linear):
+                m.reset_parameters()
+        torch.nn.init.zeros_(head.mlp[-1].weight)
+        torch.nn.init.zeros_(head.mlp[-1].bias)
+        mean, scale = _input_map(cfg, Xt, args.inputs, bool(args.standardize))
+        Xt, Xv = (Xt - mean) * scale, (Xv - mean) * scale
+    for p in model.parameters():
+        p.requires_grad_(False)
+    for p in head.parameters():
+        p.requires_grad_(True)
+    opt = torch.optim.AdamW(head.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    best = {"epoch": 0, "val_mm": evaluate_head(head, Xv, Tv, garment)[0]}
+    best_state = {k: v.clone() for k, v in head.state_dict().items()}
+    curve, bad, t0, gmask = [], 0, time.time(), torch.from_numpy(garment)
+    for epoch in range(1, args.epochs + 1):
+        tr = _epoch(head, opt, Xt, Tt, gmask, V, args, rng)
+        v1 = evaluate_head(head, Xv, Tv, garment)[0]
+        curve.append({"epoch": epoch, "train_mm": tr, "val_mm": v1})
+        log(f"epoch {epoch}: train {tr:.3f}, val {v1:.3f} mm (pose-only {base_val:.3f}) {time.time() - t0:.0f} s")
+        if v1 < best["val_mm"] - 1e-4:
+            best, bad = {"epoch": epoch, "val_mm": v1}, 0
+            best_state = {k: v.clone() for k, v in head.state_dict().items()}
+        else:
+            bad += 1
+            if bad >= args.patience:
+                break
+    head.load_state_dict(best_state)
+    if args.reinit:
+        _fold_inputs(head, mean, scale)
+    report = {"checkpoint": os.path.relpath(args.checkpoint), "epochs_run": len(curve), "best": best,
+              "val_pose_only_mm": base_val, "val_checkpoint_head_mm": before, "curve": curve, "lr": args.lr,
+              "loss": args.loss, "inputs": args.inputs, "standardize": bool(args.standardize),
+              "anchors": "the frame's own code and another random frame's (train); the sequence's middle frame's (val)",
+              "seconds": round(time.time() - t0, 1)}
+    if args.out:
+        meta = dict(st.get("meta", {}), dynfit={k: v for k, v in report.items() if k != "curve"})
+        save_checkpoint(args.out, dict(st, model=model.state_dict(), meta=meta))
+        with replaced(os.path.splitext(args.out)[0] + ".json", "report") as tmp, open(tmp, "w") as f:
+            json.dump(report, f, indent=1)
+    return report
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", required=True, help="the trained motion model (runs/default/best.pt)")
+    ap.add_argument("--data", required=True, help="the packed dataset it was trained on")
+    ap.add_argument("--out", default="", help="the checkpoint to write, with the fitted head")
+    ap.add_argument("--epochs", type=int, default=200)
+    ap.add_argument("--patience", type=int, default=15)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--loss", choices=("l2norm", "l1"), default="l2norm")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--inputs", default="z,pose,motion,outfit", help="the head's inputs it may use (the others get zero weight)")
+    ap.add_argument("--standardize", type=int, default=1, help="standardise the head's inputs (folded into its first layer)")
+    ap.add_argument("--reinit", type=int, default=1, help="start the head afresh (1) or from the checkpoint's (0)")
+    ap.add_argument("--weight-decay", type=float, default=0.0)
+    ap.add_argument("--quiet", dest="verbose", action="store_false")
+    ap.add_argument("--threads", type=int, default=0)
+    args = ap.parse_args(argv)
+    fit(args)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
