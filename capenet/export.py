@@ -135,7 +135,8 @@ ATTRIBUTION = """\
 The body asset `{body}` in this bundle is derived from the `anny` parametric body model
 (NAVER Corp.; code Apache-2.0, MakeHuman-derived assets CC0 1.0): its default phenotype and
 topology, re-posed to a T-pose, with an SMPL-style 24-joint skeleton placed on it and anny's
-rig weights merged onto those joints. No SMPL data, template or code is contained.
+rig weights merged onto those joints, and a linear shape space made from other anny phenotypes
+(the fit's first step onto a user's mesh). No SMPL data, template or code is contained.
 
 The networks (`decoder.onnx`, `encoder.onnx`) implement the architecture of
 "Learning to Dress 3D People in Generative Clothing" (Ma et al., CVPR 2020), written anew for

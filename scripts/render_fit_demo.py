@@ -1,7 +1,7 @@
 """Render the fit picture for the user guide: three bodies of other shapes and topologies (the
 open body remeshed to 12,000 vertices with SMPL-FBX bone names; a heavy anny woman and a slim
-short anny man, remeshed, SMPL-X names), each dressed through its fit (skeleton alignment and
-surface registration) in two outfits, at one frame of the demo motion.
+short anny man, remeshed, SMPL-X names), each dressed through its fit (skeleton alignment, shape
+space and smooth ICP) in two outfits, at one frame of the demo motion.
 
     python scripts/render_fit_demo.py OUT.png [--outfits longlong,shortshort] [--seed 3] [--frame 30]
 

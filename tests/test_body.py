@@ -105,17 +105,21 @@ def test_rotation_roundtrip_and_pose_features():
 
 
 def test_regenerating_the_body_is_deterministic(body, tmp_path, anny_cache):
-    """`make body` rebuilds exactly the committed asset from anny's bundled data."""
+    """`make body` rebuilds the committed asset from anny's bundled data: the geometry exactly,
+    the shape space to float32 round-off."""
     pytest.importorskip("anny")
-    from capenet.body.anny_body import build_default_body
+    from capenet.body.anny_body import build_body_asset
 
     out = tmp_path / "b.npz"
-    build_default_body().save(out)
+    build_body_asset().save(out)
     rebuilt = Body.load(out)
     for k in ("vertices", "joints", "weights", "faces", "parents"):
         np.testing.assert_array_equal(getattr(rebuilt, k), getattr(body, k), err_msg=k)
-    with open(out, "rb") as a, open(__import__("tests.conftest", fromlist=["BODY_PATH"]).BODY_PATH, "rb") as b:
-        assert a.read() == b.read(), "asset file is not byte-for-byte reproducible"
+    # the shape space comes out of an eigen-solve, whose last bits depend on the CPU's BLAS
+    np.testing.assert_allclose(rebuilt.shape_directions, body.shape_directions, atol=1e-5)
+    np.testing.assert_allclose(rebuilt.shape_sd, body.shape_sd, rtol=1e-5)
+    assert body.shape_directions.shape == (10, body.n_vertices, 3)
+    np.testing.assert_allclose(np.linalg.norm(body.shape_directions.reshape(10, -1), axis=1), 1.0, atol=1e-5)
 
 
 def test_bad_body_assets_are_refused(body, tmp_path):
@@ -126,6 +130,8 @@ def test_bad_body_assets_are_refused(body, tmp_path):
         "nan": ("vertices", lambda a: np.where(np.arange(a.shape[0])[:, None] == 5, np.nan, a), "NaN"),
         "weights": ("weights", lambda a: a * 2, "sum to 1"),
         "faces": ("faces", lambda a: a + 100000, "index outside"),
+        "shape space": ("shape_directions", lambda a: a[:, :100], "shape_directions must be"),
+        "shape nan": ("shape_sd", lambda a: a * np.nan, "shape space must be finite"),
     }
     for case, (key, f, msg) in cases.items():
         d = dict(good)

@@ -71,7 +71,7 @@ def test_fit_reproduces_a_linear_field_exactly(body, remeshed):
 
     joints = {n: remeshed.joints[i] for i, n in enumerate(SMPL_JOINT_NAMES)}
     args = (remeshed.vertices, remeshed.faces, joints, remeshed.weights, list(SMPL_JOINT_NAMES))
-    fit = fit_correspondence(body, body.topology_hash, *args, register=False)  # onto the aligned body itself
+    fit = fit_correspondence(body, body.topology_hash, *args, register=False, shape_space=False)  # onto the aligned body itself
     Va = align_body(body, joints, remeshed.vertices, remeshed.weights, list(SMPL_JOINT_NAMES))[0]
     A = np.array([[0.02, -0.01, 0.03], [0.01, 0.04, -0.02], [-0.03, 0.02, 0.01]])
     b = np.array([0.001, -0.002, 0.003])
@@ -112,6 +112,46 @@ def test_fit_follows_a_taller_heavier_body(body, anny_cache):
     assert np.median(dist) < 0.01 and np.median(dist) < 0.3 * np.median(dist0)
 
 
+def test_the_shape_space_fit_recovers_a_known_shape(body):
+    """The linear route: a target that is the bundle body moved along its shape space (and set
+    in centimetres) gives back the coefficients, and the shaped body lands on it."""
+    from cape_addon.core.fit import align_body, fit_shape
+
+    c = np.array([0.9, -0.6, 0.4, 0.3, -0.15, 0.1, 0.0, 0.0, 0.05, 0.0]) * body.shape_sd
+    target = (body.vertices + np.einsum("k,kvd->vd", c, body.shape_directions)) * 100.0
+    joints = {n: body.joints[i] * 100.0 for i, n in enumerate(SMPL_JOINT_NAMES)}
+    Va, Mv, (s, _, _) = align_body(body, joints)
+    shaped, got = fit_shape(Va, Mv, body, target, body.faces, scale=s)
+    assert abs(s - 100.0) < 1e-6
+    # within the prior's pull and the point-to-plane slack: the large coefficients to a few %
+    np.testing.assert_allclose(got[:4], c[:4], rtol=0.1)
+    before = np.linalg.norm(Va - target, axis=1).mean()
+    after = np.linalg.norm(shaped - target, axis=1).mean()
+    assert after < 0.15 * before, (before, after)
+
+
+def test_carried_displacements_keep_their_side_of_the_surface():
+    """Whatever the stretch of a bone's map, a displacement that leaves the bundle body outward
+    arrives outward on the target, by the same normal amount scaled; its tangential part is
+    the bone map's."""
+    from cape_addon.core.fit import _outward_preserving
+
+    rng = np.random.default_rng(1)
+    M = np.eye(3) + 0.4 * rng.normal(size=(500, 3, 3))
+    nb, nt = rng.normal(size=(500, 3)), rng.normal(size=(500, 3))
+    nb /= np.linalg.norm(nb, axis=1, keepdims=True)
+    nt /= np.linalg.norm(nt, axis=1, keepdims=True)
+    d = rng.normal(size=(500, 3))
+    out = np.einsum("vij,vj->vi", _outward_preserving(M, nb, nt), d)
+    plain = np.einsum("vij,vj->vi", M, d)
+    alpha = np.linalg.norm(np.einsum("vij,vi->vj", M, nt), axis=1)
+    np.testing.assert_allclose((out * nt).sum(1), alpha * (d * nb).sum(1), atol=1e-9)
+    tangential = lambda x: x - (x * nt).sum(1, keepdims=True) * nt  # noqa: E731
+    np.testing.assert_allclose(tangential(out), tangential(plain), atol=1e-9)
+    assert ((np.sign((out * nt).sum(1)) == np.sign((d * nb).sum(1)))).all()
+    assert (np.sign((plain * nt).sum(1)) != np.sign((d * nb).sum(1))).mean() > 0.1  # M alone flips sides
+
+
 def test_a_mesh_the_body_does_not_fit_is_refused(body):
     """A rigged box is no body: the fit would dress none of its vertices, so it is refused with
     the counts of why."""
@@ -127,18 +167,21 @@ def test_a_mesh_the_body_does_not_fit_is_refused(body):
 
 
 #: anny phenotypes far from the default body (adults at the extremes of gender, weight, muscle,
-#: age and height)
+#: age and height; none of them is one the body asset's shape space was made from,
+#: capenet.body.anny_body.SHAPE_PHENOTYPES)
 FAR_BODIES = {"heavy woman": {"gender": 1.0, "weight": 1.0, "muscle": 0.0},
               "slim short man": {"gender": 0.0, "weight": 0.0, "height": 0.0},
-              "heavy old man": {"gender": 0.0, "weight": 1.0, "age": 1.0, "height": 1.0}}
+              "heavy old man": {"gender": 0.0, "weight": 1.0, "age": 1.0, "height": 1.0},
+              "tall thin young woman": {"gender": 1.0, "weight": 0.1, "height": 1.0, "age": 0.55, "proportions": 1.0}}
 
 
 def test_bodies_of_other_shapes_are_dressed_whole(body, anny_cache):
     """Fit v2: on phenotypes far from the default body (remeshed to another topology), the
     share of clothed vertices per region (moved more than 2 mm at the rest pose) is at least
     95 % of the default body's in every region an outfit covers, in every outfit, and no
-    clothing points into the body. Without the registration (the skeleton alignment alone) the
-    heavy woman's torso is half bare."""
+    clothing points into the body. Both routes of the registration are measured on the heavy
+    woman: the skeleton alignment alone leaves her torso half bare; the linear shape space alone
+    dresses it; the shape space then the smooth ICP (the default) lands closest to her surface."""
     pytest.importorskip("anny")
     from capenet.body.anny_body import build_default_body
     from capenet.body.standins import remesh
@@ -154,10 +197,10 @@ def test_bodies_of_other_shapes_are_dressed_whole(body, anny_cache):
     offsets = {o: clamp_outside(dec.decode(np.zeros((1, b.latent_size), np.float32), feats, outfit_one_hot(b, o)),
                                 b.body.normals) for o in b.outfits}
 
-    def shares(target, register=True):
+    def shares(target, **route):
         joints = {n: target.joints[i] for i, n in enumerate(SMPL_JOINT_NAMES)}
         fit = fit_correspondence(b.body, b.body.topology_hash, target.vertices, target.faces, joints, target.weights,
-                                 list(SMPL_JOINT_NAMES), register=register)
+                                 list(SMPL_JOINT_NAMES), **route)
         own = target.weights.argmax(1)
         n = vertex_normals(target.vertices, target.faces)
         out = {}
@@ -179,15 +222,23 @@ def test_bodies_of_other_shapes_are_dressed_whole(body, anny_cache):
         short += [(name, o, r, round(got[o][r] / ref[o][r], 3)) for o in offsets for r in REGIONS
                   if ref[o][r] >= 0.85 and got[o][r] < 0.95 * ref[o][r]]
         assert set(fit.info["regions"]) == set(REGIONS) and fit.info["registered"]
+        assert len(fit.info["shape_coefficients_mm"]) == len(b.body.shape_sd)
         if name == "heavy woman":
             # displacements carried in the registered surface's own frame: the bundle body's
             # outward normal arrives along the target's (torso, 5th percentile of the cosine:
-            # 0.88; with the bones' maps alone 0.86)
+            # 0.93; turned with the surface's normal from the aligned body's 0.88, the bones'
+            # maps alone 0.86)
             moved = fit.transfer(0.005 * b.body.normals[None], b.body.faces)[0]
             n = vertex_normals(target.vertices, target.faces)
             torso = fit.valid & np.isin(target.weights.argmax(1), [SMPL_JOINT_NAMES.index(j) for j in REGIONS["torso"]])
             cos = (moved[torso] * n[torso]).sum(1) / np.linalg.norm(moved[torso], axis=1)
-            assert np.percentile(cos, 5) > 0.87 and cos.mean() > 0.95, (np.percentile(cos, 5), cos.mean())
-            before, _ = shares(target, register=False)
-            assert before["longlong"]["torso"] < 0.7 * ref["longlong"]["torso"], before["longlong"]["torso"]
+            assert np.percentile(cos, 5) > 0.9 and cos.mean() > 0.96, (np.percentile(cos, 5), cos.mean())
+            torso_share = lambda g: g["longlong"]["torso"] / ref["longlong"]["torso"]  # noqa: E731
+            bones, _ = shares(target, register=False, shape_space=False)
+            linear, _ = shares(target, register=False)
+            _, icp = shares(target, shape_space=False)
+            assert torso_share(bones) < 0.7 and torso_share(linear) > 0.95, (torso_share(bones), torso_share(linear))
+            residual = lambda f: f.info["regions"]["torso"]["residual_mm"]  # noqa: E731
+            # measured 4.8 mm after both steps, 10.2 after the ICP alone, 8.2 after the shape space alone
+            assert residual(fit) < 0.6 * residual(icp), (residual(fit), residual(icp))
     assert not short, short

@@ -86,6 +86,9 @@ class CAPE_PT_model(_Sub, bpy.types.Panel):
                 else:
                     i = fit.info
                     row.label(text=f"Fitted: {i['vertices'] - i['invalid']}/{i['vertices']} vertices dressed", icon="CHECKMARK")
+                    from ..core.fit import residual_line
+
+                    _wrapped(col.column(align=True), residual_line(i), icon="MOD_SHRINKWRAP")
                     bare = [f"{r} {v['bare']}" for r, v in i.get("regions", {}).items() if v["bare"]]
                     if bare:  # the garment regions with vertices left bare (the fit's report)
                         _wrapped(col.column(align=True), "Bare: " + ", ".join(bare), icon="INFO")

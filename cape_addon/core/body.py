@@ -68,6 +68,10 @@ class Body:
     joint_names: tuple[str, ...]
     weights: np.ndarray  # (V, J) float64
     smpl_to_body: np.ndarray  # (3, 3) float64
+    #: optional linear shape space of the rest mesh (the fit's first registration step): K unit
+    #: directions (K, V, 3) in the body frame and each coefficient's prior sd (K,) metres
+    shape_directions: np.ndarray | None = None
+    shape_sd: np.ndarray | None = None
 
     @property
     def n_vertices(self) -> int:
@@ -105,24 +109,27 @@ class Body:
             joint_names=tuple(str(n) for n in d["joint_names"]),
             weights=d["weights"].astype(np.float64),
             smpl_to_body=d["smpl_to_body"].astype(np.float64),
+            shape_directions=d["shape_directions"].astype(np.float64) if "shape_directions" in d else None,
+            shape_sd=d["shape_sd"].astype(np.float64) if "shape_sd" in d else None,
         )
         body.validate(os.fspath(path))
         return body
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the asset (float32 geometry, int32 indices), reproducibly."""
-        save_npz(
-            path,
-            {
-                "vertices": self.vertices.astype(np.float32),
-                "faces": self.faces.astype(np.int32),
-                "joints": self.joints.astype(np.float32),
-                "parents": self.parents.astype(np.int32),
-                "joint_names": np.array(self.joint_names, dtype="<U32"),
-                "weights": self.weights.astype(np.float32),
-                "smpl_to_body": self.smpl_to_body.astype(np.float32),
-            },
-        )
+        arrays = {
+            "vertices": self.vertices.astype(np.float32),
+            "faces": self.faces.astype(np.int32),
+            "joints": self.joints.astype(np.float32),
+            "parents": self.parents.astype(np.int32),
+            "joint_names": np.array(self.joint_names, dtype="<U32"),
+            "weights": self.weights.astype(np.float32),
+            "smpl_to_body": self.smpl_to_body.astype(np.float32),
+        }
+        if self.shape_directions is not None:
+            arrays["shape_directions"] = self.shape_directions.astype(np.float32)
+            arrays["shape_sd"] = np.asarray(self.shape_sd).astype(np.float32)
+        save_npz(path, arrays)
 
     def validate(self, where: str = "body") -> None:
         """Raise ``ValueError`` for the first inconsistency found."""
@@ -141,6 +148,13 @@ class Body:
             (np.allclose(self.weights.sum(1), 1.0, atol=1e-4), "skinning weights must sum to 1 per vertex"),
             (self.smpl_to_body.shape == (3, 3) and np.allclose(self.smpl_to_body @ self.smpl_to_body.T, np.eye(3), atol=1e-5), "smpl_to_body must be a rotation"),
         ]
+        if self.shape_directions is not None or self.shape_sd is not None:
+            D, sd = self.shape_directions, self.shape_sd
+            checks.append((D is not None and sd is not None and D.ndim == 3 and D.shape[1:] == (V, 3)
+                           and np.shape(sd) == (D.shape[0],) and 0 < D.shape[0] <= 64,
+                           f"shape_directions must be (K, {V}, 3) with K <= 64 and shape_sd (K,)"))
+            checks.append((D is not None and sd is not None and np.isfinite(D).all() and np.isfinite(sd).all()
+                           and (np.asarray(sd) >= 0).all(), "the shape space must be finite, its sd non-negative"))
         for ok, msg in checks:
             if not ok:
                 raise ValueError(f"{where}: {msg}")

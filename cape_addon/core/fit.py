@@ -10,11 +10,16 @@ Fit (:func:`fit_correspondence`):
    girth ratio (mean distance of the bone's skin to the bone axis, target over bundle); the
    bundle body is deformed by blending these maps with its skinning weights, so arm length,
    height and girth follow the target;
-3. the aligned body is registered onto the target's surface (:func:`register_body`: a smooth
-   non-rigid ICP, stiff to supple), reaching breasts, belly and back the bones cannot tell;
+3. the aligned body is registered onto the target's surface in two steps, reaching breasts,
+   belly, back and thighs the bones cannot tell: first the body's linear shape space, where its
+   asset has one (:func:`fit_shape`: a few directions of anny's phenotype space stored in
+   ``body.npz``, fitted by regularised least squares), then a smooth non-rigid ICP, stiff to
+   supple (:func:`register_body`), for what remains;
 4. every target vertex gets its closest point on that registered body (triangle + barycentric
    weights) and the local frame change there: the blended linear map of the bones (rotation and
-   scale), turned with the registered surface's normal, which carries a displacement decoded on
+   scale), turned so that the bundle body's normal arrives along the registered surface's, with
+   the normal component of its output made the bundle's (:func:`_outward_preserving`: what
+   points out of the bundle body points out of the target); it carries a displacement decoded on
    the bundle's own body onto the target.
 
 Vertices without a good correspondence get zero displacement: farther than ``max_distance``
@@ -197,6 +202,15 @@ def _region_report(body, tri, bary, dist_m, valid, far, bent, bare) -> dict:
     return out
 
 
+def residual_line(info: dict) -> str:
+    """One line of a fit's report (``Fit.info``) for the panel: how the body was registered and
+    the median distance left per region, in millimetres of the bundle body."""
+    how = " + ".join(w for w, on in (("shape space", info.get("shape_coefficients_mm")),
+                                    ("smooth ICP", info.get("registered"))) if on) or "the bones alone"
+    left = ", ".join(f"{r} {v['residual_mm']:.1f}" for r, v in info.get("regions", {}).items())
+    return f"Registered by {how}; left: {left} mm" if left else f"Registered by {how}"
+
+
 def _rotations_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(N, 3, 3) the smallest rotations taking the directions ``a`` (N, 3) to ``b`` (N, 3)
     (Rodrigues); the identity where they are opposite or degenerate."""
@@ -210,6 +224,61 @@ def _rotations_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     R = np.eye(3)[None] + K + (K @ K) * f[:, None, None]
     R[c <= -0.999] = np.eye(3)
     return R
+
+
+def _outward_preserving(M: np.ndarray, nb: np.ndarray, nt: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) the maps ``M`` with their output's normal component replaced: a displacement
+    ``d`` (bundle frame) arrives with ``(M'd)·n_t = |Mᵀn_t| (d·n_b)``, its tangential part as ``M``
+    gives it. So what points out of the bundle body (``d·n_b ≥ 0``, what Keep Outside leaves)
+    points out of the target (``n_t``: the target's normal), whatever the stretch of ``M``.
+    nb, nt: (N, 3) the bundle body's normal at the correspondence and the target's."""
+    nb = nb / np.maximum(np.linalg.norm(nb, axis=1, keepdims=True), 1e-12)
+    nt = nt / np.maximum(np.linalg.norm(nt, axis=1, keepdims=True), 1e-12)
+    mt = np.einsum("vij,vi->vj", M, nt)  # Mᵀn_t: the covector of the output's normal component
+    alpha = np.linalg.norm(mt, axis=1, keepdims=True)
+    return M + nt[:, :, None] * (alpha * nb - mt)[:, None, :]
+
+
+#: the shape-space fit: ICP rounds, the assumed point-to-plane noise (metres of the bundle
+#: body) against the coefficients' prior spread, and which pairs pull (as in the registration)
+SHAPE_FIT = {"rounds": 8, "noise": 0.004, "handles": 3000, "targets": 6000, "max_distance": 0.08, "min_cos": 0.5}
+
+
+def fit_shape(Va: np.ndarray, Mv: np.ndarray, body: Body, P: np.ndarray, P_faces: np.ndarray, scale: float = 1.0,
+              keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Fit the bundle body's linear shape space (``body.shape_directions``) to the target surface,
+    after the skeleton alignment: the coefficients ``c`` (K,) minimise the point-to-plane distance
+    of the body's vertices to their nearest target points plus a Gaussian prior on ``c`` (the
+    spread ``body.shape_sd`` the directions had over the phenotypes they were made from), a few
+    ICP rounds of one (K, K) solve each.
+
+    Args:
+        Va: (V, 3) the aligned bundle body (target units); Mv: (V, 3, 3) the alignment's per-vertex
+            linear maps (bundle frame → target units), which carry the directions along.
+        P, P_faces: the target mesh (Vt, 3), (Ft, 3); keep: (V,) bool vertices that do not pull.
+    Returns:
+        ((V, 3) the shaped body in target units, (K,) the coefficients in metres of the bundle body).
+    """
+    cfg = SHAPE_FIT
+    D = np.einsum("vij,kvj->kvi", Mv, body.shape_directions)  # (K, V, 3) target units
+    V = len(Va)
+    handles = np.arange(0, V, max(1, V // cfg["handles"]))
+    if keep is not None:
+        handles = handles[~keep[handles]]
+    sub = np.arange(0, len(P), max(1, len(P) // cfg["targets"]))
+    Ps, Pns = np.asarray(P, np.float64)[sub], vertex_normals(P, np.asarray(P_faces))[sub]
+    prior = (cfg["noise"] / np.maximum(body.shape_sd, 1e-9)) ** 2  # noise² / sd², both bundle metres
+    c = np.zeros(len(D))
+    for _ in range(cfg["rounds"]):
+        X = Va + np.einsum("k,kvd->vd", c, D)
+        nn, d2 = knn(X[handles], Ps, 1)
+        q, n = Ps[nn[:, 0]], Pns[nn[:, 0]]
+        Nx = vertex_normals(X, body.faces)[handles]
+        ok = (np.sqrt(d2[:, 0]) < cfg["max_distance"] * scale) & ((Nx * n).sum(1) > cfg["min_cos"])
+        A = np.einsum("hd,khd->hk", n[ok], D[:, handles[ok]]) / scale  # per unit of c (bundle metres)
+        b = ((q[ok] - Va[handles[ok]]) * n[ok]).sum(1) / scale
+        c = np.linalg.solve(A.T @ A + np.diag(prior), A.T @ b)
+    return Va + np.einsum("k,kvd->vd", c, D), c
 
 
 #: the non-rigid registration's stiffness schedule (the weight of the membrane term against
@@ -273,33 +342,41 @@ def register_body(Va: np.ndarray, faces: np.ndarray, P: np.ndarray, P_faces: np.
 def fit_correspondence(body: Body, topology_hash: str, target_vertices: np.ndarray, target_faces: np.ndarray,
                        target_joints: dict[str, np.ndarray], target_weights: np.ndarray | None = None,
                        target_joint_order: list[str] | None = None, max_distance: float = 0.03,
-                       max_normal_angle: float = 60.0, register: bool = True) -> Fit:
+                       max_normal_angle: float = 60.0, register: bool = True, shape_space: bool = True) -> Fit:
     """Fit the bundle body to a target mesh in the rest pose; see the module docstring.
 
     Args:
         target_vertices: (Vt, 3) rest coordinates (mesh units); target_faces: (Ft, 3) triangles.
         target_joints: SMPL joint name → (3,) rest joint position, mesh units.
         max_distance: in metres of the bundle body (scaled into target units).
-        register: after the skeleton alignment, register the body onto the target's surface
-            (:func:`register_body`); the thresholds then apply to the registered body.
+        shape_space: after the skeleton alignment, fit the body's linear shape space where it
+            has one (:func:`fit_shape`).
+        register: then register the body onto the target's surface (:func:`register_body`);
+            the thresholds apply to the registered body.
     """
     P = np.asarray(target_vertices, np.float64)
     if P.ndim != 2 or P.shape[1] != 3 or not np.isfinite(P).all():
         raise FitError("target vertices must be finite (Vt, 3)")
     Va, Mv, (s, R, _) = align_body(body, target_joints, P, target_weights, target_joint_order)
     nc = [SMPL_JOINT_NAMES.index(n) for n in NO_CLOTHING]
-    aligned = Va
+    aligned, keep = Va, body.weights[:, nc].sum(1) > 0.5
+    coeffs = None
+    if shape_space and body.shape_directions is not None:
+        Va, coeffs = fit_shape(Va, Mv, body, P, target_faces, scale=s, keep=keep)
+    shaped = Va
     if register:
-        Va = register_body(Va, body.faces, P, target_faces, scale=s, keep=body.weights[:, nc].sum(1) > 0.5)
+        Va = register_body(Va, body.faces, P, target_faces, scale=s, keep=keep)
     tri, bary, dist = closest_points_on_mesh(P, Va, body.faces)
     tv = body.faces[tri]
     M = np.einsum("vk,vkij->vij", bary, Mv[tv])
-    if register:  # the local frame of the registered surface: its normal's turn from the aligned body's
-        n0 = np.einsum("vk,vkd->vd", bary, vertex_normals(aligned, body.faces)[tv])
+    nb = np.einsum("vk,vkd->vd", bary, body.normals[tv])  # the bundle body's normal there (bundle frame)
+    if register or coeffs is not None:  # the local frame of the registered surface: the bones' map, turned
+        # so that the bundle body's normal arrives along the registered surface's
         n1 = np.einsum("vk,vkd->vd", bary, vertex_normals(Va, body.faces)[tv])
-        M = _rotations_between(n0, n1) @ M
+        M = _rotations_between(np.einsum("vij,vj->vi", M, nb), n1) @ M
     # validity: distance, normals, clothing-free regions
     Nt = vertex_normals(P, np.asarray(target_faces))
+    M = _outward_preserving(M, nb, Nt)
     Na = vertex_normals(Va, body.faces)
     n_at = np.einsum("vk,vkd->vd", bary, Na[tv])
     n_at /= np.maximum(np.linalg.norm(n_at, axis=1, keepdims=True), 1e-12)
@@ -319,6 +396,8 @@ def fit_correspondence(body: Body, topology_hash: str, target_vertices: np.ndarr
             "max_distance": float(max_distance * s), "max_normal_angle": float(max_normal_angle),
             "mean_distance": float(dist[valid].mean()) if valid.any() else float("nan"), "scale": float(s),
             "rotation": np.asarray(R).tolist(), "registered": bool(register),
-            "registration_mean_move": float(np.linalg.norm(Va - aligned, axis=1).mean() / s),
+            "shape_coefficients_mm": None if coeffs is None else [round(float(c) * 1000, 2) for c in coeffs],
+            "shape_mean_move": float(np.linalg.norm(shaped - aligned, axis=1).mean() / s),
+            "registration_mean_move": float(np.linalg.norm(Va - shaped, axis=1).mean() / s),
             "regions": _region_report(body, tri, bary, dist / s, valid, far, bent, bare)}
     return Fit(tri, bary.astype(np.float32), M.astype(np.float32), valid, topology_hash, info)

@@ -234,16 +234,70 @@ def build_default_body(phenotype: dict | None = None) -> Body:
     return body
 
 
+#: the phenotypes whose shapes span the body asset's linear shape space (the fit's first
+#: registration step, :func:`cape_addon.core.fit.fit_shape`): each axis at its ends (age from a
+#: teenager, 0.45, to old age), and the pairs that shape the torso most (gender with weight,
+#: muscle and age); the default phenotype is the rest of each
+SHAPE_PHENOTYPES: tuple[dict, ...] = (
+    *({k: v} for k, ends in {"gender": (0.0, 1.0), "weight": (0.0, 1.0), "muscle": (0.0, 1.0), "age": (0.45, 1.0),
+                             "height": (0.0, 1.0), "proportions": (0.0, 1.0)}.items() for v in ends),
+    *({"gender": g, "weight": w} for g in (0.0, 1.0) for w in (0.0, 1.0)),
+    *({"gender": g, "muscle": m, "weight": 0.5} for g in (0.0, 1.0) for m in (0.0, 1.0)),
+    *({"gender": g, "age": 1.0, "weight": w} for g in (0.0, 1.0) for w in (0.2, 0.9)),
+)
+#: how many directions the asset keeps (99 % of the phenotypes' residual energy)
+SHAPE_DIRECTIONS = 10
+
+
+def shape_space(base: Body, phenotypes=SHAPE_PHENOTYPES, k: int = SHAPE_DIRECTIONS) -> tuple[np.ndarray, np.ndarray]:
+    """The linear shape space of ``base``: what the fit's skeleton alignment cannot explain.
+
+    For each phenotype, ``base`` is aligned to that phenotype's skeleton and girth
+    (:func:`cape_addon.core.fit.align_body`, exactly as the fit aligns it to a user's mesh); the
+    residual (the phenotype's vertices minus the aligned body's, carried back into ``base``'s
+    frame by the inverse of the alignment's per-vertex maps) is one sample. The principal
+    directions of these residuals (through zero: ``base`` itself is the origin) are the space.
+
+    Returns:
+        (directions (k, V, 3) unit norm over all coordinates, sd (k,) metres: each coefficient's
+        root mean square over the phenotypes, the fit's prior spread).
+    """
+    from cape_addon.core.fit import align_body
+
+    R = []
+    for p in phenotypes:
+        B = build_default_body(p)
+        joints = {n: B.joints[i] for i, n in enumerate(SMPL_JOINT_NAMES)}
+        Va, Mv, _ = align_body(base, joints, B.vertices, B.weights, list(SMPL_JOINT_NAMES))
+        R.append(np.linalg.solve(Mv, (B.vertices - Va)[..., None])[..., 0].ravel())
+    R = np.asarray(R)
+    # principal directions from the small Gram matrix (n × n), signs fixed: reproducible
+    lam, U = np.linalg.eigh(R @ R.T)
+    order = np.argsort(lam)[::-1][:k]
+    S = np.sqrt(np.maximum(lam[order], 0.0))
+    D = (U[:, order].T @ R) / S[:, None]
+    D *= np.sign(D[np.arange(k), np.abs(D).argmax(1)])[:, None]
+    return D.reshape(k, -1, 3), S / np.sqrt(len(R))
+
+
+def build_body_asset() -> Body:
+    """The committed asset (``make body``): the default body with its shape space."""
+    body = build_default_body()
+    body.shape_directions, body.shape_sd = shape_space(body)
+    body.validate("anny default body")
+    return body
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out", help="output .npz path")
     args = ap.parse_args(argv)
-    body = build_default_body()
+    body = build_body_asset()
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     body.save(args.out)
     ext = body.vertices.max(0) - body.vertices.min(0)
     print(f"wrote {args.out}: {body.n_vertices} vertices, {len(body.faces)} triangles, "
-          f"extent {ext.round(3).tolist()} m, {body.topology_hash[:23]}")
+          f"extent {ext.round(3).tolist()} m, {body.topology_hash[:23]}, {len(body.shape_sd)} shape directions")
     return 0
 
 

@@ -13,15 +13,32 @@ from cape_addon.core.geometry import closest_points_on_mesh, mesh_edges
 from ..mesh import DECIMATION_CACHE, cached_decimation
 
 
+def subdivided(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One midpoint subdivision: every triangle (F, 3) into four, a new vertex at the middle of
+    every edge. Returns (V + E, 3) vertices (the originals first) and (4F, 3) triangles."""
+    e = mesh_edges(faces)
+    V = len(vertices)
+    mid = {(int(a), int(b)): V + k for k, (a, b) in enumerate(e)}
+    m = np.array([[mid[tuple(sorted((int(f[i]), int(f[(i + 1) % 3]))))] for i in range(3)] for f in faces])
+    a, b, c = faces.T
+    ab, bc, ca = m.T
+    out = np.concatenate([np.stack(t, 1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
+    return np.concatenate([vertices, 0.5 * (vertices[e[:, 0]] + vertices[e[:, 1]])]), out
+
+
 def remesh(body: Body, n_vertices: int, relax: int = 2) -> Body:
     """``body`` with about ``n_vertices`` new vertices on its surface.
 
-    Quadric decimation to ``n_vertices``, then ``relax`` rounds of moving every vertex to the
-    centroid of its neighbours and back onto the original surface, so no vertex sits where an
-    original one did; skinning weights are interpolated from the original triangles.
+    Quadric decimation to ``n_vertices`` (of the midpoint-subdivided body where it asks for more
+    vertices than the body has), then ``relax`` rounds of moving every vertex to the centroid of
+    its neighbours and back onto the original surface, so no vertex sits where an original one
+    did; skinning weights are interpolated from the original triangles.
     """
-    keep, faces = cached_decimation(body.vertices, body.faces, n_vertices, DECIMATION_CACHE)
-    V = body.vertices[keep].copy()
+    src, src_faces = body.vertices, body.faces
+    while len(src) < n_vertices:
+        src, src_faces = subdivided(src, src_faces)
+    keep, faces = cached_decimation(src, src_faces, n_vertices, DECIMATION_CACHE)
+    V = src[keep].copy()
     n = len(V)
     e = mesh_edges(faces)
     deg = np.bincount(e.ravel(), minlength=n).astype(float)

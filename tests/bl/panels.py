@@ -128,6 +128,8 @@ _bl.activate(fitted)
 assert bpy.ops.cape.fit() == {"FINISHED"}
 fitted_draw = draw_all(fitted, "fitted")
 assert ("operator", "cape.fit") in sum(fitted_draw.values(), [])
+fit_lines = " ".join(t for k, t in sum(fitted_draw.values(), []) if k == "label")
+assert "Registered by shape space + smooth ICP; left: torso" in fit_lines, fit_lines
 # undo: every operator that changes the scene takes part in it; those that only write files
 # (exports) say in their description that they cannot be undone
 ops = _bl.addon("blender.operators")
