@@ -1,4 +1,5 @@
 """Dressing another topology through a fitted correspondence (pure core, no bpy)."""
+import dataclasses
 import os
 
 import numpy as np
@@ -181,7 +182,8 @@ def test_bodies_of_other_shapes_are_dressed_whole(body, anny_cache):
     95 % of the default body's in every region an outfit covers, in every outfit, and no
     clothing points into the body. Both routes of the registration are measured on the heavy
     woman: the skeleton alignment alone leaves her torso half bare; the linear shape space alone
-    dresses it; the shape space then the smooth ICP (the default) lands closest to her surface."""
+    dresses it; the shape space then the smooth ICP (the default) lands closest to her surface.
+    One body is fitted again in centimetres with Y up."""
     pytest.importorskip("anny")
     from capenet.body.anny_body import build_default_body
     from capenet.body.standins import remesh
@@ -197,7 +199,7 @@ def test_bodies_of_other_shapes_are_dressed_whole(body, anny_cache):
     offsets = {o: clamp_outside(dec.decode(np.zeros((1, b.latent_size), np.float32), feats, outfit_one_hot(b, o)),
                                 b.body.normals) for o in b.outfits}
 
-    def shares(target, **route):
+    def shares(target, unit=1.0, **route):  # unit: metres per mesh unit
         joints = {n: target.joints[i] for i, n in enumerate(SMPL_JOINT_NAMES)}
         fit = fit_correspondence(b.body, b.body.topology_hash, target.vertices, target.faces, joints, target.weights,
                                  list(SMPL_JOINT_NAMES), **route)
@@ -206,8 +208,8 @@ def test_bodies_of_other_shapes_are_dressed_whole(body, anny_cache):
         out = {}
         for o, off in offsets.items():
             d = fit.transfer(off, b.body.faces)[0]
-            moved = np.linalg.norm(d, axis=1) > 2e-3
-            assert (np.einsum("vk,vk->v", d[moved], n[moved]) < -1e-3).mean() == 0.0, o  # nothing inward
+            moved = np.linalg.norm(d, axis=1) > 2e-3 / unit
+            assert (np.einsum("vk,vk->v", d[moved], n[moved]) < -1e-3 / unit).mean() == 0.0, o  # nothing inward
             out[o] = {r: moved[np.isin(own, [SMPL_JOINT_NAMES.index(j) for j in js])].mean() for r, js in REGIONS.items()}
         return out, fit
 
@@ -241,4 +243,9 @@ def test_bodies_of_other_shapes_are_dressed_whole(body, anny_cache):
             residual = lambda f: f.info["regions"]["torso"]["residual_mm"]  # noqa: E731
             # measured 4.8 mm after both steps, 10.2 after the ICP alone, 8.2 after the shape space alone
             assert residual(fit) < 0.6 * residual(icp), (residual(fit), residual(icp))
+        if name == "slim short man":  # the same body in centimetres, Y up: the same clothed shares
+            C = 100.0 * np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
+            cm = dataclasses.replace(target, vertices=target.vertices @ C.T, joints=target.joints @ C.T)
+            got_cm, _ = shares(cm, unit=0.01)
+            assert all(abs(got_cm[o][r] - got[o][r]) < 0.005 for o in offsets for r in REGIONS), (got_cm, got)
     assert not short, short
