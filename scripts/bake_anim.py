@@ -157,11 +157,8 @@ def set_bone_map_file(bpy, obj, path: str) -> None:
     dresser.set_bone_map(obj.cape, {**dresser.bone_map_dict(obj.cape), **mapping}, joints)
 
 
-def main(argv) -> int:
-    a = parse(argv)
-    t0 = time.perf_counter()
-    import bpy
-
+def open_scene(bpy, a):
+    """The scene to bake: the --blend file, or the demo scene; returns the mesh to dress."""
     if a.blend:
         if not os.path.isfile(a.blend):
             raise Fail(f"--blend: no such file {a.blend}")
@@ -176,8 +173,13 @@ def main(argv) -> int:
         print(f"bake_anim: demo scene: {obj.name}, frames {bpy.context.scene.frame_start}-{bpy.context.scene.frame_end}", flush=True)
     if not a.demo or a.object:
         obj = find_object(bpy, a.object)
-    view_layer = bpy.context.view_layer
-    view_layer.objects.active = obj
+    bpy.context.view_layer.objects.active = obj
+    return obj
+
+
+def apply_settings(bpy, obj, a) -> None:
+    """The command line's settings on the object's CAPE settings (what the panel sets), with
+    the panel's own limits."""
     s = obj.cape
     if a.bundle:
         s.bundle_path = os.path.abspath(a.bundle)
@@ -207,40 +209,38 @@ def main(argv) -> int:
                 raise Fail(f"--{exc}") from None
     if a.allow_inside:
         s.keep_outside = False
-    fitting = addon_module(bpy, "blender.fitting")
-    bundle = addon_module(bpy, "blender.state").bundle_for(obj, networks=False)
-    if a.refit or (not fitting.same_topology(obj, bundle) and fitting.stored_fit(obj, bundle) is None):
+
+
+def prepare(bpy, obj, a, bundle) -> None:
+    """What the artist does before baking, through the same operators: Fit to Mesh where the
+    mesh needs a fit (or --refit), Import Pose File on the armature (--pose-file)."""
+    if a.refit or addon_module(bpy, "blender.fitting").needs_fit(obj, bundle):
         print(f"bake_anim: fitting the bundle's body to {obj.name} ({len(obj.data.vertices)} vertices)", flush=True)
         op(bpy.ops.cape.fit)
-    if a.pose_file:
-        arm = obj.find_armature() or next((m.object for m in obj.modifiers if m.type == "ARMATURE" and m.object), None)
-        if arm is None:
-            raise Fail(f"{obj.name} has no armature to key the pose file on")
-        view_layer.objects.active = arm
-        scn = bpy.context.scene
-        was = scn.frame_start, scn.frame_end
-        op(bpy.ops.cape.import_pose, filepath=os.path.abspath(a.pose_file), frame_start=scn.frame_start,
-           scene_range=not a.frames)  # the scene plays the motion, unless --frames says which frames
-        if not a.frames and was != (scn.frame_start, scn.frame_end):
-            print(f"bake_anim: frames {scn.frame_start}-{scn.frame_end}: the pose file's motion (the scene had "
-                  f"{was[0]}-{was[1]}; --frames A-B bakes others)", flush=True)
-        view_layer.objects.active = obj
-    start, end = parse_frames(a.frames, bpy.context.scene, addon_module(bpy, "core.dressing").MAX_FRAME)
-    dyn = f", dynamics {s.dynamics:g}" if bundle.motion is not None else ""
-    print(f"bake_anim: baking {obj.name} frames {start}-{end}, outfit {s.outfit}, seed {s.seed}{dyn}", flush=True)
-    op(bpy.ops.cape.bake, frame_start=start, frame_end=end)
-    if a.materials:
-        preview, dresser = addon_module(bpy, "blender.preview"), addon_module(bpy, "blender.dresser")
-        preview.split_garments(obj, dresser.cached_dresser(obj)[0])
-        print(f"bake_anim: garments as materials: {', '.join(m.name for m in obj.data.materials if m)}", flush=True)
-    if a.alembic:
-        os.makedirs(os.path.dirname(os.path.abspath(a.alembic)) or ".", exist_ok=True)
-        op(bpy.ops.cape.export_alembic, filepath=os.path.abspath(a.alembic))
-        print(f"bake_anim: wrote {os.path.abspath(a.alembic)}", flush=True)
-    if a.usd:
-        os.makedirs(os.path.dirname(os.path.abspath(a.usd)) or ".", exist_ok=True)
-        op(bpy.ops.cape.export_usd, filepath=os.path.abspath(a.usd))
-        print(f"bake_anim: wrote {os.path.abspath(a.usd)}", flush=True)
+    if not a.pose_file:
+        return
+    arm = obj.find_armature() or next((m.object for m in obj.modifiers if m.type == "ARMATURE" and m.object), None)
+    if arm is None:
+        raise Fail(f"{obj.name} has no armature to key the pose file on")
+    view_layer, scn = bpy.context.view_layer, bpy.context.scene
+    view_layer.objects.active = arm
+    was = scn.frame_start, scn.frame_end
+    op(bpy.ops.cape.import_pose, filepath=os.path.abspath(a.pose_file), frame_start=scn.frame_start,
+       scene_range=not a.frames)  # the scene plays the motion, unless --frames says which frames
+    if not a.frames and was != (scn.frame_start, scn.frame_end):
+        print(f"bake_anim: frames {scn.frame_start}-{scn.frame_end}: the pose file's motion (the scene had "
+              f"{was[0]}-{was[1]}; --frames A-B bakes others)", flush=True)
+    view_layer.objects.active = obj
+
+
+def write_outputs(bpy, a) -> None:
+    """--alembic, --usd (the Export operators) and --save (a copy of the session's file)."""
+    for opt, export in (("alembic", bpy.ops.cape.export_alembic), ("usd", bpy.ops.cape.export_usd)):
+        path = getattr(a, opt)
+        if path:
+            os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
+            op(export, filepath=os.path.abspath(path))
+            print(f"bake_anim: wrote {os.path.abspath(path)}", flush=True)
     if a.save:
         os.makedirs(os.path.dirname(os.path.abspath(a.save)) or ".", exist_ok=True)
         replaced = addon_module(bpy, "core.atomic").replaced
@@ -252,6 +252,28 @@ def main(argv) -> int:
             why = str(exc).strip().splitlines()[0].removeprefix("Error: ").replace(tmp + "@", "it").replace(tmp, "it")
             raise Fail(f"--save {a.save}: could not write the .blend file ({why})") from None
         print(f"bake_anim: saved {os.path.abspath(a.save)}", flush=True)
+
+
+def main(argv) -> int:
+    """The artist's path, operator by operator: open, set, fit and pose, (Dress for
+    --materials), Bake, export, save."""
+    a = parse(argv)
+    t0 = time.perf_counter()
+    import bpy
+
+    obj = open_scene(bpy, a)
+    apply_settings(bpy, obj, a)
+    bundle = addon_module(bpy, "blender.state").bundle_for(obj, networks=False)
+    prepare(bpy, obj, a, bundle)
+    start, end = parse_frames(a.frames, bpy.context.scene, addon_module(bpy, "core.dressing").MAX_FRAME)
+    s = obj.cape
+    dyn = f", dynamics {s.dynamics:g}" if bundle.motion is not None else ""
+    if a.materials:  # Dress splits the garments into materials (the bake then replaces its preview key)
+        op(bpy.ops.cape.dress)
+        print(f"bake_anim: garments as materials: {', '.join(m.name for m in obj.data.materials if m)}", flush=True)
+    print(f"bake_anim: baking {obj.name} frames {start}-{end}, outfit {s.outfit}, seed {s.seed}{dyn}", flush=True)
+    op(bpy.ops.cape.bake, frame_start=start, frame_end=end)
+    write_outputs(bpy, a)
     print(f"bake_anim: done in {time.perf_counter() - t0:.1f} s", flush=True)
     return 0
 

@@ -70,6 +70,12 @@ def store(obj, fit: Fit) -> None:
     obj.cape.fit_info = json.dumps(info)
 
 
+def needs_fit(obj, bundle) -> bool:
+    """Whether dressing ``obj`` needs a fit made first: another topology and no fit stored for
+    this bundle (the one test the Dress operator and ``bake_anim.py`` share)."""
+    return not same_topology(obj, bundle) and stored_fit(obj, bundle) is None
+
+
 def stored_fit(obj, bundle) -> Fit | None:
     """The fit stored on the mesh, if it is there and belongs to this bundle and vertex count."""
     me = obj.data

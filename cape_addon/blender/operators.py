@@ -121,7 +121,7 @@ class CAPE_OT_dress(_OnMesh, bpy.types.Operator):
         obj = _mesh(context)
         try:
             bundle = state.bundle_for(obj)
-            needs_fit = not fitting.same_topology(obj, bundle) and fitting.stored_fit(obj, bundle) is None
+            needs_fit = fitting.needs_fit(obj, bundle)
         except dresser.USER_ERRORS as exc:
             return _report_error(self, exc)
         if needs_fit:  # offer the fit
