@@ -123,13 +123,13 @@ def timeline_plot(tl: dict, img: str) -> None:
     plt.close(fig)
 
 
-def write_doc(r: dict, path: str, frames: int) -> None:
+def performance_plot(r: dict, img: str, frames: int) -> None:
+    """The decoder's throughput bars and the bake's time by phase against Blender's cloth."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    img = os.path.join(os.path.dirname(path), "images", "performance.png")
     fig, ax = plt.subplots(1, 2, figsize=(12, 4))
     names = ["ORT b1", "ORT b32", "ref b1", "ref b32", "torch b1", "torch b32", "roof b1", "roof b32"]
     vals = [r["decoder_fps_ort_b1"], r["decoder_fps_ort_b32"], r.get("decoder_fps_ort_ref_b1", 0), r.get("decoder_fps_ort_ref_b32", 0),
@@ -150,12 +150,12 @@ def write_doc(r: dict, path: str, frames: int) -> None:
     ax[1].set_xlabel("seconds")
     ax[1].legend(fontsize=8)
     fig.tight_layout()
-    os.makedirs(os.path.dirname(img), exist_ok=True)
     fig.savefig(img, dpi=90)
     plt.close(fig)
-    roofline_plot(r, os.path.join(os.path.dirname(path), "images", "roofline.png"))
-    if "playback_timeline" in r:
-        timeline_plot(r["playback_timeline"], os.path.join(os.path.dirname(path), "images", "playback_timeline.png"))
+
+
+def measure_rows(r: dict, frames: int) -> list[tuple[str, str, str]]:
+    """The page's table: (measure, value, notes) per figure of the run."""
     ref = lambda k, unit="frames/s": f" (reference {r[k]:.1f} {unit})" if k in r else ""  # noqa: E731
     W, A = r["decoder_weight_bytes"] / 1e6, r["decoder_activation_bytes_per_frame"] / 1e6
     bound = lambda B: "memory" if (r[f"decoder_bytes_per_frame_b{B}"] / (r["memory_bandwidth_gbs"] * 1e9)) > (  # noqa: E731
@@ -207,6 +207,19 @@ def write_doc(r: dict, path: str, frames: int) -> None:
         *([("Fit to a mesh of another shape and topology", f"{r['fit_s']:.1f} s", f"anny's heavy woman remeshed to "
             f"{r['fit_vertices']:,} vertices: skeleton, shape space, smooth ICP, correspondence (core.fit)")] if "fit_s" in r else []),
     ]
+    return rows
+
+
+def write_doc(r: dict, path: str, frames: int) -> None:
+    """docs/performance.md and its pictures from the run's figures ``r``; the hand-written
+    analysis below the page's ``<!-- analysis -->`` marker is kept."""
+    images = os.path.join(os.path.dirname(path), "images")
+    os.makedirs(images, exist_ok=True)
+    performance_plot(r, os.path.join(images, "performance.png"), frames)
+    roofline_plot(r, os.path.join(images, "roofline.png"))
+    if "playback_timeline" in r:
+        timeline_plot(r["playback_timeline"], os.path.join(images, "playback_timeline.png"))
+    rows = measure_rows(r, frames)
     text = ["# Performance", "", f"`make bench` on this machine ({r['machine']['cores']} cores, {r['machine']['processor']}), "
             f"bundle `{r['bundle']}`. Raw numbers: `bench/results.json`. *Reference*: the same network exported as "
             f"before 2026-12-16 (the traced graph, `capenet.export.export_decoder_traced`; weights: {r.get('reference_weights', '?')}), "
