@@ -360,10 +360,79 @@ def bench_fit(bundle) -> dict:
             "fit_torso_dressed": 1 - torso["bare"] / torso["vertices"], "fit_torso_residual_mm": torso["residual_mm"]}
 
 
-def main(argv=None) -> int:
-    from cape_addon.core.bundle import load_bundle
-
+def measure_decoder(bundle, bundle_dir: str, T: int, seconds: float, tmp: str) -> tuple[dict, str]:
+    """The decoder alone: onnxruntime against the reference export side by side, single-frame
+    latency, PyTorch eager, reduced precision, and the machine's roofline. Returns the figures
+    and the reference bundle's folder (the live-preview figure measures it too)."""
     from .flops import count_flops
+
+    print("decoder: the reference (the traced export of the same network) ...", flush=True)
+    ref_dir, ref_model, ref_src = reference_bundle(bundle, os.path.join(tmp, "reference"))
+    ref_file = os.path.join(ref_dir, bundle.manifest["decoder"])
+    print("decoder: onnxruntime, the bundle's decoder and the reference side by side ...", flush=True)
+    both = bench_side_by_side({"bundle": bundle.file("decoder"), "reference": ref_file}, (1, 32), T, 2 * seconds, bundle_dir)
+    ort_fps, ref_fps = both["bundle"], both["reference"]
+    r = {"decoder_parity_mm": bundle.manifest.get("onnx", {}).get("decoder_parity_mm"),
+         "decoder_graph": bundle.manifest.get("onnx", {}).get("decoder_graph", "traced"), "reference_weights": ref_src,
+         "decoder_fps_ort_ref_b1": ref_fps[1], "decoder_fps_ort_ref_b32": ref_fps[32],
+         "speedup_vs_ref_b1": ort_fps[1] / ref_fps[1], "speedup_vs_ref_b32": ort_fps[32] / ref_fps[32]}
+    if ref_src != "initialisation":  # the same weights: the two graphs must agree
+        feeds = decoder_inputs(bundle, 8)
+        a_ = ort_session(bundle.file("decoder"), T).run(None, feeds)[0]
+        b_ = ort_session(ref_file, T).run(None, feeds)[0]
+        r["reference_max_dev_mm"] = float(np.linalg.norm(a_ - b_, axis=-1).max() * 1000)
+    print("decoder: single-frame latency by session settings ...", flush=True)
+    r.update(single_frame_latency(bundle.file("decoder"), bundle_dir))
+    print("decoder: pytorch eager ...", flush=True)
+    torch_fps = bench_torch(bundle_dir, (1, 32), T, seconds)
+    r.update({"decoder_fps_ort_b1": ort_fps[1], "decoder_fps_ort_b32": ort_fps[32],
+              "decoder_fps_torch_b1": torch_fps[1], "decoder_fps_torch_b32": torch_fps[32]})
+    print("decoder: reduced precision (int8, float16, bfloat16) ...", flush=True)
+    r.update(bench_reduced(bundle_dir, T, seconds, ort_fps))
+    fl = count_flops(bundle.file("decoder"), 1)
+    print("machine: GEMM rate and memory bandwidth ...", flush=True)
+    rate, bw, mb = gemm_rate(T), memory_bandwidth(T), decoder_min_bytes(ref_model.decoder)
+    F = fl["gemm_flops"]
+    r.update({"decoder_gflop_per_frame": F / 1e9, "decoder_other_gop_per_frame": fl["other_flops"] / 1e9,
+              "gemm_gflops": rate / 1e9, "roofline_fps": rate / F, "memory_bandwidth_gbs": bw / 1e9,
+              "decoder_weight_bytes": mb["weight_bytes"], "decoder_activation_bytes_per_frame": mb["activation_bytes_per_frame"]})
+    r["fraction_of_roofline_b32"] = r["decoder_fps_ort_b32"] / r["roofline_fps"]
+    for B in (1, 32):
+        r[f"decoder_bytes_per_frame_b{B}"] = mb["weight_bytes"] / B + mb["activation_bytes_per_frame"]
+        r[f"roofline2_fps_b{B}"] = roofline2_fps(F, mb["weight_bytes"], mb["activation_bytes_per_frame"], rate, bw, B)
+        r[f"fraction_of_roofline2_b{B}"] = ort_fps[B] / r[f"roofline2_fps_b{B}"]
+        r[f"fraction_of_roofline2_ref_b{B}"] = ref_fps[B] / r[f"roofline2_fps_b{B}"]
+    r["decoder_bytes_per_frame"] = r["decoder_bytes_per_frame_b1"]
+    return r, ref_dir
+
+
+def measure_blender(bundle_dir: str, ref_dir: str, frames: int, cloth_frames: int) -> dict:
+    """Inside Blender: the live preview (the bundle, then the reference), playback, the bake
+    with its Alembic, and Blender's cloth simulation of the same motion."""
+    print("blender: live preview (the bundle, then the reference) ...", flush=True)
+    r = blender("live", bundle=bundle_dir)
+    ref_live = blender("live", bundle=ref_dir)
+    r.update({"live_update_ref_ms": ref_live["live_update_ms"], "live_update_ref_p90_ms": ref_live["live_update_p90_ms"],
+              "live_handler_ref_ms": ref_live["live_handler_ms"]})
+    print(f"blender: playback {frames} frames (cold, then cached) ...", flush=True)
+    r.update(blender("playback", frames, bundle=bundle_dir))
+    print(f"blender: bake {frames} frames + Alembic ...", flush=True)
+    r.update(blender("bake", frames))
+    print("blender: cloth simulation ...", flush=True)
+    r.update(blender("cloth", cloth_frames))
+    return r
+
+
+def _save(r: dict, out: str) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    with open(out, "w") as fh:
+        json.dump(r, fh, indent=2, sort_keys=True)
+
+
+def main(argv=None) -> int:
+    import tempfile
+
+    from cape_addon.core.bundle import load_bundle
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--bundle", default=os.path.join(ROOT, "models", "cape-anny-default"))
@@ -379,81 +448,25 @@ def main(argv=None) -> int:
         with open(a.out) as fh:
             r = json.load(fh)
         r.update(bench_fit(bundle))
-        with open(a.out, "w") as fh:
-            json.dump(r, fh, indent=2, sort_keys=True)
+        _save(r, a.out)
         from . import bench_report
 
         return bench_report.main(["--results", a.out, "--doc", a.doc])
-    T = a.threads
-    r = {"bundle": bundle.name, "threads": T, "machine": {"processor": platform.processor() or platform.machine(),
-                                                          "cores": os.cpu_count(), "python": platform.python_version()}}
-    import tempfile
-
-    tmp_holder = tempfile.TemporaryDirectory()
-    tmp = tmp_holder.name
-    print("decoder: the reference (the traced export of the same network) ...", flush=True)
-    ref_dir, ref_model, ref_src = reference_bundle(bundle, os.path.join(tmp, "reference"))
-    ref_file = os.path.join(ref_dir, bundle.manifest["decoder"])
-    print("decoder: onnxruntime, the bundle's decoder and the reference side by side ...", flush=True)
-    both = bench_side_by_side({"bundle": bundle.file("decoder"), "reference": ref_file}, (1, 32), T, 2 * a.seconds, a.bundle)
-    ort_fps, ref_fps = both["bundle"], both["reference"]
-    r["decoder_parity_mm"] = bundle.manifest.get("onnx", {}).get("decoder_parity_mm")
-    r.update({"decoder_graph": bundle.manifest.get("onnx", {}).get("decoder_graph", "traced"), "reference_weights": ref_src,
-              "decoder_fps_ort_ref_b1": ref_fps[1], "decoder_fps_ort_ref_b32": ref_fps[32],
-              "speedup_vs_ref_b1": ort_fps[1] / ref_fps[1], "speedup_vs_ref_b32": ort_fps[32] / ref_fps[32]})
-    if ref_src != "initialisation":  # the same weights: the two graphs must agree
-        feeds = decoder_inputs(bundle, 8)
-        a_ = ort_session(bundle.file("decoder"), T).run(None, feeds)[0]
-        b_ = ort_session(ref_file, T).run(None, feeds)[0]
-        r["reference_max_dev_mm"] = float(np.linalg.norm(a_ - b_, axis=-1).max() * 1000)
-    print("decoder: single-frame latency by session settings ...", flush=True)
-    r.update(single_frame_latency(bundle.file("decoder"), a.bundle))
-    print("decoder: pytorch eager ...", flush=True)
-    torch_fps = bench_torch(a.bundle, (1, 32), T, a.seconds)
-    r.update({"decoder_fps_ort_b1": ort_fps[1], "decoder_fps_ort_b32": ort_fps[32],
-              "decoder_fps_torch_b1": torch_fps[1], "decoder_fps_torch_b32": torch_fps[32]})
-    print("decoder: reduced precision (int8, float16, bfloat16) ...", flush=True)
-    r.update(bench_reduced(a.bundle, T, a.seconds, ort_fps))
-    fl = count_flops(bundle.file("decoder"), 1)
-    print("machine: GEMM rate and memory bandwidth ...", flush=True)
-    rate = gemm_rate(T)
-    bw = memory_bandwidth(T)
-    mb = decoder_min_bytes(ref_model.decoder)
-    F = fl["gemm_flops"]
-    r.update({"decoder_gflop_per_frame": F / 1e9, "decoder_other_gop_per_frame": fl["other_flops"] / 1e9,
-              "gemm_gflops": rate / 1e9, "roofline_fps": rate / F, "memory_bandwidth_gbs": bw / 1e9,
-              "decoder_weight_bytes": mb["weight_bytes"], "decoder_activation_bytes_per_frame": mb["activation_bytes_per_frame"]})
-    r["fraction_of_roofline_b32"] = r["decoder_fps_ort_b32"] / r["roofline_fps"]
-    for B in (1, 32):
-        r[f"decoder_bytes_per_frame_b{B}"] = mb["weight_bytes"] / B + mb["activation_bytes_per_frame"]
-        r[f"roofline2_fps_b{B}"] = roofline2_fps(F, mb["weight_bytes"], mb["activation_bytes_per_frame"], rate, bw, B)
-        r[f"fraction_of_roofline2_b{B}"] = ort_fps[B] / r[f"roofline2_fps_b{B}"]
-        r[f"fraction_of_roofline2_ref_b{B}"] = ref_fps[B] / r[f"roofline2_fps_b{B}"]
-    r["decoder_bytes_per_frame"] = r["decoder_bytes_per_frame_b1"]
-    print("blender: live preview (the bundle, then the reference) ...", flush=True)
-    r.update(blender("live", bundle=a.bundle))
-    ref_live = blender("live", bundle=ref_dir)
-    r.update({"live_update_ref_ms": ref_live["live_update_ms"], "live_update_ref_p90_ms": ref_live["live_update_p90_ms"],
-              "live_handler_ref_ms": ref_live["live_handler_ms"]})
+    r = {"bundle": bundle.name, "threads": a.threads, "machine": {"processor": platform.processor() or platform.machine(),
+                                                                 "cores": os.cpu_count(), "python": platform.python_version()}}
     frames = 60 if a.quick else 250
-    print(f"blender: playback {frames} frames (cold, then cached) ...", flush=True)
-    r.update(blender("playback", frames, bundle=a.bundle))
-    print(f"blender: bake {frames} frames + Alembic ...", flush=True)
-    r.update(blender("bake", frames))
-    print("blender: cloth simulation ...", flush=True)
-    r.update(blender("cloth", 12 if a.quick else 40))
+    with tempfile.TemporaryDirectory() as tmp:
+        decoder, ref_dir = measure_decoder(bundle, a.bundle, a.threads, a.seconds, tmp)
+        r.update(decoder)
+        r.update(measure_blender(a.bundle, ref_dir, frames, 12 if a.quick else 40))
     print("fit: a 20,000-vertex body of another shape ...", flush=True)
     r.update(bench_fit(bundle))
-    per_frame = r[f"bake{frames}_s"] / frames
-    r["cape_s_per_frame"] = per_frame
-    r["speedup_vs_cloth"] = r["cloth_s_per_frame"] / per_frame
+    r["cape_s_per_frame"] = r[f"bake{frames}_s"] / frames
+    r["speedup_vs_cloth"] = r["cloth_s_per_frame"] / r["cape_s_per_frame"]
     if a.quick:
         r["quick"] = True
-    os.makedirs(os.path.dirname(a.out), exist_ok=True)
-    with open(a.out, "w") as fh:
-        json.dump(r, fh, indent=2, sort_keys=True)
+    _save(r, a.out)
     write_doc(r, a.doc, frames)  # capenet.bench_report: re-render with `python -m capenet.bench_report`
-    tmp_holder.cleanup()
     print(json.dumps(r, indent=2))
     return 0
 

@@ -73,14 +73,15 @@ def bench_live(bpy, n: int = 100, bundle_dir: str = "") -> dict:
     kb = obj.data.shape_keys.key_blocks["CAPE_preview"]
     preview, orig, handler_t = timed_handler(bpy)
     times = []
-    co = np.empty(len(kb.data) * 3, np.float32)
+    pts = addon_module(bpy, "blender.compat").key_points(kb)  # the fast read, as the add-on reads keys
+    co = np.empty(len(pts) * 3, np.float32)
     for i in range(n + 5):
         f = 2 + (i * 7) % 110
-        kb.data.foreach_get("co", co)
+        pts.foreach_get("co", co)
         before = co.copy()
         t = time.perf_counter()
         scn.frame_set(f)
-        kb.data.foreach_get("co", co)  # the updated key is readable here
+        pts.foreach_get("co", co)  # the updated key is readable here
         dt = time.perf_counter() - t
         assert not np.array_equal(before, co), "preview did not change"
         if i >= 5:

@@ -72,14 +72,18 @@ def surface_triangles(mesh) -> np.ndarray:
 
 
 def vertex_coords(mesh) -> np.ndarray:
+    """(V, 3) float32 vertex positions of a mesh."""
     co = np.empty(len(mesh.vertices) * 3, np.float32)
-    mesh.vertices.foreach_get("co", co)
+    coll, field = compat.positions(mesh)
+    coll.foreach_get(field, co)
     return co.reshape(-1, 3)
 
 
 def key_coords(kb) -> np.ndarray:
-    co = np.empty(len(kb.data) * 3, np.float32)
-    kb.data.foreach_get("co", co)
+    """(V, 3) float32 coordinates of a shape key."""
+    pts = compat.key_points(kb)
+    co = np.empty(len(pts) * 3, np.float32)
+    pts.foreach_get("co", co)
     return co.reshape(-1, 3)
 
 
@@ -99,8 +103,7 @@ def evaluated_world(obj, depsgraph=None) -> np.ndarray:
     ev = obj.evaluated_get(dg)
     me = ev.to_mesh()
     try:
-        co = np.empty(len(me.vertices) * 3, np.float32)
-        me.vertices.foreach_get("co", co)
+        co = vertex_coords(me)
         M = np.array(ev.matrix_world)
     finally:
         ev.to_mesh_clear()
@@ -247,7 +250,7 @@ def write_key(obj, name: str, coords: np.ndarray, value: float = 1.0):
         kb = obj.shape_key_add(name=name, from_mix=False)
         kb.relative_key = keys.reference_key
     co = np.ascontiguousarray(coords, dtype=np.float32).reshape(-1, 3)
-    kb.data.foreach_set("co", co.ravel())
+    compat.key_points(kb).foreach_set("co", co.ravel())
     _mark(keys, name, co)
     kb.value = value
     obj.data.update()
@@ -320,7 +323,7 @@ def key_per_frame(obj, settings, frames: list[int], coords: np.ndarray) -> None:
         kb = obj.shape_key_add(name=name, from_mix=False)
         kb.relative_key = keys.reference_key
         co = np.ascontiguousarray(co, dtype=np.float32).reshape(-1, 3)
-        kb.data.foreach_set("co", co.ravel())
+        compat.key_points(kb).foreach_set("co", co.ravel())
         _mark(keys, name, co)
         kb.value = 0.0
     fcurves, action, created = compat.key_fcurves(keys, create=True)
