@@ -244,6 +244,17 @@ def _cyc(p: Params, T: int, name="cycles", lo=0.5, hi=1.3):
 
 
 # ------------------------------------------------------------------------- generators
+def _stride(P, ph: np.ndarray, legs, arm) -> None:
+    """Both sides of a gait at the phase ``ph`` (T,) radians, the right half a cycle after the
+    left: ``legs(q, s)`` gives the (hip, knee, ankle) rotations (T, 3, 3) at the side's phase
+    ``q`` (``s``: +1 left, −1 right), ``arm(side, q)`` sets that side's arm."""
+    for side, s, off in (("L", 1.0, 0.0), ("R", -1.0, np.pi)):
+        q = ph + off
+        for joint, rot in zip(("Hip", "Knee", "Ankle"), legs(q, s)):
+            P.set(f"{side}_{joint}", rot)
+        arm(side, q)
+
+
 def gen_walk(p: Params, T: int):
     t = _t(T)
     P, c = _base(p, T)
@@ -252,14 +263,10 @@ def gen_walk(p: Params, T: int):
     A_k = p.uniform("knee_amp", 0.5, 1.0)
     A_a = p.uniform("arm_swing", 0.15, 0.6)
     ph = 2 * np.pi * f * t + p.phase("phase")
-    for side, s, off in (("L", 1.0, 0.0), ("R", -1.0, np.pi)):
-        q = ph + off
-        P.set(f"{side}_Hip", _rx(-A_h * np.sin(q)) @ _rz(s * 0.04 * _ones(T)))
-        P.set(f"{side}_Knee", _rx(0.08 + A_k * np.clip(np.sin(q + 1.3), 0, None) ** 1.5))
-        P.set(f"{side}_Ankle", _rx(0.2 * np.sin(q - 0.6)))
-        sw = A_a * np.sin(q + np.pi)
-        _set_arm(P, side, c[f"abd_{side}"], c[f"flex_{side}"] + sw,
-                 c[f"elbow_{side}"] + 0.3 * A_a * (1 + np.sin(q + np.pi)))
+    _stride(P, ph, lambda q, s: (_rx(-A_h * np.sin(q)) @ _rz(s * 0.04 * _ones(T)),
+                                 _rx(0.08 + A_k * np.clip(np.sin(q + 1.3), 0, None) ** 1.5), _rx(0.2 * np.sin(q - 0.6))),
+            lambda side, q: _set_arm(P, side, c[f"abd_{side}"], c[f"flex_{side}"] + A_a * np.sin(q + np.pi),
+                                     c[f"elbow_{side}"] + 0.3 * A_a * (1 + np.sin(q + np.pi))))
     tw = 0.08 * np.sin(ph)
     for j in ("Spine1", "Spine2", "Spine3"):
         P.pre(j, _ry(tw))
@@ -277,13 +284,9 @@ def gen_run(p: Params, T: int):
     lean = p.uniform("lean", 0.05, 0.3)
     elbow = p.uniform("elbow", 1.1, 1.7)
     ph = 2 * np.pi * f * t + p.phase("phase")
-    for side, s, off in (("L", 1.0, 0.0), ("R", -1.0, np.pi)):
-        q = ph + off
-        P.set(f"{side}_Hip", _rx(-0.15 - A_h * np.sin(q)) @ _rz(s * 0.05 * _ones(T)))
-        P.set(f"{side}_Knee", _rx(0.3 + A_k * (0.5 + 0.5 * np.sin(q + 1.4)) ** 1.3))
-        P.set(f"{side}_Ankle", _rx(0.3 * np.sin(q - 0.5)))
-        sw = A_a * np.sin(q + np.pi)
-        _set_arm(P, side, 0.3, 0.35 + lean + sw, elbow + 0.2 * np.sin(q))
+    _stride(P, ph, lambda q, s: (_rx(-0.15 - A_h * np.sin(q)) @ _rz(s * 0.05 * _ones(T)),
+                                 _rx(0.3 + A_k * (0.5 + 0.5 * np.sin(q + 1.4)) ** 1.3), _rx(0.3 * np.sin(q - 0.5))),
+            lambda side, q: _set_arm(P, side, 0.3, 0.35 + lean + A_a * np.sin(q + np.pi), elbow + 0.2 * np.sin(q)))
     for j in ("Spine1", "Spine2", "Spine3"):
         P.pre(j, _rx(lean / 3 * _ones(T)) @ _ry(0.1 * np.sin(ph)))
     P.set("Neck", _rx(-lean * 0.7 * _ones(T)))
