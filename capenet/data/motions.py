@@ -244,6 +244,17 @@ def _cyc(p: Params, T: int, name="cycles", lo=0.5, hi=1.3):
 
 
 # ------------------------------------------------------------------------- generators
+def _cycle(p: Params, T: int, hz: tuple[float, float], **ranges):
+    """The start of a cyclic motion: the base pose ``P`` (and its drawn arm angles ``c``), the
+    cycle's phase ``ph`` (T,) radians at a frequency drawn from ``hz``, and the named parameters
+    drawn from their (lo, hi) ranges, in this order (the frequency, the parameters, the phase)."""
+    t = _t(T)
+    P, c = _base(p, T)
+    f = p.uniform("cycle_hz", *hz)
+    v = {name: p.uniform(name, lo, hi) for name, (lo, hi) in ranges.items()}
+    return P, c, 2 * np.pi * f * t + p.phase("phase"), v
+
+
 def _stride(P, ph: np.ndarray, legs, arm) -> None:
     """Both sides of a gait at the phase ``ph`` (T,) radians, the right half a cycle after the
     left: ``legs(q, s)`` gives the (hip, knee, ankle) rotations (T, 3, 3) at the side's phase
@@ -256,13 +267,8 @@ def _stride(P, ph: np.ndarray, legs, arm) -> None:
 
 
 def gen_walk(p: Params, T: int):
-    t = _t(T)
-    P, c = _base(p, T)
-    f = p.uniform("cycle_hz", 0.75, 1.1)
-    A_h = p.uniform("hip_amp", 0.25, 0.55)
-    A_k = p.uniform("knee_amp", 0.5, 1.0)
-    A_a = p.uniform("arm_swing", 0.15, 0.6)
-    ph = 2 * np.pi * f * t + p.phase("phase")
+    P, c, ph, v = _cycle(p, T, (0.75, 1.1), hip_amp=(0.25, 0.55), knee_amp=(0.5, 1.0), arm_swing=(0.15, 0.6))
+    A_h, A_k, A_a = v["hip_amp"], v["knee_amp"], v["arm_swing"]
     _stride(P, ph, lambda q, s: (_rx(-A_h * np.sin(q)) @ _rz(s * 0.04 * _ones(T)),
                                  _rx(0.08 + A_k * np.clip(np.sin(q + 1.3), 0, None) ** 1.5), _rx(0.2 * np.sin(q - 0.6))),
             lambda side, q: _set_arm(P, side, c[f"abd_{side}"], c[f"flex_{side}"] + A_a * np.sin(q + np.pi),
@@ -275,15 +281,9 @@ def gen_walk(p: Params, T: int):
 
 
 def gen_run(p: Params, T: int):
-    t = _t(T)
-    P, _ = _base(p, T)
-    f = p.uniform("cycle_hz", 1.2, 1.6)
-    A_h = p.uniform("hip_amp", 0.45, 0.8)
-    A_k = p.uniform("knee_amp", 1.0, 1.7)
-    A_a = p.uniform("arm_swing", 0.4, 0.8)
-    lean = p.uniform("lean", 0.05, 0.3)
-    elbow = p.uniform("elbow", 1.1, 1.7)
-    ph = 2 * np.pi * f * t + p.phase("phase")
+    P, _, ph, v = _cycle(p, T, (1.2, 1.6), hip_amp=(0.45, 0.8), knee_amp=(1.0, 1.7), arm_swing=(0.4, 0.8),
+                         lean=(0.05, 0.3), elbow=(1.1, 1.7))
+    A_h, A_k, A_a, lean, elbow = v["hip_amp"], v["knee_amp"], v["arm_swing"], v["lean"], v["elbow"]
     _stride(P, ph, lambda q, s: (_rx(-0.15 - A_h * np.sin(q)) @ _rz(s * 0.05 * _ones(T)),
                                  _rx(0.3 + A_k * (0.5 + 0.5 * np.sin(q + 1.4)) ** 1.3), _rx(0.3 * np.sin(q - 0.5))),
             lambda side, q: _set_arm(P, side, 0.3, 0.35 + lean + A_a * np.sin(q + np.pi), elbow + 0.2 * np.sin(q)))
@@ -559,12 +559,8 @@ def gen_random(p: Params, T: int):
 # -------------------------------------------------------------------- test-only ones
 def gen_jumping_jack(p: Params, T: int):
     """Test only: arms sideways overhead together with the legs spreading."""
-    t = _t(T)
-    P, c = _base(p, T)
-    f = p.uniform("cycle_hz", 0.6, 1.1)
-    spread = p.uniform("leg_spread", 0.2, 0.55)
-    top = p.uniform("top", 2.2, 2.9)
-    ph = 2 * np.pi * f * t + p.phase("phase")
+    P, c, ph, v = _cycle(p, T, (0.6, 1.1), leg_spread=(0.2, 0.55), top=(2.2, 2.9))
+    spread, top = v["leg_spread"], v["top"]
     w = 0.5 - 0.5 * np.cos(ph)
     for side, s in (("L", 1.0), ("R", -1.0)):
         P.set(f"{side}_Hip", _rz(s * spread * w) @ _rx(-0.1 * w))
@@ -577,12 +573,8 @@ def gen_jumping_jack(p: Params, T: int):
 
 def gen_punch(p: Params, T: int):
     """Test only: alternating forward punches with a torso twist and bent knees (boxing)."""
-    t = _t(T)
-    P, _ = _base(p, T)
-    f = p.uniform("cycle_hz", 0.5, 1.0)
-    reach = p.uniform("reach", 0.6, 1.0)
-    knees = p.uniform("knees", 0.2, 0.6)
-    ph = 2 * np.pi * f * t + p.phase("phase")
+    P, _, ph, v = _cycle(p, T, (0.5, 1.0), reach=(0.6, 1.0), knees=(0.2, 0.6))
+    reach, knees = v["reach"], v["knees"]
     for side, s, off in (("L", 1.0, 0.0), ("R", -1.0, np.pi)):
         w = np.clip(np.sin(ph + off), 0, None) ** 2 * reach
         _set_arm(P, side, 0.35 - 0.25 * w, 0.9 + 0.6 * w, 1.9 * (1 - w) + 0.2)
