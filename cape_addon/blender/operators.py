@@ -1,4 +1,5 @@
-"""Operators: each polls, gathers settings, calls the core via :mod:`.dress`, and reports."""
+"""Operators: each polls, gathers settings, calls one function of the layer (:mod:`.preview`, :mod:`.bake`,
+:mod:`.fitting`, :mod:`.encode`, ...), and reports."""
 from __future__ import annotations
 
 import random
