@@ -174,7 +174,7 @@ package it in an extension (`make extension` refuses it). Everyone who uses it m
 licences below.
 
 - The body asset `{body}` ({vertices} vertices) is the SMPL body model of whoever exported this
-  bundle, as `capenet.data.cape_reader` converts it ({body_source}): SMPL's topology and skinning
+  bundle, as `capenet.data.cape` converts it ({body_source}): SMPL's topology and skinning
   weights, SMPL's kinematic tree, joints regressed with SMPL's joint regressor. SMPL (Loper et
   al., SIGGRAPH Asia 2015) is licensed by the Max Planck Society for non-commercial scientific
   research only and may not be redistributed: {smpl_url}
@@ -222,7 +222,7 @@ def _topology_of(path: str, mtime_ns: int) -> str:
 
 def cape_conversion_of(body_path: str | None) -> str | None:
     """The CAPE conversion folder a body asset was read from (``meta.json`` beside it says
-    ``"source": "cape"``: :mod:`capenet.data.cape_reader` builds that ``body.npz`` from the
+    ``"source": "cape"``: :mod:`capenet.data.cape.convert` builds that ``body.npz`` from the
     user's SMPL model), or None."""
     if not body_path:
         return None

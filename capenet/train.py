@@ -690,7 +690,7 @@ def train(args) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="train CAPE")
     ap.add_argument("--config", default=os.path.join(ROOT, "configs", "default.toml"))
-    ap.add_argument("--data", required=True, help="packed dataset folder (make data, or capenet.data.cape_reader)")
+    ap.add_argument("--data", required=True, help="packed dataset folder (make data, or python -m capenet.data.cape)")
     ap.add_argument("--run", "--run-dir", dest="run", required=True,
                     help="run folder (checkpoints, metrics, plots); --run-dir under torchrun")
     ap.add_argument("--model", choices=["cape", "coma"], default="cape",
@@ -729,16 +729,17 @@ def prepare_data(folder: str, smpl_model: str = "", faces: str = "", out_root: s
         return folder
     if not os.path.isdir(folder):
         raise SystemExit(f"--data {folder}: no such folder (run `make data` for the synthetic set)")
-    from .data import cape_reader
+    from .data.cape.common import CapeDataError
+    from .data.cape.convert import convert
 
     if not smpl_model:
         raise SystemExit(f"{folder} is not a packed dataset; if it is a CAPE release, also give --smpl-model "
                          "(make train DATA=... SMPL_MODEL=...) so the reader can build the SMPL-topology body")
     out = os.path.join(out_root or os.path.join(ROOT, "data", "cape"), os.path.basename(os.path.normpath(folder)))
     try:
-        cape_reader.convert(folder, out, smpl_model=smpl_model, faces=faces or None, log=print)
-    except cape_reader.CapeDataError as exc:
-        raise SystemExit(f"cape_reader: {exc}") from None
+        convert(folder, out, smpl_model=smpl_model, faces=faces or None, log=print)
+    except CapeDataError as exc:
+        raise SystemExit(f"cape: {exc}") from None
     return out
 
 

@@ -11,7 +11,15 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cape_addon.core.body import SMPL_JOINT_NAMES, SMPL_PARENTS, Body, topology_hash
-from capenet.data import cape_reader as cr
+from capenet.data.cape.cli import main as cli_main
+from capenet.data.cape.common import CapeDataError
+from capenet.data.cape.convert import convert, detect_layout
+from capenet.data.cape.meshes import load_faces, read_mesh
+from capenet.data.cape.packed import pseudo_sequence_ids
+from capenet.data.cape.protocol import load_subject_genders
+from capenet.data.cape.release import outfit_of, parse_outfit_map
+from capenet.data.cape.smpl import load_smpl_model
+from capenet.data.cape.split import plan_raw, split_sequences
 from capenet.data.layout import OUTFITS, Sequence, read_dataset, recorded_clothing, write_dataset
 from tests import fixtures_cape as fx
 
@@ -34,7 +42,7 @@ def raw(tmp_path_factory):
 @pytest.fixture(scope="module")
 def converted(raw, tmp_path_factory):
     out = tmp_path_factory.mktemp("cape_out") / "data"
-    meta = cr.convert(raw["data"], str(out), faces=raw["faces"], smpl_model=raw["model"],
+    meta = convert(raw["data"], str(out), faces=raw["faces"], smpl_model=raw["model"],
                       test_sequences=["00096/longlong_hips", "tilt_twist_left"])
     return str(out), meta
 
@@ -48,7 +56,7 @@ def _copy_release(raw, tmp_path):
 
 
 def _cli(args, capsys):
-    rc = cr.main([str(a) for a in args] + ["--quiet"])
+    rc = cli_main([str(a) for a in args] + ["--quiet"])
     err = capsys.readouterr().err.strip()
     return rc, err
 
@@ -94,24 +102,24 @@ def test_split_is_by_sequence(raw, converted):
     assert not set(tr) & set(te) and sorted(tr + te) == sorted(raw["truth"]["seqs"])
     names = sorted(raw["truth"]["seqs"])
     # seeded split: deterministic, disjoint, independent of listing order
-    a = cr.split_sequences(names, test_fraction=0.4, seed=3)
-    b = cr.split_sequences(names[::-1], test_fraction=0.4, seed=3)
+    a = split_sequences(names, test_fraction=0.4, seed=3)
+    b = split_sequences(names[::-1], test_fraction=0.4, seed=3)
     assert set(a[1]) == set(b[1]) and len(a[1]) == 2 and not set(a[0]) & set(a[1])
     assert sorted(a[0] + a[1]) == names
-    seeds = {tuple(sorted(cr.split_sequences(names, test_fraction=0.4, seed=s)[1])) for s in range(8)}
+    seeds = {tuple(sorted(split_sequences(names, test_fraction=0.4, seed=s)[1])) for s in range(8)}
     assert len(seeds) > 1
-    tr2, te2, _ = cr.split_sequences(names, test_subjects=["00096"])
+    tr2, te2, _ = split_sequences(names, test_subjects=["00096"])
     assert set(te2) == {n for n in names if n.startswith("00096/")}
-    tr3, te3, _ = cr.split_sequences(names, test_sequences=["*hips"])
+    tr3, te3, _ = split_sequences(names, test_sequences=["*hips"])
     assert set(te3) == {"00032/shortshort_hips", "00096/longlong_hips"}
-    with pytest.raises(cr.CapeDataError, match="matches no sequence"):
-        cr.split_sequences(names, test_sequences=["nosuchmotion"])
-    with pytest.raises(cr.CapeDataError, match="no training sequence"):
-        cr.split_sequences(names, test_subjects=["00032", "00096"])
+    with pytest.raises(CapeDataError, match="matches no sequence"):
+        split_sequences(names, test_sequences=["nosuchmotion"])
+    with pytest.raises(CapeDataError, match="no training sequence"):
+        split_sequences(names, test_subjects=["00032", "00096"])
 
 
 def test_seeded_split_conversion(raw, tmp_path):
-    meta = cr.convert(raw["data"], str(tmp_path / "o"), faces=raw["faces"], smpl_model=raw["model"],
+    meta = convert(raw["data"], str(tmp_path / "o"), faces=raw["faces"], smpl_model=raw["model"],
                       split="random", test_fraction=0.3, seed=5, subjects=["00032"])
     tr, te = meta["phases"]["train"]["sequences"], meta["phases"]["test"]["sequences"]
     assert len(te) == 1 and len(tr) == 2 and all(n.startswith("00032/") for n in tr + te)
@@ -183,8 +191,8 @@ def test_missing_folders(raw, tmp_path, capsys):
     rc, err = _cli(["--data", tmp_path / "nope", "--out", tmp_path / "o", "--smpl-model", raw["model"]], capsys)
     assert rc == 2 and "no such folder" in err and "\n" not in err
     (tmp_path / "empty").mkdir()
-    with pytest.raises(cr.CapeDataError, match="missing folder sequences/"):
-        cr.convert(str(tmp_path / "empty"), str(tmp_path / "o"), layout="raw", smpl_model=raw["model"])
+    with pytest.raises(CapeDataError, match="missing folder sequences/"):
+        convert(str(tmp_path / "empty"), str(tmp_path / "o"), layout="raw", smpl_model=raw["model"])
     rc, err = _cli(["--data", tmp_path / "empty", "--out", tmp_path / "o", "--smpl-model", raw["model"]], capsys)
     assert rc == 2 and "no CAPE data" in err
     (tmp_path / "empty" / "sequences" / "00032" / "longlong_x").mkdir(parents=True)
@@ -239,8 +247,8 @@ def test_nan_and_missing_key(raw, tmp_path, capsys):
     a = np.load(m)
     a[0, 0] = np.nan
     np.save(m, a)
-    with pytest.raises(cr.CapeDataError, match="00032_minimal.npy contains NaN"):
-        cr.convert(str(data), str(tmp_path / "o"), smpl_model=raw["model"])
+    with pytest.raises(CapeDataError, match="00032_minimal.npy contains NaN"):
+        convert(str(data), str(tmp_path / "o"), smpl_model=raw["model"])
 
 
 def test_unknown_outfit_and_mapping(raw, tmp_path, capsys):
@@ -250,19 +258,19 @@ def test_unknown_outfit_and_mapping(raw, tmp_path, capsys):
     os.rename(src, dst)
     rc, _ = _cli(["--data", data, "--out", tmp_path / "o", "--smpl-model", raw["model"]], capsys)
     assert rc == 0  # other outfits are left out by default (test_extra_outfit_folders_are_skipped)
-    meta = cr.convert(str(data), str(tmp_path / "o"), smpl_model=raw["model"], outfit_map="blazerlong=longlong",
+    meta = convert(str(data), str(tmp_path / "o"), smpl_model=raw["model"], outfit_map="blazerlong=longlong",
                       test_sequences=["hips"])
     k = meta["phases"]["train"]["sequences"].index("00032/blazerlong_volleyball")
     d = read_dataset(str(tmp_path / "o"), "train")
     assert (d.clo_label[d.seq == k] == [0, 0, 0, 1]).all()
     assert meta["phases"]["train"]["info"][k]["outfit_folder"] == "blazerlong"
-    meta = cr.convert(str(data), str(tmp_path / "o2"), smpl_model=raw["model"], outfit_map={"blazerlong": "skip"})
+    meta = convert(str(data), str(tmp_path / "o2"), smpl_model=raw["model"], outfit_map={"blazerlong": "skip"})
     assert "00032/blazerlong_volleyball" not in meta["sequences"]
     assert {"sequence": "00032/blazerlong_volleyball", "reason": "outfit blazerlong mapped to skip"} in meta["skipped"]
-    with pytest.raises(cr.CapeDataError, match="not one of"):
-        cr.parse_outfit_map("blazerlong=tuxedo")
-    with pytest.raises(cr.CapeDataError, match="cannot read the outfit"):
-        cr.outfit_of("squat")
+    with pytest.raises(CapeDataError, match="not one of"):
+        parse_outfit_map("blazerlong=tuxedo")
+    with pytest.raises(CapeDataError, match="cannot read the outfit"):
+        outfit_of("squat")
 
 
 # ----------------------------------------------------------------------------- files of the user
@@ -274,28 +282,28 @@ def test_mesh_readers(tmp_path):
     fx.write_ply(str(tmp_path / "a.ply"), V, F, binary=False)
     np.save(tmp_path / "f.npy", F.astype(np.int32))
     for name in ("t.obj", "q.obj", "b.ply", "a.ply"):
-        v, f = cr.read_mesh(str(tmp_path / name))
+        v, f = read_mesh(str(tmp_path / name))
         np.testing.assert_allclose(v, V, atol=1e-6)
         assert np.array_equal(f, F), name
-    assert np.array_equal(cr.load_faces(str(tmp_path / "f.npy"), len(V)), F)
+    assert np.array_equal(load_faces(str(tmp_path / "f.npy"), len(V)), F)
     assert (tmp_path / "q.obj").read_text().count("\nf ") < len(F)  # really had quads
     np.save(tmp_path / "bad.npy", F + 1)
-    with pytest.raises(cr.CapeDataError, match="outside the"):
-        cr.load_faces(str(tmp_path / "bad.npy"), int(F.max()) + 1)
+    with pytest.raises(CapeDataError, match="outside the"):
+        load_faces(str(tmp_path / "bad.npy"), int(F.max()) + 1)
 
 
 def test_smpl_model_npz_and_errors(raw, tmp_path):
-    m = cr.load_smpl_model(raw["model"])
+    m = load_smpl_model(raw["model"])
     assert tuple(m.parents) == SMPL_PARENTS and m.weights.shape == (len(raw["truth"]["verts"]), 24)
     d = dict(raw["model_dict"])
     del d["J_regressor"]
     np.savez(tmp_path / "m.npz", **d)
-    with pytest.raises(cr.CapeDataError, match="missing key J_regressor"):
-        cr.load_smpl_model(str(tmp_path / "m.npz"))
+    with pytest.raises(CapeDataError, match="missing key J_regressor"):
+        load_smpl_model(str(tmp_path / "m.npz"))
     d = dict(raw["model_dict"], weights=np.ones((len(raw["truth"]["verts"]), 52)) / 52)
     np.savez(tmp_path / "m.npz", **d)
-    with pytest.raises(cr.CapeDataError, match="24-joint SMPL"):
-        cr.load_smpl_model(str(tmp_path / "m.npz"))
+    with pytest.raises(CapeDataError, match="24-joint SMPL"):
+        load_smpl_model(str(tmp_path / "m.npz"))
 
 
 def _fake_chumpy():
@@ -338,11 +346,11 @@ def test_smpl_model_pickle_without_chumpy(raw, tmp_path):
             pickle.dump(model, fh, protocol=2)
     finally:
         del sys.modules["chumpy"], sys.modules["chumpy.ch"]
-    m = cr.load_smpl_model(str(tmp_path / "m.pkl"))
+    m = load_smpl_model(str(tmp_path / "m.pkl"))
     np.testing.assert_allclose(m.J_regressor, d["J_regressor"])
     np.testing.assert_allclose(m.v_template, d["v_template"])
-    with pytest.raises(cr.CapeDataError, match="needs chumpy"):
-        cr.load_smpl_model(str(tmp_path / "expr.pkl"))
+    with pytest.raises(CapeDataError, match="needs chumpy"):
+        load_smpl_model(str(tmp_path / "expr.pkl"))
 
 
 class _Evil:
@@ -353,8 +361,8 @@ class _Evil:
 def test_pickle_with_foreign_objects_is_refused(tmp_path):
     with open(tmp_path / "evil.pkl", "wb") as fh:
         pickle.dump({"weights": _Evil()}, fh)
-    with pytest.raises(cr.CapeDataError, match="does not hold; not loading it"):
-        cr.load_smpl_model(str(tmp_path / "evil.pkl"))
+    with pytest.raises(CapeDataError, match="does not hold; not loading it"):
+        load_smpl_model(str(tmp_path / "evil.pkl"))
 
 
 # ----------------------------------------------------------------------------- packed input
@@ -368,7 +376,7 @@ def packed(tmp_path_factory, raw):
 
 def test_packed_conversion(raw, packed, tmp_path):
     data, truth = packed
-    meta = cr.convert(data, str(tmp_path / "o"), smpl_model=raw["model"], faces=raw["faces"])
+    meta = convert(data, str(tmp_path / "o"), smpl_model=raw["model"], faces=raw["faces"])
     assert meta["cape_layout"] == "packed" and meta["sequence_ids"] == {"train": "pseudo", "test": "pseudo"}
     for phase in ("train", "test"):
         d = read_dataset(str(tmp_path / "o"), phase)
@@ -420,17 +428,17 @@ def test_pseudo_sequence_ids():
     rng = np.random.default_rng(0)
     a = rng.normal(scale=0.5, size=72) + np.arange(20)[:, None] * 0.01
     b = rng.normal(scale=0.5, size=72) + np.arange(7)[:, None] * 0.01
-    ids = cr.pseudo_sequence_ids(np.concatenate([a, b, a[:5]]))
+    ids = pseudo_sequence_ids(np.concatenate([a, b, a[:5]]))
     assert ids.tolist() == [0] * 20 + [1] * 7 + [2] * 5
     lab = np.zeros((32, 4))
     lab[:10, 0] = lab[10:, 1] = 1
-    assert np.unique(cr.pseudo_sequence_ids(np.concatenate([a, b, a[:5]]), lab)).size == 4
+    assert np.unique(pseudo_sequence_ids(np.concatenate([a, b, a[:5]]), lab)).size == 4
 
 
 def test_module_cli_runs(raw, tmp_path):
-    """`python -m capenet.data.cape_reader` end to end: exit 0, then a one-line error, exit 2."""
+    """`python -m capenet.data.cape` end to end: exit 0, then a one-line error, exit 2."""
     env = dict(os.environ, PYTHONPATH=ROOT)
-    cmd = [sys.executable, "-m", "capenet.data.cape_reader", "--data", raw["data"], "--out", str(tmp_path / "o"),
+    cmd = [sys.executable, "-m", "capenet.data.cape", "--data", raw["data"], "--out", str(tmp_path / "o"),
            "--smpl-model", raw["model"], "--faces", raw["faces"], "--test-subjects", "00096", "--quiet"]
     r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
@@ -466,20 +474,20 @@ def _phase_sets(meta):
 def test_official_split_and_gender(official, tmp_path):
     """The official protocol by default: per gender, the official subjects, test motions, trial
     rules and excluded motions; male unless --gender says otherwise."""
-    meta = cr.convert(official["data"], str(tmp_path / "m"), smpl_model=official["model"])
+    meta = convert(official["data"], str(tmp_path / "m"), smpl_model=official["model"])
     assert meta["split"]["method"] == "official" and meta["gender"] == "male"
     assert _phase_sets(meta) == fx.OFFICIAL_SPLIT["male"]
     reasons = {s["sequence"]: s["reason"] for s in meta["skipped"]}
     assert "excluded" in reasons["00032/shortshort_jumping_jacks"] and "excluded" in reasons["00122/longlong_running_on_the_spot"]
     assert "neither official subject list" in reasons["00096/longlong_hips"]  # male, but not an official subject
     assert reasons["00159/shortshort_squats"] == "subject 00159 is female"
-    meta = cr.convert(official["data"], str(tmp_path / "f"), smpl_model=official["model"], gender="female")
+    meta = convert(official["data"], str(tmp_path / "f"), smpl_model=official["model"], gender="female")
     assert _phase_sets(meta) == fx.OFFICIAL_SPLIT["female"] and meta["subjects"] == ["00134", "00159"]
     reasons = {s["sequence"]: s["reason"] for s in meta["skipped"]}
     assert "trial 1 of an unseen test motion" in reasons["00134/longlong_twist_trial1"]
     assert "neither official female motion list" in reasons["00134/longlong_athletics_trial2"]
     assert "neither official female motion list" in reasons["00134/longlong_babysit_trial1"]
-    meta = cr.convert(official["data"], str(tmp_path / "a"), smpl_model=official["model"], gender="all")
+    meta = convert(official["data"], str(tmp_path / "a"), smpl_model=official["model"], gender="all")
     both = {ph: fx.OFFICIAL_SPLIT["male"][ph] | fx.OFFICIAL_SPLIT["female"][ph] for ph in ("train", "test")}
     assert _phase_sets(meta) == both
     assert meta["genders"] == {s: fx.OFFICIAL_GENDERS[s] for s in meta["subjects"]}
@@ -494,34 +502,34 @@ def test_gender_filter_reads_subj_genders(official, tmp_path):
     """--gender keeps the subjects misc/subj_genders.pkl gives that gender, in any split."""
     for g, want in (("male", {"00032", "00096", "00122"}), ("female", {"00134", "00159"}),
                     ("all", {"00032", "00096", "00122", "00134", "00159"})):
-        plan = cr.plan_raw(official["data"], gender=g, split="random", test_fraction=0.3)
+        plan = plan_raw(official["data"], gender=g, split="random", test_fraction=0.3)
         assert set(plan.subjects) == want, g
         assert plan.genders_source == "misc/subj_genders.pkl"
     # 00096 is male only by the pkl: without it its gender is unknown and it is left out
     data = _copy(official["data"], tmp_path)
     os.remove(data / "misc" / "subj_genders.pkl")
-    plan = cr.plan_raw(str(data), gender="male", split="random", test_fraction=0.3)
+    plan = plan_raw(str(data), gender="male", split="random", test_fraction=0.3)
     assert set(plan.subjects) == {"00032", "00122"} and "official subject lists" in plan.genders_source
     assert {"sequence": "00096/longlong_hips", "reason": "gender of subject 00096 unknown (not in misc/subj_genders.pkl)"} in plan.skipped
     # a gender list that contradicts the official lists is not the release's
     with open(data / "misc" / "subj_genders.pkl", "wb") as fh:
         pickle.dump(dict(fx.OFFICIAL_GENDERS, **{"00032": "female"}), fh, protocol=2)
-    with pytest.raises(cr.CapeDataError, match="subject 00032 is female, but the official male protocol lists it"):
-        cr.plan_raw(str(data))
+    with pytest.raises(CapeDataError, match="subject 00032 is female, but the official male protocol lists it"):
+        plan_raw(str(data))
     # restricted unpickling: plain strings only
     with open(data / "misc" / "subj_genders.pkl", "wb") as fh:
         pickle.dump({"00032": _Evil()}, fh, protocol=2)
-    with pytest.raises(cr.CapeDataError, match="a gender list holds only strings, not loading it"):
-        cr.plan_raw(str(data))
+    with pytest.raises(CapeDataError, match="a gender list holds only strings, not loading it"):
+        plan_raw(str(data))
     with open(data / "misc" / "subj_genders.pkl", "wb") as fh:
         pickle.dump({b"00032": b"male", "00122": "Male "}, fh, protocol=2)  # bytes (py2 str), odd case
-    assert cr.load_subject_genders(str(data / "misc" / "subj_genders.pkl")) == {"00032": "male", "00122": "male"}
+    assert load_subject_genders(str(data / "misc" / "subj_genders.pkl")) == {"00032": "male", "00122": "male"}
 
 
 def test_extra_outfit_folders_are_skipped(official, tmp_path, capsys):
     """Outfits other than the four types are left out with a one-line count per prefix;
     --outfit-map still maps them."""
-    rc = cr.main(["--data", official["data"], "--out", str(tmp_path / "o"), "--smpl-model", official["model"],
+    rc = cli_main(["--data", official["data"], "--out", str(tmp_path / "o"), "--smpl-model", official["model"],
                   "--gender", "all", "--split", "random", "--quiet"])
     out = capsys.readouterr().out
     assert rc == 0
@@ -531,7 +539,7 @@ def test_extra_outfit_folders_are_skipped(official, tmp_path, capsys):
     line = [ln for ln in out.splitlines() if "other outfits" in ln]
     assert line == ["left out 3 sequence folders of other outfits (blazerlong 1, poloshort 1, shirtshort 1); "
                     "--outfit-map NAME=OUTFIT maps them"]
-    meta = cr.convert(official["data"], str(tmp_path / "p"), smpl_model=official["model"], outfit_map="poloshort=shortshort")
+    meta = convert(official["data"], str(tmp_path / "p"), smpl_model=official["model"], outfit_map="poloshort=shortshort")
     assert "00032/poloshort_basketball" in meta["phases"]["train"]["sequences"]  # basketball: an official train motion
     assert meta["skipped_outfits"] == {"shirtshort": 1}  # (blazerlong is female: not in the male conversion)
     d = read_dataset(str(tmp_path / "p"), "train")
@@ -559,7 +567,7 @@ def test_corrupt_frames_are_skipped_and_counted(official, tmp_path, capsys):
     d["v_cano"][5, 2] = np.nan
     np.savez(f, **d)
     opts = dict(smpl_model=official["model"], gender="all", split="random", test_fraction=0.0)
-    meta = cr.convert(str(data), str(tmp_path / "o"), max_bad_frames=0.05, **opts)
+    meta = convert(str(data), str(tmp_path / "o"), max_bad_frames=0.05, **opts)
     bad = meta["bad_frames"]
     n = sum(len(t["files"]) - 4 for k, t in truth.items() if t["outfit"] is not None)  # 16 sequences × 3 frames
     assert bad["count"] == 2 and bad["of_frames"] == n == 48 and bad["max_fraction"] == 0.05
@@ -603,7 +611,7 @@ def test_release_faces_fps_and_clothing_vertices(official, tmp_path):
     idx = np.array([5, 3, 3, 17, 100, V - 1])
     np.save(tmp_path / "clothing_verts_idx.npy", idx)
     out = str(tmp_path / "o")
-    meta = cr.convert(official["data"], out, smpl_model=official["model"], clothing_verts=str(tmp_path / "clothing_verts_idx.npy"))
+    meta = convert(official["data"], out, smpl_model=official["model"], clothing_verts=str(tmp_path / "clothing_verts_idx.npy"))
     body = Body.load(os.path.join(out, meta["body"]))
     assert np.array_equal(body.faces, official["truth"]["smpl_tris"]) and meta["faces_source"].endswith("misc/smpl_tris.npy")
     assert meta["topology_hash"] == topology_hash(official["truth"]["smpl_tris"])
@@ -623,12 +631,12 @@ def test_release_faces_fps_and_clothing_vertices(official, tmp_path):
     # found in the release's misc/ as well; an index outside the mesh is refused
     data = _copy(official["data"], tmp_path)
     np.save(data / "misc" / "clothing_verts_idx.npy", np.arange(10))
-    meta = cr.convert(str(data), str(tmp_path / "o2"), smpl_model=official["model"])
+    meta = convert(str(data), str(tmp_path / "o2"), smpl_model=official["model"])
     assert meta["clothing_vertices"]["count"] == 10
     np.save(data / "misc" / "clothing_verts_idx.npy", np.array([0, V]))
-    with pytest.raises(cr.CapeDataError, match="outside the"):
-        cr.convert(str(data), str(tmp_path / "o3"), smpl_model=official["model"])
-    meta = cr.convert(official["data"], out, smpl_model=official["model"])  # none recorded: none left behind
+    with pytest.raises(CapeDataError, match="outside the"):
+        convert(str(data), str(tmp_path / "o3"), smpl_model=official["model"])
+    meta = convert(official["data"], out, smpl_model=official["model"])  # none recorded: none left behind
     assert meta["clothing_vertices"] is None and recorded_clothing(out, V) is None
     assert not os.path.exists(os.path.join(out, "clothing_vertices.npy"))
 
@@ -641,8 +649,8 @@ def test_official_packed_layout(official, tmp_path):
     broken = {"train": ["/x/sequences/00122/longlong_hips/longlong_hips.000004.npz"]}
     truth = fx.write_official_packed(str(ds), V, broken=broken)
     assert (ds / "train" / "train_disp.npy").is_file() and not (ds / "train_disp.npy").exists()
-    assert cr.detect_layout(str(ds)) == "packed"
-    meta = cr.convert(str(ds), str(tmp_path / "o"), smpl_model=official["model"], faces=official["data"] + "/misc/smpl_tris.npy")
+    assert detect_layout(str(ds)) == "packed"
+    meta = convert(str(ds), str(tmp_path / "o"), smpl_model=official["model"], faces=official["data"] + "/misc/smpl_tris.npy")
     assert meta["cape_layout"] == "packed" and meta["phase_folders"] == {"train": "train", "test": "test"}
     assert meta["sequence_ids"] == {"train": "stats.txt", "test": "stats.txt"}
     assert meta["notes"]["train"]["broken_frames_when_packed"] == broken["train"]
@@ -657,7 +665,7 @@ def test_official_packed_layout(official, tmp_path):
         np.testing.assert_array_equal(d.clo_label, t["clo_label"])
     flat = tmp_path / "flat"
     fx.write_official_packed(str(flat), V, flat=True, broken=broken)
-    meta2 = cr.convert(str(flat), str(tmp_path / "o2"), smpl_model=official["model"], faces=official["data"] + "/misc/smpl_tris.npy")
+    meta2 = convert(str(flat), str(tmp_path / "o2"), smpl_model=official["model"], faces=official["data"] + "/misc/smpl_tris.npy")
     assert meta2["phase_folders"] == {"train": ".", "test": "."} and meta2["sequences"] == meta["sequences"]
     for name in sorted(os.listdir(tmp_path / "o")):
         if name.endswith(".npy") or name == "body.npz":
@@ -665,7 +673,7 @@ def test_official_packed_layout(official, tmp_path):
     # a stats.txt that does not fit the files is ignored (pseudo-sequences), with a note
     lines = (ds / "stats.txt").read_text().replace("1 - 12: 00032 ATUsquat", "1 - 11: 00032 ATUsquat")
     (ds / "stats.txt").write_text(lines)
-    meta3 = cr.convert(str(ds), str(tmp_path / "o3"), smpl_model=official["model"], faces=official["data"] + "/misc/smpl_tris.npy")
+    meta3 = convert(str(ds), str(tmp_path / "o3"), smpl_model=official["model"], faces=official["data"] + "/misc/smpl_tris.npy")
     assert meta3["sequence_ids"]["train"] == "pseudo" and "do not follow" in meta3["notes"]["train"]["stats_txt_ignored"]
-    with pytest.raises(cr.CapeDataError, match="no CAPE data"):
-        cr.detect_layout(str(tmp_path / "datasets"))
+    with pytest.raises(CapeDataError, match="no CAPE data"):
+        detect_layout(str(tmp_path / "datasets"))
