@@ -292,6 +292,64 @@ def test_mesh_readers(tmp_path):
         load_faces(str(tmp_path / "bad.npy"), int(F.max()) + 1)
 
 
+def _polygon_ply(path, verts, polygons, binary):
+    """A big-endian binary or ascii PLY with double vertices and a scalar before each face's list."""
+    import struct
+
+    head = ["ply", "format " + ("binary_big_endian 1.0" if binary else "ascii 1.0"), f"element vertex {len(verts)}",
+            "property double x", "property double y", "property double z", f"element face {len(polygons)}",
+            "property uchar flag", "property list uchar int vertex_indices", "end_header"]
+    with open(path, "wb") as fh:
+        fh.write(("\n".join(head) + "\n").encode())
+        for v in verts:
+            fh.write(struct.pack(">ddd", *v) if binary else (" ".join(map(str, v)) + "\n").encode())
+        for p in polygons:
+            fh.write(struct.pack(">BB" + "i" * len(p), 7, len(p), *p) if binary
+                     else (f"7 {len(p)} " + " ".join(map(str, p)) + "\n").encode())
+
+
+def test_polygons_are_fans_in_file_order(tmp_path):
+    """Polygons of any size, mixed, become fans (0, k, k+1) in file order, every vertex kept in
+    file order (what trimesh does not do: it reorders mixed polygons and rotates quads); a
+    malformed OBJ line is named by file and line."""
+    verts = np.arange(18.0).reshape(6, 3)
+    polygons = [(0, 1, 2, 3), (1, 2, 4), (0, 1, 2, 3, 4), (4, 3, 2)]  # vertex 5 on no face
+    fans = [[0, 1, 2], [0, 2, 3], [1, 2, 4], [0, 1, 2], [0, 2, 3], [0, 3, 4], [4, 3, 2]]
+    for binary in (True, False):
+        _polygon_ply(str(tmp_path / "p.ply"), verts, polygons, binary)
+        v, f = read_mesh(str(tmp_path / "p.ply"))
+        assert v.dtype == np.float64 and f.dtype == np.int64 and f.tolist() == fans, binary
+        np.testing.assert_array_equal(v, verts)
+    lines = [f"v {x} {y} {z}" for x, y, z in verts[:4]] + ["vt 0 0", "usemtl a", "f 1/1 2/1 3/1 4/1", "o b"]
+    lines += [f"v {x} {y} {z}" for x, y, z in verts[4:]] + ["usemtl b", "f 2 3 -2", "f 1//1 2//1 3//1 4//1 5//1", "f -2 -3 -4"]
+    (tmp_path / "p.obj").write_text("\n".join(lines) + "\n")
+    v, f = read_mesh(str(tmp_path / "p.obj"))
+    np.testing.assert_array_equal(v, verts)
+    assert f.tolist() == fans
+    for text, line, what in (("v 0 0 0\nv 0 0\n", 2, "vertex line with fewer than 3 coordinates"),
+                             ("v 0 0 0\nf 1 x 1\n", 2, "unreadable face line"),
+                             ("v 0 0 0\n\nf 1 1\n", 3, "face with fewer than 3 vertices")):
+        (tmp_path / "bad.obj").write_text(text)
+        with pytest.raises(CapeDataError, match=f"bad.obj:{line}: {what}"):
+            read_mesh(str(tmp_path / "bad.obj"))
+
+
+def test_packed_conversion_is_reused_until_an_input_changes(raw, packed, tmp_path):
+    data, _ = packed
+    out = str(tmp_path / "o")
+    lines = []
+    first = convert(data, out, smpl_model=raw["model"], faces=raw["faces"])
+    again = convert(data, out, smpl_model=raw["model"], faces=raw["faces"], log=lines.append)
+    assert again == first and lines == [f"{out} is up to date (36 train, 19 test frames)"]
+    lines.clear()
+    other = convert(data, out, smpl_model=raw["model"], faces=raw["faces"], pose_jump=0.4, log=lines.append)
+    assert other["pose_jump"] == 0.4 and not any("up to date" in ln for ln in lines)
+    assert other["conversion"]["fingerprint"] != first["conversion"]["fingerprint"]
+    lines.clear()
+    convert(data, out, smpl_model=raw["model"], faces=raw["faces"], pose_jump=0.4, reuse=False, log=lines.append)
+    assert not any("up to date" in ln for ln in lines)
+
+
 def test_smpl_model_npz_and_errors(raw, tmp_path):
     m = load_smpl_model(raw["model"])
     assert tuple(m.parents) == SMPL_PARENTS and m.weights.shape == (len(raw["truth"]["verts"]), 24)
