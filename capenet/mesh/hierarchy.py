@@ -228,35 +228,64 @@ def decimate_qem(vertices, faces, target_vertices) -> tuple[np.ndarray, np.ndarr
 
     # Drop input faces that are degenerate by index.
     F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])]
+    collapser = _EdgeCollapser(X, F)
+    collapser.run(target)
+    return collapser.result()
 
-    Q = vertex_quadrics(X, F)
-    Xh = np.concatenate([X, np.ones((V, 1))], axis=1)
-    # Area-weighted unit vertex normals of the input surface (orientation guard).
-    vn = np.zeros((V, 3))
-    fn0 = _face_normals(X, F)
-    for c in range(3):
-        np.add.at(vn, F[:, c], fn0)
-    vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
 
-    # Boundary vertices: endpoints of edges used by exactly one face.
-    key = np.sort(_edges_of_faces(F), axis=1)
-    uedges, cnt = np.unique(key, axis=0, return_counts=True)
-    boundary = np.zeros(V, dtype=bool)
-    boundary[uedges[cnt == 1].ravel()] = True
-    bd = boundary.tolist()
+class _EdgeCollapser:
+    """The mutable state of one :func:`decimate_qem` run and its collapse steps.
 
-    faces_l = F.tolist()
-    face_alive = [True] * len(faces_l)
-    vf: list[set[int]] = [set() for _ in range(V)]
-    for f, (i, j, k) in enumerate(faces_l):
-        vf[i].add(f)
-        vf[j].add(f)
-        vf[k].add(f)
-    alive = [True] * V
-    ver = [0] * V
+    Attributes:
+        X: (V, 3) float64 input positions, metres (never moved).
+        Q: (V, 4, 4) float64 quadrics; a kept vertex accumulates those it absorbs.
+        Xh: (V, 4) homogeneous positions.
+        vn: (V, 3) area-weighted unit vertex normals of the input (orientation guard).
+        uedges: (E, 2) int64 sorted unique input edges.
+        bd: per vertex, whether it is (or absorbed) a boundary vertex.
+        faces_l: per face, its [i, j, k] (rewritten as vertices collapse).
+        face_alive, vf, alive, ver: live faces, faces per vertex, live vertices,
+            per-vertex version counters (lazy heap invalidation).
+        strict: whether the soft quality and orientation guards are on.
+    """
 
-    def entries(a_arr: np.ndarray, b_arr: np.ndarray) -> list:
-        ca, cb = _pair_costs(Q, Xh, a_arr, b_arr)
+    def __init__(self, X: np.ndarray, F: np.ndarray):
+        V = X.shape[0]
+        self.X = X
+        self.V = V
+        self.Q = vertex_quadrics(X, F)
+        self.Xh = np.concatenate([X, np.ones((V, 1))], axis=1)
+        # Area-weighted unit vertex normals of the input surface (orientation guard).
+        vn = np.zeros((V, 3))
+        fn0 = _face_normals(X, F)
+        for c in range(3):
+            np.add.at(vn, F[:, c], fn0)
+        vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+        self.vn = vn
+
+        # Boundary vertices: endpoints of edges used by exactly one face.
+        key = np.sort(_edges_of_faces(F), axis=1)
+        self.uedges, cnt = np.unique(key, axis=0, return_counts=True)
+        boundary = np.zeros(V, dtype=bool)
+        boundary[self.uedges[cnt == 1].ravel()] = True
+        self.bd = boundary.tolist()
+
+        self.faces_l = F.tolist()
+        self.face_alive = [True] * len(self.faces_l)
+        self.vf: list[set[int]] = [set() for _ in range(V)]
+        for f, (i, j, k) in enumerate(self.faces_l):
+            self.vf[i].add(f)
+            self.vf[j].add(f)
+            self.vf[k].add(f)
+        self.alive = [True] * V
+        self.ver = [0] * V
+        self.strict = True  # quality guard on; switched off if we run out of collapses
+
+    def entries(self, a_arr: np.ndarray, b_arr: np.ndarray) -> list:
+        """Heap entries (cost, keep, remove, version of keep, version of remove) of the
+        edges (a_arr[i], b_arr[i]) in both directions allowed on the boundary."""
+        bd, ver = self.bd, self.ver
+        ca, cb = _pair_costs(self.Q, self.Xh, a_arr, b_arr)
         out = []
         for a, b, c1, c2 in zip(a_arr.tolist(), b_arr.tolist(), ca.tolist(), cb.tolist()):
             # Never remove a boundary vertex in favour of an interior one.
@@ -266,69 +295,79 @@ def decimate_qem(vertices, faces, target_vertices) -> tuple[np.ndarray, np.ndarr
                 out.append((c2, b, a, ver[b], ver[a]))
         return out
 
-    def all_edges() -> np.ndarray:
-        idx = [f for f, ok in enumerate(face_alive) if ok]
+    def all_edges(self) -> np.ndarray:
+        """(E, 2) int64 sorted unique edges of the live faces."""
+        idx = [f for f, ok in enumerate(self.face_alive) if ok]
         if not idx:
             return np.zeros((0, 2), dtype=np.int64)
-        Fc = np.asarray([faces_l[f] for f in idx], dtype=np.int64)
+        Fc = np.asarray([self.faces_l[f] for f in idx], dtype=np.int64)
         return np.unique(np.sort(_edges_of_faces(Fc), axis=1), axis=0)
 
-    def ring(v: int) -> set:
+    def ring(self, v: int) -> set:
+        """The vertices sharing a live face with v."""
         s = set()
-        for f in vf[v]:
-            s.update(faces_l[f])
+        for f in self.vf[v]:
+            s.update(self.faces_l[f])
         s.discard(v)
         return s
 
-    def try_collapse(a: int, b: int) -> bool:
-        """Collapse b into a (keep a) if valid; return whether it happened."""
-        fa, fb = vf[a], vf[b]
-        shared = fa & fb
+    def _breaks_topology(self, a: int, b: int, shared: set) -> bool:
+        """Whether collapsing b into a breaks manifoldness, pinches the mesh or the link
+        condition (``shared``: the faces of the edge)."""
+        bd, vf, faces_l = self.bd, self.vf, self.faces_l
         ns = len(shared)
         if ns == 0 or ns > 2:
-            return False
+            return True
         if ns == 1 and not (bd[a] and bd[b]):
-            return False  # a lone face on an interior edge: non-manifold input
+            return True  # a lone face on an interior edge: non-manifold input
         if ns == 2 and bd[a] and bd[b]:
-            return False  # interior edge joining two boundary vertices: would pinch
-        na, nb = ring(a), ring(b)
+            return True  # interior edge joining two boundary vertices: would pinch
         opp = set()
         for f in shared:
             opp.update(faces_l[f])
         opp.discard(a)
         opp.discard(b)
-        if (na & nb) != opp:
-            return False  # link condition
+        if (self.ring(a) & self.ring(b)) != opp:
+            return True  # link condition
         if ns == 1:
             (c,) = opp
-            if bd[c] and len(fa & vf[c]) == 1 and len(fb & vf[c]) == 1:
-                return False  # isolated triangle would become degenerate
-        moved = sorted(fb - shared)
-        if moved:
-            tri = np.asarray([faces_l[f] for f in moved], dtype=np.int64)
-            new = np.where(tri == b, a, tri)
-            n_old = _face_normals(X, tri)
-            n_new = _face_normals(X, new)
-            dots = np.einsum("ij,ij->i", n_old, n_new)
-            lim = MIN_NORMAL_COS * np.linalg.norm(n_old, axis=1) * np.linalg.norm(n_new, axis=1)
-            if np.any(dots <= lim):
-                return False
-            if strict[0]:
-                q_new = _quality(X, new, n_new)
-                if q_new.min() < MIN_QUALITY and q_new.min() < _quality(X, tri, n_old).min():
-                    return False
-                # each new face must face the same way as the input surface at
-                # one of its corners at least (stops slow drift into a flip)
-                if np.any(np.einsum("kj,kcj->kc", n_new, vn[new]).max(axis=1) <= 0):
-                    return False
-            # Duplicate-face guard (implied by the link condition on manifolds).
-            existing = {frozenset(faces_l[f]) for f in fa - shared}
-            for row in new.tolist():
-                if frozenset(row) in existing:
-                    return False
-        # Commit.
+            if bd[c] and len(vf[a] & vf[c]) == 1 and len(vf[b] & vf[c]) == 1:
+                return True  # isolated triangle would become degenerate
+        return False
+
+    def _spoils_faces(self, a: int, b: int, shared: set, moved: list) -> bool:
+        """Whether the faces ``moved`` from b to a would turn too far, become slivers or face
+        against the input surface (the last two while strict), or duplicate a face of a."""
+        X = self.X
+        tri = np.asarray([self.faces_l[f] for f in moved], dtype=np.int64)
+        new = np.where(tri == b, a, tri)
+        n_old = _face_normals(X, tri)
+        n_new = _face_normals(X, new)
+        dots = np.einsum("ij,ij->i", n_old, n_new)
+        lim = MIN_NORMAL_COS * np.linalg.norm(n_old, axis=1) * np.linalg.norm(n_new, axis=1)
+        if np.any(dots <= lim):
+            return True
+        if self.strict:
+            q_new = _quality(X, new, n_new)
+            if q_new.min() < MIN_QUALITY and q_new.min() < _quality(X, tri, n_old).min():
+                return True
+            # each new face must face the same way as the input surface at
+            # one of its corners at least (stops slow drift into a flip)
+            if np.any(np.einsum("kj,kcj->kc", n_new, self.vn[new]).max(axis=1) <= 0):
+                return True
+        # Duplicate-face guard (implied by the link condition on manifolds).
+        existing = {frozenset(self.faces_l[f]) for f in self.vf[a] - shared}
+        for row in new.tolist():
+            if frozenset(row) in existing:
+                return True
+        return False
+
+    def _commit(self, a: int, b: int, shared: set, moved: list) -> None:
+        """Collapse b into a: drop the edge's faces, move b's others to a, merge quadrics."""
+        vf, faces_l = self.vf, self.faces_l
+        fa = vf[a]
         for f in shared:
-            face_alive[f] = False
+            self.face_alive[f] = False
             for v in faces_l[f]:
                 if v != b:
                     vf[v].discard(f)
@@ -337,51 +376,71 @@ def decimate_qem(vertices, faces, target_vertices) -> tuple[np.ndarray, np.ndarr
             row[row.index(b)] = a
             fa.add(f)
         vf[b] = set()
-        alive[b] = False
-        Q[a] += Q[b]
-        ver[a] += 1
-        bd[a] = bd[a] or bd[b]
+        self.alive[b] = False
+        self.Q[a] += self.Q[b]
+        self.ver[a] += 1
+        self.bd[a] = self.bd[a] or self.bd[b]
+
+    def try_collapse(self, a: int, b: int) -> bool:
+        """Collapse b into a (keep a) if valid; return whether it happened."""
+        fb = self.vf[b]
+        shared = self.vf[a] & fb
+        if self._breaks_topology(a, b, shared):
+            return False
+        moved = sorted(fb - shared)
+        if moved and self._spoils_faces(a, b, shared, moved):
+            return False
+        self._commit(a, b, shared, moved)
         return True
 
-    strict = [True]  # quality guard on; switched off if we run out of collapses
-    heap = entries(uedges[:, 0], uedges[:, 1])
-    heapq.heapify(heap)
-    n_alive = V
-    collapsed_since_rebuild = 0
-    rebuilt = False
-    while n_alive > target:
-        if not heap:
-            if rebuilt and collapsed_since_rebuild == 0:
-                if strict[0]:
-                    strict[0] = False
-                else:
-                    raise RuntimeError(
-                        f"decimate_qem: no valid collapse left at {n_alive} vertices "
-                        f"(target {target})")
-            E = all_edges()
-            heap = entries(E[:, 0], E[:, 1])
-            heapq.heapify(heap)
-            rebuilt = True
-            collapsed_since_rebuild = 0
-            continue
-        _, a, b, va, vb = heapq.heappop(heap)
-        if not (alive[a] and alive[b]) or ver[a] != va or ver[b] != vb:
-            continue
-        if not try_collapse(a, b):
-            continue
-        n_alive -= 1
-        collapsed_since_rebuild += 1
-        nbr = np.asarray(sorted(ring(a)), dtype=np.int64)
+    def _push_ring(self, heap: list, a: int) -> None:
+        """Push the new candidates of the edges around a (after a collapse into a)."""
+        nbr = np.asarray(sorted(self.ring(a)), dtype=np.int64)
         if nbr.size:
-            for e in entries(np.full(nbr.shape, a, dtype=np.int64), nbr):
+            for e in self.entries(np.full(nbr.shape, a, dtype=np.int64), nbr):
                 heapq.heappush(heap, e)
 
-    keep = np.flatnonzero(np.asarray(alive)).astype(np.int64)
-    remap = np.full(V, -1, dtype=np.int64)
-    remap[keep] = np.arange(keep.size, dtype=np.int64)
-    surv = [faces_l[f] for f, ok in enumerate(face_alive) if ok]
-    new_faces = remap[np.asarray(surv, dtype=np.int64).reshape(-1, 3)]
-    return keep, new_faces
+    def run(self, target: int) -> None:
+        """Collapse the cheapest valid candidates until ``target`` vertices are left; when the
+        heap runs dry it is rebuilt from all live edges (with the soft guards off the second
+        time nothing collapses)."""
+        alive, ver = self.alive, self.ver
+        heap = self.entries(self.uedges[:, 0], self.uedges[:, 1])
+        heapq.heapify(heap)
+        n_alive = self.V
+        collapsed_since_rebuild = 0
+        rebuilt = False
+        while n_alive > target:
+            if not heap:
+                if rebuilt and collapsed_since_rebuild == 0:
+                    if self.strict:
+                        self.strict = False
+                    else:
+                        raise RuntimeError(
+                            f"decimate_qem: no valid collapse left at {n_alive} vertices "
+                            f"(target {target})")
+                E = self.all_edges()
+                heap = self.entries(E[:, 0], E[:, 1])
+                heapq.heapify(heap)
+                rebuilt = True
+                collapsed_since_rebuild = 0
+                continue
+            _, a, b, va, vb = heapq.heappop(heap)
+            if not (alive[a] and alive[b]) or ver[a] != va or ver[b] != vb:
+                continue
+            if not self.try_collapse(a, b):
+                continue
+            n_alive -= 1
+            collapsed_since_rebuild += 1
+            self._push_ring(heap, a)
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        """keep (target,) int64 sorted kept vertices; new_faces (F', 3) int64 into them."""
+        keep = np.flatnonzero(np.asarray(self.alive)).astype(np.int64)
+        remap = np.full(self.V, -1, dtype=np.int64)
+        remap[keep] = np.arange(keep.size, dtype=np.int64)
+        surv = [self.faces_l[f] for f, ok in enumerate(self.face_alive) if ok]
+        return keep, remap[np.asarray(surv, dtype=np.int64).reshape(-1, 3)]
 
 
 # --------------------------------------------------------------------------
