@@ -240,35 +240,20 @@ class BodyGeometry:
 
     def __init__(self, body: Body):
         self.body = body
-        V, W, Jp = body.vertices, body.weights, body.joints
+        V, Jp = body.vertices, body.joints
         self.V_all = V
         self.N_all = vertex_normals(V, body.faces)
         self.n_vertices = len(V)
-
-        def wsum(*names):
-            return W[:, [J[n] for n in names]].sum(1)
-
-        # ------------------------------------------------------------ zero regions
-        self.hand = wsum("L_Wrist", "R_Wrist", "L_Hand", "R_Hand") > 0.5
-        self.foot = wsum("L_Ankle", "R_Ankle", "L_Foot", "R_Foot") > 0.5
-        self.head = wsum("Head") > 0.5
-        self.neck = wsum("Neck") > 0.5
-        excluded = self.hand | self.foot | self.head
-        # neck vertices well above the collar line never carry cloth
-        self.neck_z = float(Jp[J["Neck"], 2])
-        excluded |= self.neck & (V[:, 2] > self.neck_z - 0.005)
-        self.idx = np.where(~excluded)[0]  # candidate garment vertices
-        P = V[self.idx]
-        N = self.N_all[self.idx]
-        self.P, self.N, self.W = P, N, W[self.idx]
+        self._candidates()
+        P, N = self.P, self.N
 
         # smoothed normals (Gaussian, ~1.5 cm, same-side neighbours only): the direction cloth
         # is offset along, so that it bridges the navel, skin creases and the like
         self.Ns = self._smooth_normals()
 
         # ------------------------------------------------------------ memberships
-        self.a_arm = {s: wsum(f"{s}_Shoulder", f"{s}_Elbow", f"{s}_Wrist", f"{s}_Hand")[self.idx] for s in "LR"}
-        self.a_leg = {s: wsum(f"{s}_Hip", f"{s}_Knee", f"{s}_Ankle", f"{s}_Foot")[self.idx] for s in "LR"}
+        self.a_arm = {s: self._wsum(f"{s}_Shoulder", f"{s}_Elbow", f"{s}_Wrist", f"{s}_Hand")[self.idx] for s in "LR"}
+        self.a_leg = {s: self._wsum(f"{s}_Hip", f"{s}_Knee", f"{s}_Ankle", f"{s}_Foot")[self.idx] for s in "LR"}
 
         # ------------------------------------------------------------ limb tubes
         self.arm, self.leg, self.arm_len, self.leg_len = {}, {}, {}, {}
@@ -280,6 +265,46 @@ class BodyGeometry:
             self.leg[s] = _polyline_coords(P, pts, N)
             self.leg_len[s] = (float(np.linalg.norm(pts[1] - pts[0])), float(np.linalg.norm(pts[2] - pts[1])))
 
+        self._torso_and_landmarks()
+        self._drapes()
+        self.bends = [self._bend_zone(*row) for row in BEND_JOINTS]
+        self._armpits()
+        self._axes_and_zones()
+
+        # ------------------------------------------------------------ static wrinkle patterns
+        self.wrinkle_fields = self._wrinkle_fields()
+
+        # ------------------------------------------------------------ concavity (for sliding)
+        self.concave = self._concavity()
+
+        # ------------------------------------------------------------ free space along normals
+        self.free = self._free_space()
+
+    def _wsum(self, *names) -> np.ndarray:
+        """(V,) summed skinning weight of the named joints, every body vertex."""
+        return self.body.weights[:, [J[n] for n in names]].sum(1)
+
+    def _candidates(self) -> None:
+        """The zero regions (hands, feet, head, the neck above the collar) and the candidate
+        garment vertices ``idx`` with their positions ``P`` (n, 3) metres, normals ``N`` (n, 3)
+        and skinning weights ``W`` (n, 24)."""
+        V, Jp = self.body.vertices, self.body.joints
+        wsum = self._wsum
+        self.hand = wsum("L_Wrist", "R_Wrist", "L_Hand", "R_Hand") > 0.5
+        self.foot = wsum("L_Ankle", "R_Ankle", "L_Foot", "R_Foot") > 0.5
+        self.head = wsum("Head") > 0.5
+        self.neck = wsum("Neck") > 0.5
+        excluded = self.hand | self.foot | self.head
+        # neck vertices well above the collar line never carry cloth
+        self.neck_z = float(Jp[J["Neck"], 2])
+        excluded |= self.neck & (V[:, 2] > self.neck_z - 0.005)
+        self.idx = np.where(~excluded)[0]  # candidate garment vertices
+        self.P, self.N, self.W = V[self.idx], self.N_all[self.idx], self.body.weights[self.idx]
+
+    def _torso_and_landmarks(self) -> None:
+        """The torso cylinder (height as its s), landmark heights (m), the neck point with each
+        vertex's distance and angle from it, and the arm, leg and torso memberships."""
+        V, Jp, P, N = self.body.vertices, self.body.joints, self.P, self.N
         # ------------------------------------------------------------ torso cylinder
         self.z = P[:, 2]
         self.torso_y = float(0.5 * (Jp[J["Pelvis"], 1] + Jp[J["Neck"], 1])) - 0.01
@@ -303,9 +328,11 @@ class BodyGeometry:
         self.torso_member = (arms < 0.5)
         self.arms, self.legs = arms, legs
 
-        # ------------------------------------------------------------ drape fields (gaps)
+    def _drapes(self) -> None:
+        """The drape fields (gaps, metres, per candidate vertex) of a cloth hanging from the
+        widest point above: shirt and seat on the torso, sleeves and trouser legs."""
         z_armpit = self.z_shoulder - 0.07
-        t_mem = self.torso_member & (legs < 0.5)
+        t_mem = self.torso_member & (self.legs < 0.5)
         self.drape_shirt = _running_max_gap(self.torso, self.torso_member, z_armpit, self.z_crotch - 0.05) \
             * self.torso.facing
         self.drape_seat = _running_max_gap(self.torso, t_mem, self.z_spine1 + 0.08, self.z_crotch) * self.torso.facing
@@ -318,39 +345,44 @@ class BodyGeometry:
             self.drape_leg[s] = _running_max_gap(self.leg[s], self.a_leg[s] > 0.5, 0.06, l1 + l2, n_theta=24) \
                 * self.leg[s].facing
 
-        # ------------------------------------------------------------ bending joints
-        self.bends = []
-        for name, child, radius, zone, contact in BEND_JOINTS:
-            j, c = J[name], J[child]
-            b = Jp[c] - Jp[j]
-            if name.endswith("Shoulder"):
-                b = np.array([1.0 if name[0] == "L" else -1.0, 0.0, 0.0])
-            if name == "Spine2":
-                b = np.array([0.0, 0.0, 1.0])
-            b = b / np.linalg.norm(b)
-            rel = P - Jp[j]
-            t = rel @ b
-            radial = rel - t[:, None] * b
-            rho = _unit(radial)
-            zw = wsum(*zone)[self.idx]
-            if name.endswith("Hip") or name.endswith("Shoulder"):
-                sx = 1.0 if name[0] == "L" else -1.0
-                zw = zw * smoothstep((sx * P[:, 0] + 0.02) / 0.06)
-            if name == "Spine2":
-                env = np.exp(-(t / radius) ** 2) * (1 - np.clip(arms, 0, 1)) * smoothstep((P[:, 2] - self.z_crotch) / 0.1)
-            else:
-                env = np.exp(-(np.linalg.norm(rel, axis=1) / radius) ** 2)
-            env = env * np.clip(zw, 0, 1)
-            sel = np.where(env > 2e-3)[0]
-            ref = np.array([0.0, -1.0, 0.0]) if abs(b[1]) < 0.9 else np.array([0.0, 0.0, 1.0])
-            fperp = _unit(ref - (ref @ b) * b)
-            side = np.cross(b, fperp)
-            theta = np.arctan2(rho[sel] @ side, rho[sel] @ fperp)
-            self.bends.append(dict(name=name, joint=j, b=b, sel=sel, t=t[sel], rho=rho[sel],
-                                   theta=theta, env=env[sel], radius=radius, contact=contact))
+    def _bend_zone(self, name, child, radius, zone, contact) -> dict:
+        """One bending joint (a row of :data:`BEND_JOINTS`): its rest bone direction ``b`` (3,),
+        the candidate vertices ``sel`` in its envelope and their axial ``t`` (metres), radial
+        ``rho`` (unit) and angle ``theta`` coordinates about the bone, and the envelope ``env``."""
+        Jp, P = self.body.joints, self.P
+        j, c = J[name], J[child]
+        b = Jp[c] - Jp[j]
+        if name.endswith("Shoulder"):
+            b = np.array([1.0 if name[0] == "L" else -1.0, 0.0, 0.0])
+        if name == "Spine2":
+            b = np.array([0.0, 0.0, 1.0])
+        b = b / np.linalg.norm(b)
+        rel = P - Jp[j]
+        t = rel @ b
+        radial = rel - t[:, None] * b
+        rho = _unit(radial)
+        zw = self._wsum(*zone)[self.idx]
+        if name.endswith("Hip") or name.endswith("Shoulder"):
+            sx = 1.0 if name[0] == "L" else -1.0
+            zw = zw * smoothstep((sx * P[:, 0] + 0.02) / 0.06)
+        if name == "Spine2":
+            env = np.exp(-(t / radius) ** 2) * (1 - np.clip(self.arms, 0, 1)) \
+                * smoothstep((P[:, 2] - self.z_crotch) / 0.1)
+        else:
+            env = np.exp(-(np.linalg.norm(rel, axis=1) / radius) ** 2)
+        env = env * np.clip(zw, 0, 1)
+        sel = np.where(env > 2e-3)[0]
+        ref = np.array([0.0, -1.0, 0.0]) if abs(b[1]) < 0.9 else np.array([0.0, 0.0, 1.0])
+        fperp = _unit(ref - (ref @ b) * b)
+        side = np.cross(b, fperp)
+        theta = np.arctan2(rho[sel] @ side, rho[sel] @ fperp)
+        return dict(name=name, joint=j, b=b, sel=sel, t=t[sel], rho=rho[sel],
+                    theta=theta, env=env[sel], radius=radius, contact=contact)
 
-        # ------------------------------------------------------------ armpit contact zones
-        # where the inner upper arm and the side of the torso meet when the arm hangs close
+    def _armpits(self) -> None:
+        """Armpit contact zones (0..1 per candidate vertex, per side): where the inner upper arm
+        and the side of the torso meet when the arm hangs close."""
+        Jp, P, N = self.body.joints, self.P, self.N
         self.armpit = {}
         for s, sx in (("L", 1.0), ("R", -1.0)):
             xs = float(Jp[J[f"{s}_Shoulder"], 0]) * sx
@@ -364,6 +396,10 @@ class BodyGeometry:
             arm_side = np.clip(self.a_arm[s], 0, 1) * np.sqrt(inner) * (1 - smoothstep((arm.s - 0.26) / 0.06))
             self.armpit[s] = np.clip(torso_side + arm_side, 0, 1)
 
+    def _axes_and_zones(self) -> None:
+        """Per-vertex tube axes (for gravity) and the upper torso, crotch and shirt-follow zones."""
+        Jp, P = self.body.joints, self.P
+        arms = self.arms
         # ------------------------------------------------------------ tube axes (for gravity)
         # per vertex, the rest direction of the bones it moves with, blended by skinning weight;
         # torso and legs point down, arms out to the hand (only the line matters: the sag uses
@@ -385,15 +421,6 @@ class BodyGeometry:
         self.crotch = np.exp(-((P[:, 0] / 0.06) ** 2 + ((P[:, 2] - self.z_crotch) / 0.08) ** 2))
         # where a shirt turns with the chest rather than with the skin under it (lower torso)
         self.shirt_follow = smoothstep((float(Jp[J["Spine3"], 2]) - self.z) / 0.25)
-
-        # ------------------------------------------------------------ static wrinkle patterns
-        self.wrinkle_fields = self._wrinkle_fields()
-
-        # ------------------------------------------------------------ concavity (for sliding)
-        self.concave = self._concavity()
-
-        # ------------------------------------------------------------ free space along normals
-        self.free = self._free_space()
 
     def _smooth_normals(self, sigma: float = 0.015) -> np.ndarray:
         from scipy.spatial import cKDTree
