@@ -777,19 +777,70 @@ class GarmentInstance:
                       return_coverage: bool = False):
         """Displacements (B, V, 3) metres, rest frame, for local rotations (B, 24, 3, 3)
         (body frame). ``lag``: optional (B, 24, 3) per-joint lag vectors in the posed frame
-        (metres), see :meth:`sequence`."""
+        (metres), see :meth:`sequence`. With ``return_coverage`` also the upper and lower
+        coverages (B, V) in 0..1: ``(displacements, cov_upper, cov_lower)``."""
         rotmats = np.asarray(rotmats, dtype=np.float64)
         if rotmats.ndim == 3:
             rotmats = rotmats[None]
-        g, st, p = self.g, self.style, self.p
-        B, n = rotmats.shape[0], len(g.P)
+        g = self.g
+        B = rotmats.shape[0]
         F = self._pose_features(rotmats)
-        sc = F["scalars"]
-        grest = F["grest"]  # (B, n, 3)
-        N = g.Ns[None]  # cloth is offset along smoothed normals (it bridges pits and creases)
-        arms, legs = np.clip(g.arms, 0, 1), np.clip(g.legs, 0, 1)
+        fold, bent, keep, contact = self._bend_effects(F)
+        V_u, V_l, gperp = self._gravity(F, lag)
+        gp = np.linalg.norm(gperp, axis=-1)  # the hanging tube stands off below, rests on top
+        V_u, cov_u, edge_u, gap_u = self._upper(F, V_u, gp, fold, keep, contact)
+        V_l, cov_l, edge_l, band, gap_l = self._lower(F, V_l, gp, fold, keep, contact)
 
-        # ---------------- pose-dependent folds and stretch (per bending joint)
+        c = self.clearance
+        D_u = np.minimum(1.0, 2 * cov_u) * c + cov_u * gap_u
+        D_l = np.minimum(1.0, 2 * cov_l) * c + cov_l * gap_l
+        D = np.maximum(D_u, D_l + 0.003 * cov_u * cov_l)  # the shirt goes over the trousers
+        # ---------------- tangential: sag, sliding, pulled hems (and lag)
+        slide_ok = keep * contact * np.clip(1.0 - 2.5 * bent, 0.0, 1.0) * (1.0 - g.crotch)[None]
+        tu = _tangent(V_u, g.Ns) * (slide_ok * np.clip(edge_u, 0, 1))[..., None]
+        tl = _tangent(V_l, g.Ns) * (slide_ok * band * np.clip(edge_l, 0, 1))[..., None]
+        # the shirt is always the outer layer: where it covers, its sliding shows
+        Tg = cov_u[..., None] * tu + ((1 - cov_u) * cov_l)[..., None] * tl
+        d = self._offset(D, Tg, np.minimum(1.0, 2 * np.maximum(cov_u, cov_l)) * c)
+        out = np.zeros((B, g.n_vertices, 3), dtype=dtype)
+        out[:, g.idx] = d
+        if return_coverage:
+            cu = np.zeros((B, g.n_vertices))
+            cl = np.zeros((B, g.n_vertices))
+            cu[:, g.idx] = cov_u
+            cl[:, g.idx] = cov_l
+            return out, cu, cl
+        return out
+
+    def _offset(self, D: np.ndarray, Tg: np.ndarray, need: np.ndarray) -> np.ndarray:
+        """Candidate displacements (B, n, 3) metres from the normal offsets ``D`` (B, n) along
+        the smoothed normals and the tangential shifts ``Tg`` (B, n, 3), with the tangential
+        part limited and, along the true vertex normal, at least ``need`` (B, n) metres."""
+        g, c = self.g, self.clearance
+        tn = np.linalg.norm(Tg, axis=-1, keepdims=True)
+        # at most TANGENT_RATIO × the normal part, TANGENT_MAX, and what the local concavity
+        # allows (sliding t sinks the cloth by κ t²/2: keep the clearance)
+        lim = np.minimum(TANGENT_RATIO * D, TANGENT_MAX)
+        lim = np.minimum(lim, np.sqrt(2.0 * np.maximum(D - c, 0.0) / np.maximum(g.concave, 1e-6)[None]))
+        Tg = Tg * np.minimum(1.0, lim[..., None] / np.maximum(tn, 1e-12))
+        d = D[..., None] * g.Ns[None] + Tg  # cloth is offset along smoothed normals (it bridges pits and creases)
+        # guarantees along the true vertex normal (it differs from the smoothed one in pits and
+        # creases): the clearance (the cloth is lifted out of the crease) and TANGENT_MAX
+        Nt = g.N[None]
+        nt = np.einsum("bni,ni->bn", d, g.N)
+        tv = d - nt[..., None] * Nt
+        tvn = np.linalg.norm(tv, axis=-1)
+        tv = tv * np.minimum(1.0, TANGENT_MAX / np.maximum(tvn, 1e-12))[..., None]
+        return np.maximum(nt, need)[..., None] * Nt + tv
+
+    def _bend_effects(self, F: dict):
+        """Pose-dependent folds and stretch, per bending joint, and contact: (fold (B, n) fold
+        height per unit fold amplitude, bent (B, n) how bent the nearest joint is (no sliding
+        across a crease), keep (B, n) the share of the gap a stretched side keeps, contact (B, n)
+        1 − how squeezed the cloth is in a crease or between arm and torso)."""
+        g, st, p = self.g, self.style, self.p
+        B, n = F["grest"].shape[:2]
+        sc = F["scalars"]
         fold = np.zeros((B, n))
         stretch = np.zeros((B, n))
         squeeze = np.zeros((B, n))
@@ -832,8 +883,14 @@ class GarmentInstance:
             squeeze = np.maximum(squeeze, close[:, None] * g.armpit[s][None])
         keep = np.clip(1.0 - stretch, 0.15, 1.0)
         contact = 1.0 - squeeze
+        return fold, bent, keep, contact
 
-        # ---------------- gravity: sag across each tube, sliding along it (rest frame)
+    def _gravity(self, F: dict, lag: np.ndarray | None):
+        """Gravity in the rest frame: the hanging and sliding shifts of the upper and lower
+        garments (B, n, 3) metres (plus the lag, if any) and g⊥ (B, n, 3), gravity across each
+        vertex's tube axis (unit gravity)."""
+        g = self.g
+        grest = F["grest"]  # (B, n, 3)
         ax = g.axis[None]
         g_ax = np.einsum("bni,ni->bn", grest, g.axis)
         gperp = grest - g_ax[..., None] * ax
@@ -849,11 +906,35 @@ class GarmentInstance:
             lv = np.einsum("nj,bji->bni", g.W, lr)
             V_u = V_u + lv * np.clip((self.sag_u + self.drape_u) / 0.01, 0, 1)[None, :, None]
             V_l = V_l + lv * np.clip((self.sag_l + self.drape_l) / 0.01, 0, 1)[None, :, None]
+        return V_u, V_l, gperp
+
+    def _upper(self, F: dict, V_u: np.ndarray, gp: np.ndarray, fold: np.ndarray, keep: np.ndarray,
+               contact: np.ndarray):
+        """The upper garment (shirt and sleeves) for the gravity shift ``V_u`` (B, n, 3) and the
+        bend effects: (V_u (B, n, 3) metres with the pulled hems and the twist, coverage (B, n)
+        0..1, edge (B, n) the sliding fade inside its edges, normal gap (B, n) metres)."""
+        g, p = self.g, self.p
+        sc = F["scalars"]
         # only the hanging changes the gap; everything added to V below slides along the surface
         vn_u = np.einsum("bni,ni->bn", V_u, g.Ns)
-        vn_l = np.einsum("bni,ni->bn", V_l, g.Ns)
+        ride, shirt_hem, raise_, side_w, back = self._shirt_ride(sc)
+        V_u, pull, taut, gather = self._shirt_pulls(F, V_u, ride, raise_, side_w, back)
+        edge_u, cov_u, lip_u = self._shirt_cover(sc, shirt_hem)
+        V_u, edge_u, cov_u, lip_u, bunch_u = self._sleeves(sc, raise_, V_u, edge_u, cov_u, lip_u)
+        cov_u = np.clip(cov_u, 0, 1)
+        cov_u[cov_u < 1e-3] = 0.0  # skin stays exactly bare (membership blends leave crumbs)
+        x_u = (self.ease_u + self.drape_u * pull + self.sag_u * gp + self.wr_u + vn_u) * keep * taut \
+            + p["fold_u"] * (fold + 0.3 * gather) + bunch_u + lip_u
+        # hems are bands: the cloth comes in towards them (HEM_TIGHT of the gap at the edge)
+        hem_band_u = HEM_TIGHT + (1 - HEM_TIGHT) * np.clip(edge_u, 0, 1)
+        gap_u = np.minimum(soft_relu(x_u, 0.0015) * contact * hem_band_u, self.cap[None])
+        return V_u, cov_u, edge_u, gap_u
 
-        # ---------------- hems (pose-dependent) and the cloth pulled with them
+    def _shirt_ride(self, sc: dict):
+        """How far the shirt hem rides up with the pose: (ride (B, n) metres relative to the
+        rest pose, hem height (B, n) metres, per side how raised the arm is (B, 1) 0..1 and its
+        side weight (n,), back (1, n) 0..1 how much a vertex is on the back)."""
+        g, st, p = self.g, self.style, self.p
         xs = g.x
         side_w = {"L": smoothstep(xs / 0.12 + 0.5), "R": smoothstep(-xs / 0.12 + 0.5)}
         raise_ = {s: smoothstep((sc[f"arm_up_{s}"] + 0.7) / 1.6)[:, None] for s in "LR"}  # 0 hanging, 1 overhead
@@ -869,6 +950,16 @@ class GarmentInstance:
         ride += (p["back_ride"] * bf + 0.02 * hipf) * back * (1.2 - 0.4 * st.stiffness)
         shirt_hem = p["shirt_hem"] + ride - 0.02 * bf * (1 - back) * (1 - st.stiffness)
         shirt_hem = np.maximum(shirt_hem, g.z_crotch + 0.03)  # a shirt, not a body suit
+        return ride, shirt_hem, raise_, side_w, back
+
+    def _shirt_pulls(self, F: dict, V_u: np.ndarray, ride: np.ndarray, raise_: dict, side_w: dict,
+                     back: np.ndarray):
+        """The shirt lifted with its hem and turned with the chest, and pulled by the arms:
+        (V_u (B, n, 3) metres, pull (B, n) share of the drape left over chest and belly, taut
+        (B, n) share of the gap left on the back, gather (B, n) chest folds of reaching arms)."""
+        g, p = self.g, self.p
+        sc = F["scalars"]
+        arms = np.clip(g.arms, 0, 1)
         # the lower shirt slides up with its hem (nothing at the chest)
         z_top = g.z_shoulder - 0.05
         w_lift = np.clip((z_top - g.z) / max(z_top - p["shirt_hem"], 0.05), 0, 1)[None] ** 0.7
@@ -889,7 +980,14 @@ class GarmentInstance:
         taut = 1.0 - 0.6 * reach * back
         front = np.clip(np.cos(g.torso.theta), 0, 1)[None]
         gather = reach * front * (0.5 + 0.5 * np.cos(2 * np.pi * (g.z + 0.7 * np.abs(g.x)) / 0.11))[None]
-        # upper coverage: torso (height, neckline) and sleeves
+        return V_u, pull, taut, gather
+
+    def _shirt_cover(self, sc: dict, shirt_hem: np.ndarray):
+        """The torso part of the upper garment between its hem ``shirt_hem`` (B, n) metres and
+        the neckline: (edge (B, n) the sliding fade inside the hem and neckline, coverage (B, n),
+        lip (B, n) metres)."""
+        g, p = self.g, self.p
+        arms = np.clip(g.arms, 0, 1)
         d_hem = g.z[None] - shirt_hem
         neck_r = p["neck"] + p["scoop"] * np.clip(np.cos(g.neck_theta), 0, 1) ** 2
         d_neck = (g.neck_dist - neck_r)[None]
@@ -902,7 +1000,15 @@ class GarmentInstance:
         off_thigh = 1.0 - sum(g.a_leg[s][None] * smoothstep((2 * sc[f"hip_{s}"][:, None] - 0.15) / 0.6) for s in "LR")
         cov_u = (1 - arms)[None] * cov_t * np.clip(off_thigh, 0, 1)
         lip_u = (1 - arms)[None] * lip_u
-        bunch_u = np.zeros((B, n))
+        return edge_u, cov_u, lip_u
+
+    def _sleeves(self, sc: dict, raise_: dict, V_u, edge_u, cov_u, lip_u):
+        """Both sleeves added to the shirt's shift ``V_u`` (B, n, 3), edge fade, coverage and lip
+        (B, n): their hems slide with gravity and retract over a bent elbow or a raised arm,
+        pulling the cloth back with them; a long sleeve bunches above a cuff it slid onto.
+        Returns (V_u, edge_u, cov_u, lip_u, bunch (B, n) metres)."""
+        g, st, p = self.g, self.style, self.p
+        bunch_u = np.zeros(cov_u.shape)
         for s in "LR":
             L1, L2 = g.arm_len[s]
             a = g.arm[s]
@@ -925,13 +1031,41 @@ class GarmentInstance:
                 near = np.exp(-((d_sl - 0.05) / 0.04) ** 2)
                 rings = 0.5 + 0.5 * np.cos(2 * np.pi * a.s / 0.035 + 2 * a.theta)[None]
                 bunch_u += g.a_arm[s][None] * near * rings * np.clip(slide + 0.01, 0, None)[:, None] * 0.3
-        # lower coverage: waist (height) and legs
+        return V_u, edge_u, cov_u, lip_u, bunch_u
+
+    def _lower(self, F: dict, V_l: np.ndarray, gp: np.ndarray, fold: np.ndarray, keep: np.ndarray,
+               contact: np.ndarray):
+        """The lower garment (waist and legs) for the gravity shift ``V_l`` (B, n, 3) and the
+        bend effects: (V_l (B, n, 3) metres with the pulled legs, coverage (B, n) 0..1, edge
+        (B, n) the sliding fade inside its hems, band (B, n) 1 below the waistband, normal gap
+        (B, n) metres)."""
+        g, p = self.g, self.p
+        sc = F["scalars"]
+        B = V_l.shape[0]
+        legs = np.clip(g.legs, 0, 1)
+        vn_l = np.einsum("bni,ni->bn", V_l, g.Ns)
         d_waist = (p["waist"] - g.z)[None]
         cov_l = np.clip(1 - legs, 0, 1)[None] * _cover(d_waist, 0.015) * np.ones((B, 1))
         band = _cover(d_waist - 0.035, 0.02)  # 1 below the waistband
         lip_l = 0.0015 * (1 - band) * np.ones((B, 1)) * (1 - legs)[None]
-        bunch_l = np.zeros((B, n))
         edge_l = np.clip(1 - legs, 0, 1)[None] * np.ones((B, 1))
+        V_l, edge_l, cov_l, lip_l, bunch_l = self._trouser_legs(sc, d_waist, V_l, edge_l, cov_l, lip_l)
+        cov_l = np.clip(cov_l, 0, 1)
+        cov_l[cov_l < 1e-3] = 0.0
+        hem_band_l = HEM_TIGHT + (1 - HEM_TIGHT) * np.clip(edge_l, 0, 1)
+        ease_l = self.ease_l[None] * band + 0.0005 * (1 - band)  # the waistband is tight
+        x_l = (ease_l + (self.drape_l + self.wr_l + self.sag_l * gp + vn_l) * band) * keep \
+            + p["fold_l"] * fold * band + bunch_l + lip_l
+        gap_l = np.minimum(soft_relu(x_l, 0.0015) * contact * hem_band_l, self.cap[None])
+        return V_l, cov_l, edge_l, band, gap_l
+
+    def _trouser_legs(self, sc: dict, d_waist: np.ndarray, V_l, edge_l, cov_l, lip_l):
+        """Both legs added to the lower garment's shift ``V_l`` (B, n, 3), edge fade, coverage
+        and lip (B, n) (``d_waist`` (1, n) metres below the waist): knee and hip flexion pull
+        the hems up with the cloth of shin and thigh; standing, long trousers break over the
+        foot. Returns (V_l, edge_l, cov_l, lip_l, bunch (B, n) metres)."""
+        g, st, p = self.g, self.style, self.p
+        bunch_l = np.zeros(cov_l.shape)
         for s in "LR":
             lg = g.leg[s]
             l1 = g.leg_len[s][0]
@@ -954,59 +1088,7 @@ class GarmentInstance:
                 rings = 0.5 + 0.5 * np.cos(2 * np.pi * lg.s / 0.045 + 2 * lg.theta)[None]
                 amount = p["slide_leg"] * np.clip(1.0 - 2.5 * ride_l / 0.1, 0, 1)
                 bunch_l += g.a_leg[s][None] * near * rings * amount[:, None]
-        cov_u = np.clip(cov_u, 0, 1)
-        cov_l = np.clip(cov_l, 0, 1)
-        cov_u[cov_u < 1e-3] = 0.0  # skin stays exactly bare (membership blends leave crumbs)
-        cov_l[cov_l < 1e-3] = 0.0
-
-        # ---------------- normal gaps
-        gp = np.linalg.norm(gperp, axis=-1)  # the hanging tube stands off below, rests on top
-        x_u = (self.ease_u + self.drape_u * pull + self.sag_u * gp + self.wr_u + vn_u) * keep * taut \
-            + p["fold_u"] * (fold + 0.3 * gather) + bunch_u + lip_u
-        # hems are bands: the cloth comes in towards them (HEM_TIGHT of the gap at the edge)
-        hem_band_u = HEM_TIGHT + (1 - HEM_TIGHT) * np.clip(edge_u, 0, 1)
-        hem_band_l = HEM_TIGHT + (1 - HEM_TIGHT) * np.clip(edge_l, 0, 1)
-        gap_u = np.minimum(soft_relu(x_u, 0.0015) * contact * hem_band_u, self.cap[None])
-        ease_l = self.ease_l[None] * band + 0.0005 * (1 - band)  # the waistband is tight
-        x_l = (ease_l + (self.drape_l + self.wr_l + self.sag_l * gp + vn_l) * band) * keep \
-            + p["fold_l"] * fold * band + bunch_l + lip_l
-        gap_l = np.minimum(soft_relu(x_l, 0.0015) * contact * hem_band_l, self.cap[None])
-
-        c = self.clearance
-        D_u = np.minimum(1.0, 2 * cov_u) * c + cov_u * gap_u
-        D_l = np.minimum(1.0, 2 * cov_l) * c + cov_l * gap_l
-        D = np.maximum(D_u, D_l + 0.003 * cov_u * cov_l)  # the shirt goes over the trousers
-        # ---------------- tangential: sag, sliding, pulled hems (and lag)
-        slide_ok = keep * contact * np.clip(1.0 - 2.5 * bent, 0.0, 1.0) * (1.0 - g.crotch)[None]
-        tu = _tangent(V_u, g.Ns) * (slide_ok * np.clip(edge_u, 0, 1))[..., None]
-        tl = _tangent(V_l, g.Ns) * (slide_ok * band * np.clip(edge_l, 0, 1))[..., None]
-        # the shirt is always the outer layer: where it covers, its sliding shows
-        Tg = cov_u[..., None] * tu + ((1 - cov_u) * cov_l)[..., None] * tl
-        tn = np.linalg.norm(Tg, axis=-1, keepdims=True)
-        # at most TANGENT_RATIO × the normal part, TANGENT_MAX, and what the local concavity
-        # allows (sliding t sinks the cloth by κ t²/2: keep the clearance)
-        lim = np.minimum(TANGENT_RATIO * D, TANGENT_MAX)
-        lim = np.minimum(lim, np.sqrt(2.0 * np.maximum(D - c, 0.0) / np.maximum(g.concave, 1e-6)[None]))
-        Tg = Tg * np.minimum(1.0, lim[..., None] / np.maximum(tn, 1e-12))
-        d = D[..., None] * N + Tg
-        # guarantees along the true vertex normal (it differs from the smoothed one in pits and
-        # creases): the clearance (the cloth is lifted out of the crease) and TANGENT_MAX
-        Nt = g.N[None]
-        need = np.minimum(1.0, 2 * np.maximum(cov_u, cov_l)) * c
-        nt = np.einsum("bni,ni->bn", d, g.N)
-        tv = d - nt[..., None] * Nt
-        tvn = np.linalg.norm(tv, axis=-1)
-        tv = tv * np.minimum(1.0, TANGENT_MAX / np.maximum(tvn, 1e-12))[..., None]
-        d = np.maximum(nt, need)[..., None] * Nt + tv
-        out = np.zeros((B, g.n_vertices, 3), dtype=dtype)
-        out[:, g.idx] = d
-        if return_coverage:
-            cu = np.zeros((B, g.n_vertices))
-            cl = np.zeros((B, g.n_vertices))
-            cu[:, g.idx] = cov_u
-            cl[:, g.idx] = cov_l
-            return out, cu, cl
-        return out
+        return V_l, edge_l, cov_l, lip_l, bunch_l
 
     def coverage(self, rotmats: np.ndarray | None = None) -> np.ndarray:
         """(B, V) garment masks (coverage ≥ 0.5 by either garment) for poses (default: rest)."""
