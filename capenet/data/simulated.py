@@ -327,92 +327,26 @@ class Simulator:
 
     def run(self, p: Plan, log=print, on_frame=None) -> tuple[dict, dict]:
         """Simulate one planned sequence: (arrays pose, rot, disp, outfit of its sequence file;
-        info: plan, style, cloth settings, quality checks, timings)."""
-        import bpy
+        info: plan, style, cloth settings, quality checks, timings).
 
-        from cape_addon.blender.animate import keyframe_smpl_motion
-        from cape_addon.blender.body import create_rigged_body
-
+        ``on_frame(frame, pose (72,), cloth)``, if given, sees every simulated frame's raw cloth
+        (per garment (vertices (n, 3) metres relative to the root, faces (m, 3), part per face))."""
         t0 = time.time()
         body = self.body
-        names = list(body.joint_names)
         style = p.style()
         top, bottom = self.base.garments(style)
         motion = p.motion()
         poses, trans = full_poses(motion.poses, root_translation(body, p.generator, motion.poses, motion.params))
         nF = len(poses)
-        bpy.ops.wm.read_factory_settings(use_empty=True)
-        scn = bpy.context.scene
-        mesh, arm = create_rigged_body(bpy.context, body, names, "Body")
-        bpy.data.objects.remove(mesh)
-        Vp, Fp, Wp = self.proxy
-        proxy = _link_mesh(bpy, "Proxy", Vp, Fp, arm, Wp, names)
-        proxy.modifiers.new("Collision", "COLLISION")
-        proxy.collision.thickness_outer = 0.002
-        proxy.collision.cloth_friction = 5.0
         settings = cloth_settings(style)
-        objs = []
-        for g in (top, bottom):
-            ob = _link_mesh(bpy, g.name, g.vertices, g.faces, arm, g.weights, names)
-            pin = ob.vertex_groups.new(name="pin")
-            for i in np.flatnonzero(g.pin > 1e-3):
-                pin.add([int(i)], float(g.pin[i]), "REPLACE")
-            cm = ob.modifiers.new("Cloth", "CLOTH")
-            s = cm.settings
-            for key in ("quality", "mass", "air_damping", "tension_stiffness", "compression_stiffness",
-                        "shear_stiffness", "bending_stiffness", "tension_damping", "compression_damping",
-                        "shear_damping", "bending_damping", "pin_stiffness"):
-                setattr(s, key, settings[key])
-            s.vertex_group_mass = "pin"
-            c = cm.collision_settings
-            c.use_self_collision = False
-            c.distance_min = settings["distance_min"]
-            c.collision_quality = settings["collision_quality"]
-            cm.point_cache.frame_start, cm.point_cache.frame_end = 1, nF
-            objs.append((ob, g))
-        # the top collides with the bottom (after its own simulation), so a shirt hem stays
-        # outside the waistband instead of passing through it
-        objs[1][0].modifiers.new("Collision", "COLLISION")
-        objs[1][0].collision.thickness_outer = 0.002
-        objs[1][0].collision.cloth_friction = 5.0
-        keyframe_smpl_motion(arm, poses, trans @ body.smpl_to_body, {n: n for n in names},
-                             {n: body.joints[i] for i, n in enumerate(names)}, body.smpl_to_body, 1)
-        scn.frame_start, scn.frame_end = 1, nF
+        scn, objs = self._scene(top, bottom, settings, poses, trans)
         rot_all = body.smpl_pose_to_rotmats(poses)
-        first = FIRST_RECORDED
         cu, cl = self.base.coverage(style)
         expect = np.maximum(cu, cl) > 0.9  # well inside a garment at rest
         reach = self.mapper.reach([top, bottom])
-        disp, qa = [], {"hits": [], "holes": [], "lifted": []}
-        t_sim = t_map = 0.0
-        for f in range(1, nF + 1):
-            t1 = time.perf_counter()
-            scn.frame_set(f)
-            t_sim += time.perf_counter() - t1
-            if f - 1 < first and on_frame is None:
-                continue
-            t1 = time.perf_counter()
-            dg = bpy.context.evaluated_depsgraph_get()
-            cloth = []
-            for ob, g in objs:
-                ev = ob.evaluated_get(dg)
-                me = ev.to_mesh()
-                co = np.empty(len(me.vertices) * 3, np.float32)
-                me.vertices.foreach_get("co", co)
-                ev.to_mesh_clear()
-                # the body travels (root translation): cloth relative to the root, as the mapping poses the body at the origin
-                cloth.append((co.reshape(-1, 3).astype(np.float64) - trans[f - 1], g.faces, g.part))
-            if on_frame is not None:  # a look at the raw cloth (debugging, pictures)
-                on_frame(f - 1, poses[f - 1], cloth)
-                if f - 1 < first:
-                    continue
-            d, c = self.mapper.map_frame(rot_all[f - 1], cloth, reach, expect)
-            disp.append(d)
-            for k in qa:
-                qa[k].append(c[k])
-            t_map += time.perf_counter() - t1
+        disp, qa, t_sim, t_map = self._record(scn, objs, poses, trans, rot_all, expect, reach, on_frame)
         disp = np.stack(disp)[:len(disp) - DROP]
-        keep = slice(first, nF - DROP)
+        keep = slice(FIRST_RECORDED, nF - DROP)
         mag = np.linalg.norm(disp, axis=-1)
         info = {"name": p.name, "plan_key": p.key(), "phase": p.phase, "index": p.k, "motion": p.generator,
                 "motion_params": motion.params, "style": style.to_dict(), "cloth": settings,
@@ -427,6 +361,107 @@ class Simulator:
         return {"pose": poses[keep].astype(np.float32), "rot": rot_all[keep].astype(np.float32),
                 "trans": trans[keep].astype(np.float32), "disp": disp.astype(np.float32),
                 "outfit": np.array([p.outfit], np.int32)}, info
+
+    def _scene(self, top, bottom, settings: dict, poses: np.ndarray, trans: np.ndarray):
+        """A fresh Blender scene: the rig keyframed with ``poses`` (T, 72) and root ``trans``
+        (T, 3) metres, the collision proxy, and the two garments as cloth objects over frames
+        1..T. Returns (scene, [(cloth object, garment), ...] top first)."""
+        import bpy
+
+        from cape_addon.blender.animate import keyframe_smpl_motion
+        from cape_addon.blender.body import create_rigged_body
+
+        body = self.body
+        names = list(body.joint_names)
+        nF = len(poses)
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        scn = bpy.context.scene
+        mesh, arm = create_rigged_body(bpy.context, body, names, "Body")
+        bpy.data.objects.remove(mesh)
+        Vp, Fp, Wp = self.proxy
+        _collider(_link_mesh(bpy, "Proxy", Vp, Fp, arm, Wp, names))
+        objs = [(_cloth_object(bpy, g, arm, names, settings, nF), g) for g in (top, bottom)]
+        # the top collides with the bottom (after its own simulation), so a shirt hem stays
+        # outside the waistband instead of passing through it
+        _collider(objs[1][0])
+        keyframe_smpl_motion(arm, poses, trans @ body.smpl_to_body, {n: n for n in names},
+                             {n: body.joints[i] for i, n in enumerate(names)}, body.smpl_to_body, 1)
+        scn.frame_start, scn.frame_end = 1, nF
+        return scn, objs
+
+    def _record(self, scn, objs, poses, trans, rot_all, expect, reach, on_frame):
+        """Step the scene through every frame and map the recorded ones (from FIRST_RECORDED)
+        back to the body: (displacements per recorded frame (V, 3) metres, per-frame mapping
+        counts {hits, holes, lifted}, solver seconds, mapping seconds)."""
+        import bpy
+
+        first = FIRST_RECORDED
+        disp, qa = [], {"hits": [], "holes": [], "lifted": []}
+        t_sim = t_map = 0.0
+        for f in range(1, len(poses) + 1):
+            t1 = time.perf_counter()
+            scn.frame_set(f)
+            t_sim += time.perf_counter() - t1
+            if f - 1 < first and on_frame is None:
+                continue
+            t1 = time.perf_counter()
+            # the body travels (root translation): cloth relative to the root, as the mapping poses the body at the origin
+            cloth = _evaluated_cloth(bpy, objs, trans[f - 1])
+            if on_frame is not None:  # a look at the raw cloth (debugging, pictures)
+                on_frame(f - 1, poses[f - 1], cloth)
+                if f - 1 < first:
+                    continue
+            d, c = self.mapper.map_frame(rot_all[f - 1], cloth, reach, expect)
+            disp.append(d)
+            for k in qa:
+                qa[k].append(c[k])
+            t_map += time.perf_counter() - t1
+        return disp, qa, t_sim, t_map
+
+
+def _collider(ob) -> None:
+    """Make ``ob`` a cloth collider: 2 mm outer thickness, friction 5."""
+    ob.modifiers.new("Collision", "COLLISION")
+    ob.collision.thickness_outer = 0.002
+    ob.collision.cloth_friction = 5.0
+
+
+def _cloth_object(bpy, g, arm, names, settings: dict, n_frames: int):
+    """Garment ``g`` (a :class:`cloth.Garment`) as a skinned mesh under ``arm`` with a Cloth
+    modifier of ``settings`` (:func:`cloth.cloth_settings`), pinned by its ``pin`` weights, cached
+    over frames 1..n_frames."""
+    ob = _link_mesh(bpy, g.name, g.vertices, g.faces, arm, g.weights, names)
+    pin = ob.vertex_groups.new(name="pin")
+    for i in np.flatnonzero(g.pin > 1e-3):
+        pin.add([int(i)], float(g.pin[i]), "REPLACE")
+    cm = ob.modifiers.new("Cloth", "CLOTH")
+    s = cm.settings
+    for key in ("quality", "mass", "air_damping", "tension_stiffness", "compression_stiffness",
+                "shear_stiffness", "bending_stiffness", "tension_damping", "compression_damping",
+                "shear_damping", "bending_damping", "pin_stiffness"):
+        setattr(s, key, settings[key])
+    s.vertex_group_mass = "pin"
+    c = cm.collision_settings
+    c.use_self_collision = False
+    c.distance_min = settings["distance_min"]
+    c.collision_quality = settings["collision_quality"]
+    cm.point_cache.frame_start, cm.point_cache.frame_end = 1, n_frames
+    return ob
+
+
+def _evaluated_cloth(bpy, objs, root) -> list:
+    """Per (cloth object, garment) of ``objs``, the simulated cloth of the current frame:
+    (vertices (n, 3) float64 metres, less the root translation ``root`` (3,), faces, parts)."""
+    dg = bpy.context.evaluated_depsgraph_get()
+    cloth = []
+    for ob, g in objs:
+        ev = ob.evaluated_get(dg)
+        me = ev.to_mesh()
+        co = np.empty(len(me.vertices) * 3, np.float32)
+        me.vertices.foreach_get("co", co)
+        ev.to_mesh_clear()
+        cloth.append((co.reshape(-1, 3).astype(np.float64) - root, g.faces, g.part))
+    return cloth
 
 
 class SimulatedSource(DataSource):
