@@ -24,7 +24,7 @@ FACES ?=
 # TB=DIR: make train also writes TensorBoard event files there (docs/farm.md)
 TB ?=
 
-.PHONY: venv test demo body bundle-untrained extension data simdata farm-simdata farm-bake train train-baseline dynfit eval bundle bench clean
+.PHONY: venv test demo body bundle-untrained extension data simdata farm-simdata farm-bake train train-baseline dynfit eval eval-doc bundle bench clean
 
 $(STAMP): requirements.txt
 	@test -x $(PY) || $(PY_SYS) -m venv $(VENV)
@@ -113,9 +113,14 @@ bundle: $(STAMP)
 	  $(PY) -m capenet.export --weights $(WEIGHTS) --body $(BODY) --out $(BUNDLE); \
 	fi
 
-# Evaluate the shipped bundle on the test split: eval/report.json, docs/evaluation.md.
+# Evaluate the shipped bundle on the test split: eval/report.json (with the pictures of decoded
+# meshes under docs/images/), then docs/evaluation.md from the report (capenet.evaluate_report).
 eval: $(STAMP)
 	$(PY) -m capenet.evaluate --bundle $(BUNDLE) --data $(DATA) --coma runs/coma/best.pt
+
+# The results section of docs/evaluation.md and docs/images/posedep.png again from eval/report.json alone.
+eval-doc: $(STAMP)
+	$(PY) -m capenet.evaluate_report --report eval/report.json --doc docs/evaluation.md
 
 # Speed of the default bundle: decoder, live preview, bake, against the cloth simulation.
 bench: $(STAMP)

@@ -122,7 +122,7 @@ def test_train_resume_plot_export(tiny_data, tmp_path, monkeypatch):
     assert b.manifest["provenance"]["training"]["epochs_done"] >= 1
     assert b.manifest["provenance"]["data"]["train_frames"] == 8 * 24
     # make eval's machinery on the tiny set (the CoMA baseline is optional)
-    from capenet.evaluate import evaluate, write_doc
+    from capenet.evaluate import evaluate
 
     rep = evaluate(str(out), str(data), coma_ckpt=None, log=lambda s: None)
     for key in ("ae_mean_mm", "ae_sd_mm", "ae_median_mm", "posedep_mean_mm", "posedep_anchored_mean_mm"):
@@ -153,14 +153,22 @@ def test_train_resume_plot_export(tiny_data, tmp_path, monkeypatch):
     by = rep["posedep_garment_by_offset_mm"]
     assert by["offset_frames"][0] == 0 and by["rigid"][0] == 0.0 and by["rigid"][-1] > 0  # the copy is exact where it was taken
     assert len(by["cape"]) == len(by["offset_frames"]) > 10 and all(np.isfinite(by["cape"]))
-    from capenet.evaluate import plot_posedep
+    from capenet.evaluate_report import main as report_main, plot_posedep, write_doc
 
     plot_posedep(rep, str(tmp_path / "posedep.png"))
     assert (tmp_path / "posedep.png").stat().st_size > 1000
     doc = tmp_path / "evaluation.md"
-    write_doc(dict(rep, latent_size=6), str(doc), [], str(tmp_path / "posedep.png"))
+    write_doc(dict(rep, latent_size=6), str(doc), str(tmp_path / "posedep.png"))
     assert "| **CAPE** |" in doc.read_text() and "below PCA's: **" in doc.read_text()
     assert "![pose dependence](posedep.png)" in doc.read_text()
+    # the page again from the report's JSON alone (what `python -m capenet.evaluate_report` does):
+    # the same block, posedep.png drawn beside it under images/
+    (tmp_path / "report.json").write_text(json.dumps(dict(rep, latent_size=6), indent=2, sort_keys=True))
+    again = tmp_path / "again" / "evaluation.md"
+    again.parent.mkdir()
+    assert report_main(["--report", str(tmp_path / "report.json"), "--doc", str(again)]) == 0
+    assert (tmp_path / "again" / "images" / "posedep.png").is_file()
+    assert again.read_text().replace("images/posedep.png", "posedep.png") == doc.read_text()
     from capenet.evaluate import record_in_bundle
 
     record_in_bundle(str(out), rep)
