@@ -125,7 +125,7 @@ def evaluate_head(head, X, T, vmask, batch: int = 256) -> tuple[float, float]:
 def _load(args):
     """(checkpoint state, config, model in eval mode) of a motion model's checkpoint."""
     from .mesh import HIERARCHY_CACHE, cached_hierarchy
-    from .train import dataset_body
+    from .data.splits import dataset_body
 
     st = load_state(args.checkpoint)
     cfg = config_from_dict(st["config"], st.get("config_path", args.checkpoint))
@@ -140,7 +140,7 @@ def _load(args):
 def _residual_sets(args, model, spec, log):
     """(Xt, Tt, Xv, Tv): training and validation residuals (:func:`residuals`), computed once
     per checkpoint and kept beside the output (``dynfit_residuals.npz``)."""
-    from .train import training_splits
+    from .data.splits import training_splits
 
     cache = os.path.join(os.path.dirname(os.path.abspath(args.out or args.checkpoint)), "dynfit_residuals.npz")
     key = f"{os.path.getmtime(args.checkpoint)}:{os.path.abspath(args.data)}:{args.seed}"

@@ -13,6 +13,11 @@ Validation, checkpoints and ``metrics.jsonl`` are rank 0's; every rank resumes f
 Checkpoints (``last.pt`` every epoch and every ``--ckpt-every`` steps, ``best.pt`` by validation
 error) let a run resume where it stopped (``--resume``, or ``--max-hours`` to stop cleanly).
 Everything is seeded. Writes ``metrics.jsonl`` and ``loss.png`` in the run folder.
+
+Here: the run (:func:`train`: :func:`setup`, :func:`resume`, epochs), one epoch
+(:func:`train_epoch`, :func:`end_epoch`) and the checkpoints (:func:`checkpoint`,
+:func:`resume`, :func:`validate_and_checkpoint`); the data are :mod:`capenet.data.splits`'s, the
+processes :mod:`capenet.distributed`'s, the curves :mod:`capenet.curves`'s.
 """
 from __future__ import annotations
 
@@ -30,209 +35,18 @@ import torch
 import torch.distributed as dist
 
 from cape_addon.core.atomic import replaced
-from cape_addon.core.body import Body, pose_features
 
 from .checkpoint import load_state, save_checkpoint
 from .config import Config, load_config
-from .data.layout import coverage, read_dataset, recorded_clothing
+from .curves import plot_curves
+from .data.layout import recorded_clothing
+from .data.splits import Split, dataset_body, prepare_data, training_splits
+from .distributed import dist_setup, over_ranks, train_device, wrap_networks
 from .losses import mesh_edges
 from .training import train_step
 from .nn.model import CAPE, MeshAutoencoder, displacement_stats, fc_kernels, set_normalization
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-# ---------------------------------------------------------------- data
-#: where a dataset has no validation phase, its last this many training frames are held out for
-#: validation (the official CAPE code's rule) and not trained on
-VAL_FALLBACK_FRAMES = 100
-
-
-class Split:
-    """One phase of a packed dataset (or the frames ``rows`` of it) as batches of
-    (disp (B,V,3) metres, pose (B,126), outfit (B,4) one-hot)."""
-
-    def __init__(self, folder: str, phase: str, rows: np.ndarray | None = None):
-        d = read_dataset(folder, phase)
-        rows = np.arange(len(d.pose)) if rows is None else np.asarray(rows)
-        self.phase, self.rows = phase, rows
-        self.disp = d.disp if len(rows) == len(d.pose) else _Rows(d.disp, rows)  # memory-mapped
-        rot = np.asarray(d.rot, np.float32)[rows]
-        self.pose = pose_features(rot.reshape(len(rot), 24, 3, 3))  # the runtime's own condition
-        self.outfit = np.asarray(d.clo_label, np.float32)[rows]
-        self.seq = np.asarray(d.seq)[rows]
-        self.meta = d.meta
-        self._rot, self._trans = rot, np.asarray(d.trans, np.float64)[rows]
-        # frames grouped by sequence: for each frame its sorted position, its sequence's first
-        # sorted position and frame count (what same_sequence draws from)
-        order = np.argsort(self.seq, kind="stable")
-        _, start, count = np.unique(self.seq[order], return_index=True, return_counts=True)
-        pos = np.empty(len(order), np.int64)
-        pos[order] = np.arange(len(order))
-        group = np.repeat(np.arange(len(start)), count)[pos]
-        self._order, self._pos, self._first, self._count = order, pos, start[group], count[group]
-
-    def __len__(self):
-        return len(self.pose)
-
-    def add_motion(self, spec, static_share: float = 0.0) -> None:
-        """Append each frame's motion window (:func:`cape_addon.core.conditioning.condition_sequence`
-        over its sequence, at the dataset's fps) and a dynamics amount to the pose input: the
-        decoder input of a motion model. The amount is 0 on a fixed ``static_share`` of the frames
-        (spread evenly, the same in every epoch and on every rank), 1 on the others: the pose-only
-        part is trained on its own there, so that Dynamics 0 is a pose-only model."""
-        from cape_addon.core.conditioning import condition_sequence
-
-        fps = float(self.meta.get("fps", 30.0))
-        manifest = {"condition_joints": [], "motion": spec.to_manifest()}
-        motion = np.zeros((len(self), spec.size), np.float32)
-        for k in np.unique(self.seq):
-            rows = np.flatnonzero(self.seq == k)  # in time order (contiguous in the layout)
-            R = self._rot[rows].reshape(len(rows), 24, 3, 3)
-            motion[rows] = condition_sequence(manifest, R, self._trans[rows], fps)["motion"]
-        amount = np.ones((len(self), 1), np.float32)
-        if static_share > 0:
-            amount[(np.arange(len(self)) * 0.6180339887498949) % 1.0 < static_share] = 0.0
-        self.pose = np.concatenate([self.pose, motion, amount], axis=1)
-
-    def batch(self, idx, device, other=None, share=(0, 1)):
-        """Frames ``idx`` (sorted) as (disp, pose, outfit); with ``other`` = (p, rng), a fourth
-        tensor: for each frame, with probability p another random frame of its sequence
-        (:meth:`same_sequence`), else the frame itself: what the encoder sees.
-
-        ``share`` = (rank, world): only this process's part of the batch, the rank-th of
-        ``world`` equal contiguous parts of the sorted frames; the random choices are drawn for
-        the whole batch first, so the parts together are what one process draws."""
-        idx = np.sort(np.asarray(idx))
-        if other is not None:
-            p, rng = other
-            enc = np.where(rng.random(len(idx)) < p, self.same_sequence(idx, rng), idx)
-        rank, world = share
-        if world > 1:
-            if len(idx) % world:
-                raise ValueError(f"a batch of {len(idx)} frames does not split into {world} equal parts")
-            part = slice(rank * len(idx) // world, (rank + 1) * len(idx) // world)
-            idx = idx[part]
-            enc = enc[part] if other is not None else None
-        out = (torch.from_numpy(np.ascontiguousarray(self.disp[idx], dtype=np.float32)).to(device),
-               torch.from_numpy(self.pose[idx]).to(device), torch.from_numpy(self.outfit[idx]).to(device))
-        if other is None:
-            return out
-        x_enc = np.asarray(self.disp[np.sort(enc)], dtype=np.float32)[np.argsort(np.argsort(enc))]
-        return out + (torch.from_numpy(np.ascontiguousarray(x_enc)).to(device),)
-
-    def same_sequence(self, idx, rng) -> np.ndarray:
-        """For each frame in ``idx``, a uniformly random other frame of the same sequence (the
-        frame itself where its sequence has one frame)."""
-        idx = np.asarray(idx)
-        n, first = self._count[idx], self._first[idx]
-        k = rng.integers(0, np.maximum(n - 1, 1))
-        k = k + (k >= self._pos[idx] - first)  # skip the frame itself
-        return np.where(n > 1, self._order[first + np.minimum(k, n - 1)], idx)
-
-    def coverage(self) -> np.ndarray:
-        """(n_outfits, V) bool: the vertices some frame of each outfit type moves (what a garment
-        of that type can cover; :func:`capenet.data.layout.coverage`)."""
-        return coverage(self.disp, self.outfit.argmax(1), self.outfit.shape[1])
-
-
-class _Rows:
-    """Row subset of a (memory-mapped) array, indexed like the array (``a[idx]``, ``a[s:e]``)."""
-
-    def __init__(self, a, rows):
-        self.a, self.rows = a, np.asarray(rows)
-        self.shape = (len(self.rows),) + tuple(a.shape[1:])
-
-    def __len__(self):
-        return len(self.rows)
-
-    def __getitem__(self, idx):
-        r = self.rows[idx]
-        if np.ndim(r) == 0:
-            return self.a[int(r)]
-        order = np.argsort(r)
-        got = np.asarray(self.a[r[order]])
-        return got[np.argsort(order)]
-
-
-def training_splits(folder: str) -> tuple[Split, Split, str]:
-    """(train, validation, rule): the dataset's ``val`` phase where it has one, else the last
-    :data:`VAL_FALLBACK_FRAMES` frames of ``train`` (a fifth of them for a set under 500
-    frames), held out and not trained on. The test phase is never touched here: it is
-    ``make eval``'s alone."""
-    if os.path.isfile(os.path.join(folder, "val_pose.npy")):
-        return Split(folder, "train"), Split(folder, "val"), "the dataset's val phase"
-    n = len(read_dataset(folder, "train").pose)
-    k = min(VAL_FALLBACK_FRAMES, n // 5)
-    if k < 1:
-        raise SystemExit(f"{folder}: no val phase, and {n} training frames are too few to hold some out for validation")
-    return (Split(folder, "train", np.arange(n - k)), Split(folder, "train", np.arange(n - k, n)),
-            f"the last {k} training frames (no val phase; the official CAPE code holds out the last {VAL_FALLBACK_FRAMES})")
-
-
-def dataset_body(folder: str) -> Body:
-    p = os.path.join(folder, "body.npz")
-    if not os.path.isfile(p):
-        raise SystemExit(f"{folder}: no body.npz (the template the displacements belong to)")
-    return Body.load(p)
-
-
-# ---------------------------------------------------------------- distributed
-def train_device(device_arg: str = "") -> torch.device:
-    """``--device``, else this process's GPU (``cuda:LOCAL_RANK`` under torchrun) or the CPU."""
-    local = int(os.environ.get("LOCAL_RANK", "0"))
-    if not device_arg:
-        return torch.device(f"cuda:{local}" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(device_arg)
-    if dev.type == "cuda" and dev.index is None and int(os.environ.get("WORLD_SIZE", "1")) > 1:
-        dev = torch.device(f"cuda:{local}")
-    return dev
-
-
-def dist_setup(device: torch.device) -> tuple[int, int]:
-    """(rank, world size): under torchrun (WORLD_SIZE > 1) joins the process group, NCCL where
-    this process trains on a GPU, gloo on the CPU; (0, 1) otherwise."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world > 1 and not dist.is_initialized():
-        if device.type == "cuda":
-            torch.cuda.set_device(device)
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    rank = dist.get_rank() if dist.is_initialized() else 0
-    return rank, world
-
-
-class _Gen(torch.nn.Module):
-    """Encoder + decoder as one module (what DistributedDataParallel wraps for the G step).
-
-    With ``world`` > 1 processes each holding the ``rank``-th part of the global batch, the
-    reparameterisation noise is drawn for the whole global batch (every rank's generator is
-    seeded alike) and this rank's rows kept: the same noise per example as one process draws."""
-
-    def __init__(self, cape, rank: int = 0, world: int = 1):
-        super().__init__()
-        self.encoder, self.decoder = cape.encoder, cape.decoder
-        self.rank, self.world = rank, world
-
-    def forward(self, x, pose, outfit):
-        mu, logvar = self.encoder(x)
-        if self.world == 1:
-            eps = torch.randn_like(mu)
-        else:
-            b = mu.shape[0]
-            eps = torch.randn((self.world * b,) + tuple(mu.shape[1:]), dtype=mu.dtype, device=mu.device)
-            eps = eps[self.rank * b:(self.rank + 1) * b]
-        z = mu + eps * torch.exp(0.5 * logvar)
-        return self.decoder(z, pose, outfit), mu, logvar
-
-
-def _over_ranks(r, parts: dict, flag: bool) -> tuple[dict, bool]:
-    """The step's logged losses averaged over the ranks (the global batch's: each rank's are
-    means over equal parts) and whether ``flag`` is set on any rank (one all-reduce)."""
-    keys = list(parts)
-    t = torch.tensor([parts[k] for k in keys] + [float(flag)], dtype=torch.float64, device=r.device)
-    dist.all_reduce(t)
-    vals = t.tolist()
-    return {k: v / r.world for k, v in zip(keys, vals)}, vals[-1] > 0
 
 
 # ---------------------------------------------------------------- helpers
@@ -256,47 +70,6 @@ class Progress:
 
 #: validations redraw ``loss.png`` at most this often (seconds); the end of a run always draws it
 PLOT_EVERY_S = 60.0
-
-
-def plot_curves(run_dir: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = [json.loads(l) for l in open(os.path.join(run_dir, "metrics.jsonl"))]
-    tr = [r for r in rows if r["kind"] == "train"]
-    va = [r for r in rows if r["kind"] == "val"]
-    if not tr:
-        return
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
-    x = [r["epoch"] for r in tr]
-    for k in ("recon", "edge"):
-        ax[0].plot(x, [r[k] * 1000 for r in tr], label=f"{k} (mm)")
-    ax[0].set_yscale("log")
-    ax[0].set_xlabel("epoch")
-    ax[0].legend()
-    ax[0].set_title("generator reconstruction losses")
-    ax[1].plot(x, [r["kl"] for r in tr], label="KL")
-    if "gan_g" in tr[0]:
-        ax[1].plot(x, [r["gan_g"] for r in tr], label="GAN (G)")
-        ax[1].plot(x, [r["gan_d"] for r in tr], label="GAN (D)")
-    if "adv_c" in tr[0]:
-        ax[1].plot(x, [r["adv_c"] for r in tr], label="outfit from z (classifier CE)")
-        ax[1].axhline(np.log(4), color="grey", lw=0.5)
-    ax[1].set_xlabel("epoch")
-    ax[1].legend()
-    ax[1].set_title("KL and adversarial losses")
-    if va:
-        ax[2].plot([r["epoch"] for r in va], [r["ae_mean_mm"] for r in va], "o-", label="val per-vertex error, all (mm)")
-        if "ae_clothing_mm" in va[0]:
-            ax[2].plot([r["epoch"] for r in va], [r["ae_clothing_mm"] for r in va], "o-", label="val, clothing vertices (mm)")
-        ax[2].set_xlabel("epoch")
-        ax[2].legend()
-        ax[2].set_title("validation auto-encoding error")
-    fig.tight_layout()
-    fig.savefig(os.path.join(run_dir, "loss.png"), dpi=90)
-    plt.close(fig)
 
 
 @torch.no_grad()
@@ -441,6 +214,7 @@ def init_from_weights(model, path: str) -> list[str]:
     return loaded
 
 
+# ---------------------------------------------------------------- checkpoints: resume, save
 def resume(r: Run) -> None:
     """Continue from ``last.pt`` (weights, optimisers, progress, RNG) with ``--resume``; refuse to
     overwrite an existing run without ``--resume`` or ``--force``."""
@@ -481,6 +255,8 @@ def drop_metrics_after(path: str, global_step: int) -> None:
 
 
 def checkpoint(r: Run, path: str, val: dict | None = None) -> None:
+    """Save the run at ``path`` (rank 0 alone): weights, optimisers, progress, RNG state, config
+    and provenance (with the validation ``val`` where given), what :func:`resume` continues from."""
     if r.rank != 0:
         return
     a, B = r.args, r.cfg.optim.batch_size
@@ -553,62 +329,101 @@ def _validate_and_checkpoint(r: Run, steps_per_epoch: int) -> None:
         r.t_plot = time.time()
 
 
-def train_epoch(r: Run, gen_ddp, disc_ddp, clf_ddp, steps_per_epoch: int, deadline) -> bool:
-    """The rest of the current epoch (from ``state['step']``). Returns True where a time or step
-    limit stopped it."""
-    a, o, st = r.args, r.cfg.optim, r.state
-    B, epoch = o.batch_size, st["epoch"]  # the global batch; this rank trains on its part of each
-    perm = np.random.default_rng(o.seed * 1000 + epoch).permutation(len(r.train_split))
-    perm = perm[:steps_per_epoch * B]
+# ---------------------------------------------------------------- one epoch
+def epoch_order(r: Run, steps_per_epoch: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """The training frames of the current epoch's batches, in order (seeded by the epoch), and the
+    discriminator's own real examples (``optim.d_real_batch = "own"``, with a GAN loss) or None."""
+    o, epoch, n = r.cfg.optim, r.state["epoch"], steps_per_epoch * r.cfg.optim.batch_size
+    perm = np.random.default_rng(o.seed * 1000 + epoch).permutation(len(r.train_split))[:n]
     perm_d = None
     if o.d_real_batch == "own" and getattr(r.model, "discriminator", None) is not None and r.cfg.loss.gan > 0:
-        perm_d = np.random.default_rng([o.seed, 1, epoch]).permutation(len(r.train_split))[:steps_per_epoch * B]
+        perm_d = np.random.default_rng([o.seed, 1, epoch]).permutation(len(r.train_split))[:n]
+    return perm, perm_d
+
+
+def set_learning_rate(r: Run, at: float) -> float:
+    """The schedule's rate at epoch ``at`` (fractional) on the generator's optimiser, the
+    discriminator's (× ``d_lr_scale``) and the classifier's. Returns it."""
+    o = r.cfg.optim
+    lr = o.lr_at(at)
+    for opt, scale in ((r.opt_g, 1.0), (r.opt_d, o.d_lr_scale), (r.opt_c, 1.0)):
+        for g in (opt.param_groups if opt else []):
+            g["lr"] = lr * scale
+    return lr
+
+
+def step_batches(r: Run, perm: np.ndarray, perm_d: np.ndarray | None, step: int) -> tuple[tuple, tuple | None]:
+    """This rank's part of the batch of ``step`` (for CAPE with the frames its encoder sees) and
+    of the discriminator's own real examples (or None), in the run's dtype."""
+    a, o, epoch, B = r.args, r.cfg.optim, r.state["epoch"], r.cfg.optim.batch_size
+    other = None
+    if o.encode_other_frame > 0 and a.model == "cape":
+        # drawn for the global batch alike on every rank (the 0 was once the rank)
+        other = (o.encode_other_frame, np.random.default_rng([o.seed, 0, epoch, step]))
+    batch = r.train_split.batch(perm[step * B:(step + 1) * B], r.device, other, share=(r.rank, r.world))
+    real = None
+    if perm_d is not None:  # the discriminator's real examples, drawn on their own
+        real = r.train_split.batch(perm_d[step * B:(step + 1) * B], r.device, share=(r.rank, r.world))
+    if r.dtype != torch.float32:
+        batch = tuple(t.to(r.dtype) for t in batch)
+        real = tuple(t.to(r.dtype) for t in real) if real is not None else None
+    return batch, real
+
+
+def optimiser_step(r: Run, nets: tuple, batch: tuple, real: tuple | None, step: int) -> dict:
+    """One step of :func:`capenet.training.train_step` on ``nets`` (:func:`capenet.distributed.wrap_networks`).
+    Returns its logged losses (this rank's); SystemExit where they stop being finite."""
+    o = r.cfg.optim
+    gen_ddp, disc_ddp, clf_ddp = nets
+    try:
+        return train_step(gen_ddp, getattr(r.model, "discriminator", None), batch, r.opt_g, r.opt_d, r.edges, r.cfg.loss,
+                          disc_train=disc_ddp, grad_clip=o.grad_clip, clf=getattr(r.model, "latent_classifier", None),
+                          clf_train=clf_ddp, opt_c=r.opt_c, normals=r.normals, scale=r.loss_scale, real=real,
+                          fc_l2=o.fc_l2, fc=fc_kernels(r.model) if o.fc_l2 else None)
+    except FloatingPointError as exc:
+        raise SystemExit(f"epoch {r.state['epoch'] + 1} step {step}: {exc}") from None
+
+
+def _step_text(parts: dict) -> str:
+    return (f"rec {parts['recon'] * 1000:.2f} mm edge {parts['edge'] * 1000:.2f} mm kl {parts['kl']:.1f}"
+            + (f" G {parts['gan_g']:.2f} D {parts['gan_d']:.2f}" if "gan_g" in parts else "")
+            + (f" adv {parts['adv_c']:.2f}" if "adv_c" in parts else ""))
+
+
+def log_train(r: Run, mean: dict, at: float, lr: float) -> None:
+    """A ``metrics.jsonl`` training row (and TensorBoard scalars): the losses ``mean`` over the
+    steps since the last row, at epoch ``at``."""
+    with open(r.metrics_path, "a") as fh:
+        fh.write(json.dumps({"kind": "train", "epoch": at, "step": r.state["global_step"], "lr": lr, **mean}) + "\n")
+    if r.tb is not None:
+        r.tb.scalars("train", {**mean, "lr": lr, "epoch": at}, r.state["global_step"])
+
+
+def train_epoch(r: Run, nets: tuple, steps_per_epoch: int, deadline) -> bool:
+    """The rest of the current epoch (from ``state['step']``): a training step per batch, the
+    losses logged every ``--log-every`` steps, ``last.pt`` every ``--ckpt-every``. Returns True
+    where a time or step limit stopped it."""
+    a, o, st = r.args, r.cfg.optim, r.state
+    epoch = st["epoch"]  # the global batch of each step is o.batch_size; this rank trains on its part of it
+    perm, perm_d = epoch_order(r, steps_per_epoch)
     prog = Progress(steps_per_epoch, every=a.log_every, quiet=r.rank != 0, start=st["step"])
     acc, nacc = {}, 0
-    disc = getattr(r.model, "discriminator", None)
-    clf = getattr(r.model, "latent_classifier", None)
     if r.rank == 0:
         print(f"epoch {epoch + 1}/{o.epochs} lr {o.lr_at(epoch):.2e}", flush=True)
     for step in range(st["step"], steps_per_epoch):
-        lr = o.lr_at(epoch + step / steps_per_epoch)
-        for opt, scale in ((r.opt_g, 1.0), (r.opt_d, o.d_lr_scale), (r.opt_c, 1.0)):
-            for g in (opt.param_groups if opt else []):
-                g["lr"] = lr * scale
-        other = None
-        if o.encode_other_frame > 0 and a.model == "cape":
-            # drawn for the global batch alike on every rank (the 0 was once the rank)
-            other = (o.encode_other_frame, np.random.default_rng([o.seed, 0, epoch, step]))
-        batch = r.train_split.batch(perm[step * B:(step + 1) * B], r.device, other, share=(r.rank, r.world))
-        real = None
-        if perm_d is not None:  # the discriminator's real examples, drawn on their own
-            real = r.train_split.batch(perm_d[step * B:(step + 1) * B], r.device, share=(r.rank, r.world))
-        if r.dtype != torch.float32:
-            batch = tuple(t.to(r.dtype) for t in batch)
-            real = tuple(t.to(r.dtype) for t in real) if real is not None else None
-        try:
-            parts = train_step(gen_ddp, disc, batch, r.opt_g, r.opt_d, r.edges, r.cfg.loss, disc_train=disc_ddp,
-                               grad_clip=o.grad_clip, clf=clf, clf_train=clf_ddp, opt_c=r.opt_c, normals=r.normals,
-                               scale=r.loss_scale, real=real, fc_l2=o.fc_l2, fc=fc_kernels(r.model) if o.fc_l2 else None)
-        except FloatingPointError as exc:
-            raise SystemExit(f"epoch {epoch + 1} step {step}: {exc}") from None
+        lr = set_learning_rate(r, epoch + step / steps_per_epoch)
+        parts = optimiser_step(r, nets, *step_batches(r, perm, perm_d, step), step)
         time_up = None
         if r.world > 1:  # the global batch's losses, and a time limit every rank stops at together
-            parts, time_up = _over_ranks(r, parts, bool(deadline and time.time() > deadline))
+            parts, time_up = over_ranks(r, parts, bool(deadline and time.time() > deadline))
         for k, v in parts.items():
             acc[k] = acc.get(k, 0.0) + v
         nacc += 1
         st["step"] = step + 1
         st["global_step"] += 1
-        prog.show(step + 1, f"rec {parts['recon'] * 1000:.2f} mm edge {parts['edge'] * 1000:.2f} mm kl {parts['kl']:.1f}"
-                  + (f" G {parts['gan_g']:.2f} D {parts['gan_d']:.2f}" if "gan_g" in parts else "")
-                  + (f" adv {parts['adv_c']:.2f}" if "adv_c" in parts else ""))
+        prog.show(step + 1, _step_text(parts))
         if r.rank == 0 and (st["global_step"] % a.log_every == 0):
-            mean = {k: v / nacc for k, v in acc.items()}
-            with open(r.metrics_path, "a") as fh:
-                fh.write(json.dumps({"kind": "train", "epoch": epoch + (step + 1) / steps_per_epoch,
-                                     "step": st["global_step"], "lr": lr, **mean}) + "\n")
-            if r.tb is not None:
-                r.tb.scalars("train", {**mean, "lr": lr, "epoch": epoch + (step + 1) / steps_per_epoch}, st["global_step"])
+            log_train(r, {k: v / nacc for k, v in acc.items()}, epoch + (step + 1) / steps_per_epoch, lr)
             acc, nacc = {}, 0
         if r.rank == 0 and a.ckpt_every and st["global_step"] % a.ckpt_every == 0:
             checkpoint(r, r.last_path)
@@ -619,72 +434,71 @@ def train_epoch(r: Run, gen_ddp, disc_ddp, clf_ddp, steps_per_epoch: int, deadli
     return False
 
 
+def end_epoch(r: Run, steps_per_epoch: int, stop: bool) -> bool:
+    """After :func:`train_epoch`: at the epoch's end, and where a time or step limit stopped the
+    run mid-epoch (so ``best.pt`` never misses the last hours of a stopped run),
+    :func:`validate_and_checkpoint` and early stopping (``optim.patience``); else ``last.pt``
+    alone. Returns whether the run stops."""
+    st, o = r.state, r.cfg.optim
+    end_of_epoch = st["step"] >= steps_per_epoch
+    if end_of_epoch:
+        st["epoch"] += 1
+        st["step"] = 0
+    if end_of_epoch or (stop and st["step"] > 0):
+        validate_and_checkpoint(r, steps_per_epoch)
+        if o.patience and st.get("stale", 0) >= o.patience:
+            if r.rank == 0:
+                print(f"early stop: {o.patience} validations without improvement", flush=True)
+            stop = True
+    else:
+        checkpoint(r, r.last_path)
+    return stop
+
+
+# ---------------------------------------------------------------- the run
+def _announce(r: Run) -> None:
+    o = r.cfg.optim
+    print(f"train {len(r.train_split)} frames, validation {len(r.val_split)} ({r.val_rule}), "
+          f"{int(r.clothing.sum())} clothing vertices", flush=True)
+    if r.world > 1:
+        print(f"{r.world} processes ({r.device.type}, {dist.get_backend()}): batch {o.batch_size} = "
+              f"{r.world} × {r.batch}", flush=True)
+
+
+def _finish(r: Run) -> None:
+    """The run's end: TensorBoard closed, the curves drawn, the process group left."""
+    st = r.state
+    if r.tb is not None:
+        r.tb.close()
+    if r.rank == 0:
+        plot_curves(r.args.run)
+        print(f"stopped at epoch {st['epoch']} step {st['step']} ({'done' if st['epoch'] >= r.cfg.optim.epochs else 'resume with --resume'})")
+    if dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()
+
+
 def train(args) -> dict:
     """``make train``: :func:`setup`, :func:`resume`, then epochs of :func:`train_epoch`, each
-    ending in :func:`validate_and_checkpoint`, until the config's epochs, a limit or
-    ``optim.patience`` validations without improvement."""
+    ending in :func:`end_epoch` (:func:`validate_and_checkpoint`), until the config's epochs, a
+    limit or ``optim.patience`` validations without improvement."""
     r = setup(args)
     resume(r)
     if getattr(args, "tensorboard", "") and r.rank == 0:
         from .tblog import TensorBoard
 
         r.tb = TensorBoard(args.tensorboard, r.state["global_step"])
-    o = r.cfg.optim
-    gen = _Gen(r.model, r.rank, r.world) if args.model == "cape" else r.model
-    disc = getattr(r.model, "discriminator", None)
-    clf = getattr(r.model, "latent_classifier", None)
-    gen_ddp, disc_ddp, clf_ddp = gen, disc, clf
-    if r.world > 1:
-        from torch.nn.parallel import DistributedDataParallel as DDP
-
-        # every rank holds the same weights (same seed, or the same last.pt), DDP broadcasts rank
-        # 0's anyway; the gradients of all three networks are averaged over the ranks, which with
-        # equal parts and mean losses is the gradient of the global batch. The baseline's encoder
-        # leaves fc_logvar unused (find_unused_parameters keeps its gradient None, as without DDP).
-        # The buffers (mesh graph, output mask) are alike everywhere: not re-sent every forward.
-        import inspect
-
-        kw = {"device_ids": [r.device.index] if r.device.type == "cuda" else None}
-        kw["forward_sync_buffers" if "forward_sync_buffers" in inspect.signature(DDP).parameters else "broadcast_buffers"] = False
-        gen_ddp = DDP(gen, find_unused_parameters=args.model == "coma", **kw)
-        disc_ddp = DDP(disc, **kw) if disc is not None else None
-        clf_ddp = DDP(clf, **kw) if clf is not None else None
-    steps_per_epoch = len(r.train_split) // o.batch_size
+    nets = wrap_networks(r.model, args.model, r.rank, r.world, r.device)
+    steps_per_epoch = len(r.train_split) // r.cfg.optim.batch_size
     if r.rank == 0:
-        print(f"train {len(r.train_split)} frames, validation {len(r.val_split)} ({r.val_rule}), "
-              f"{int(r.clothing.sum())} clothing vertices", flush=True)
-        if r.world > 1:
-            print(f"{r.world} processes ({r.device.type}, {dist.get_backend()}): batch {o.batch_size} = "
-                  f"{r.world} × {r.batch}", flush=True)
+        _announce(r)
     deadline = r.t_start + args.max_hours * 3600 if args.max_hours else None
-    st = r.state
     stop = False
     r.model.train()
-    while st["epoch"] < o.epochs and not stop:
-        stop = train_epoch(r, gen_ddp, disc_ddp, clf_ddp, steps_per_epoch, deadline)
-        end_of_epoch = st["step"] >= steps_per_epoch
-        if end_of_epoch:
-            st["epoch"] += 1
-            st["step"] = 0
-        if end_of_epoch or (stop and st["step"] > 0):
-            # validate at every epoch end, and where a time or step limit stops the run mid-epoch
-            # (so best.pt never misses the last hours of a stopped run)
-            validate_and_checkpoint(r, steps_per_epoch)
-            if o.patience and st.get("stale", 0) >= o.patience:
-                if r.rank == 0:
-                    print(f"early stop: {o.patience} validations without improvement", flush=True)
-                stop = True
-        else:
-            checkpoint(r, r.last_path)
-    if r.tb is not None:
-        r.tb.close()
-    if r.rank == 0:
-        plot_curves(args.run)
-        print(f"stopped at epoch {st['epoch']} step {st['step']} ({'done' if st['epoch'] >= o.epochs else 'resume with --resume'})")
-    if dist.is_initialized():
-        dist.barrier()
-        dist.destroy_process_group()
-    return st
+    while r.state["epoch"] < r.cfg.optim.epochs and not stop:
+        stop = end_epoch(r, steps_per_epoch, train_epoch(r, nets, steps_per_epoch, deadline))
+    _finish(r)
+    return r.state
 
 
 def main(argv=None) -> int:
@@ -716,30 +530,6 @@ def main(argv=None) -> int:
     a.data = prepare_data(a.data, a.smpl_model, a.faces, a.cape_out)
     train(a)
     return 0
-
-
-def is_packed(folder: str) -> bool:
-    return all(os.path.isfile(os.path.join(folder, f)) for f in ("train_disp.npy", "train_rot.npy", "body.npz"))
-
-
-def prepare_data(folder: str, smpl_model: str = "", faces: str = "", out_root: str = "") -> str:
-    """A packed project dataset as is; a CAPE release (raw or packed) converted once into
-    ``data/cape/<name>`` with the user's own SMPL model and triangle list."""
-    if is_packed(folder):
-        return folder
-    if not os.path.isdir(folder):
-        raise SystemExit(f"--data {folder}: no such folder (run `make data` for the synthetic set)")
-    from .data import cape_reader
-
-    if not smpl_model:
-        raise SystemExit(f"{folder} is not a packed dataset; if it is a CAPE release, also give --smpl-model "
-                         "(make train DATA=... SMPL_MODEL=...) so the reader can build the SMPL-topology body")
-    out = os.path.join(out_root or os.path.join(ROOT, "data", "cape"), os.path.basename(os.path.normpath(folder)))
-    try:
-        cape_reader.convert(folder, out, smpl_model=smpl_model, faces=faces or None, log=print)
-    except cape_reader.CapeDataError as exc:
-        raise SystemExit(f"cape_reader: {exc}") from None
-    return out
 
 
 if __name__ == "__main__":

@@ -126,7 +126,7 @@ def test_fc_l2_reaches_only_the_generators_fc_kernels_and_clipping_bounds_both_s
     and nothing else; grad_clip bounds the generator's and the discriminator's step."""
     from capenet.losses import LossWeights, mesh_edges
     from capenet.nn.model import fc_kernels
-    from capenet.train import _Gen
+    from capenet.distributed import _Gen
     from capenet.training import train_step
 
     model, body = _tiny_cape(tiny_data)

@@ -278,7 +278,8 @@ def test_generator_losses_encode_the_given_frame(tiny_data):
     from capenet.losses import mesh_edges
     from capenet.mesh import build_hierarchy
     from capenet.nn.model import CAPE
-    from capenet.train import Split, _Gen, dataset_body
+    from capenet.distributed import _Gen
+    from capenet.train import Split, dataset_body
     from capenet.training import generator_losses
 
     data, cfg_path = tiny_data

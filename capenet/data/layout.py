@@ -1,7 +1,7 @@
 """CAPE's packed training layout, shared by every data source.
 
 A dataset folder holds, per phase (``train``, ``val``, ``test``; ``val`` is optional: training
-holds out the last training frames where a dataset has none, see ``capenet.train``):
+holds out the last training frames where a dataset has none, see ``capenet.data.splits``):
 
 ======================  ==============  =====================================================
 ``<phase>_disp.npy``    (N, V, 3) f4    clothing displacements, metres, body's canonical rest
