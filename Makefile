@@ -24,7 +24,7 @@ FACES ?=
 # TB=DIR: make train also writes TensorBoard event files there (docs/farm.md)
 TB ?=
 
-.PHONY: venv test demo body bundle-untrained extension data simdata farm-simdata farm-bake train train-baseline dynfit eval eval-doc bundle bench clean
+.PHONY: venv test demo body bundle-untrained extension data simdata farm-simdata farm-bake train train-baseline dynfit eval eval-doc bundle bench bench-doc clean
 
 $(STAMP): requirements.txt
 	@test -x $(PY) || $(PY_SYS) -m venv $(VENV)
@@ -125,6 +125,10 @@ eval-doc: $(STAMP)
 # Speed of the default bundle: decoder, live preview, bake, against the cloth simulation.
 bench: $(STAMP)
 	$(PY) -m capenet.bench --bundle $(BUNDLE)
+
+# docs/performance.md and its pictures again from bench/results.json, without measuring.
+bench-doc: $(STAMP)
+	$(PY) -m capenet.bench_report --results bench/results.json --doc docs/performance.md
 
 clean:
 	rm -rf out dist build .pytest_cache
