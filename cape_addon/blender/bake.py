@@ -10,7 +10,7 @@ import numpy as np
 
 from ..core.atomic import replaced
 from ..core.dressing import DressError, frame_range
-from . import ahead, scene
+from . import ahead, scene, shapekeys
 from .dresser import (_BAKING, decode_frames, make_dresser, motion_for, outfit_vector, set_z, settings_signature,
                       wants_motion, z_vector)
 from .preview import set_live
@@ -37,7 +37,7 @@ class BakeJob:
         self.scene = context.scene
         self.obj = obj
         self.frames = frame_range(start, end)
-        scene.check_names_free(obj, [f"{scene.BAKE_PREFIX}{f}" for f in self.frames])
+        shapekeys.check_names_free(obj, [f"{shapekeys.BAKE_PREFIX}{f}" for f in self.frames])
         self.dresser, self.arm = make_dresser(obj)
         outfit_vector(obj, self.dresser.bundle)  # fail now, not after posing every frame
         ahead.drop()  # the bake has the cores now
@@ -139,9 +139,9 @@ class BakeJob:
         obj, s = self.obj, self.obj.cape
         # replace the previous bake and the preview; then the new keys
         set_live(obj, False)
-        scene.remove_keys(obj, s, scene.our_keys(obj))
-        scene.ensure_basis(obj, s)
-        scene.key_per_frame(obj, s, self.frames, self.coords)
+        shapekeys.remove_keys(obj, s, shapekeys.our_keys(obj))
+        shapekeys.ensure_basis(obj, s)
+        shapekeys.key_per_frame(obj, s, self.frames, self.coords)
         s.baked, s.baked_start, s.baked_end = True, self.frames[0], self.frames[-1]
         s.baked_settings = settings_signature(obj, self.dresser.bundle)
         if len(s.z) != self.dresser.bundle.latent_size:

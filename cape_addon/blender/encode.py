@@ -5,7 +5,7 @@ import numpy as np
 
 from ..core.dressing import DressError, fit_strength, rest_pose_features
 from ..core.runtime import encode
-from . import scene, state
+from . import scene, shapekeys, state
 from .dresser import make_dresser, outfit_vector, quietly, set_z
 from .preview import refresh_preview, set_live
 
@@ -16,7 +16,7 @@ def clear(obj) -> None:
 
     s = obj.cape
     set_live(obj, False)
-    scene.remove_keys(obj, s, scene.our_keys(obj))
+    shapekeys.remove_keys(obj, s, shapekeys.our_keys(obj))
     fitting.clear_fit(obj)
     materials.clear(obj)
     s.baked, s.baked_start, s.baked_end, s.baked_settings, s.status = False, 0, -1, "", ""

@@ -4,7 +4,7 @@ their bake without the extension (the live preview key is stored muted, see
 :func:`preview.store_for_save`)."""
 import bpy
 
-from . import ahead, dresser, preview, scene
+from . import ahead, dresser, preview, shapekeys
 
 
 @bpy.app.handlers.persistent
@@ -18,7 +18,7 @@ def cape_load_post(*_args):
     dresser.forget_dressers()
     for obj in bpy.data.objects:
         if obj.type == "MESH":
-            scene.adopt_unmarked(obj)  # a file dressed before the keys were marked
+            shapekeys.adopt_unmarked(obj)  # a file dressed before the keys were marked
     preview.restore_after_save(bpy.data.objects)  # a live preview stored muted shows again
 
 

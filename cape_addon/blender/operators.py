@@ -7,7 +7,7 @@ import random
 import bpy
 from bpy.props import BoolProperty, IntProperty, StringProperty
 
-from . import bake, body, dresser, encode, preview, report, scene, state
+from . import bake, body, dresser, encode, preview, report, scene, shapekeys, state
 
 
 #: "not given" for integer operator properties (frames may be negative, so -1 will not do)
@@ -334,7 +334,7 @@ class CAPE_OT_clear(_OnMesh, bpy.types.Operator):
     bl_label = "Clear"
 
     def run(self, context, obj):
-        n = len(scene.our_keys(obj))
+        n = len(shapekeys.our_keys(obj))
         encode.clear(obj)
         return f"Removed {n} CAPE shape keys from {obj.name}"
 

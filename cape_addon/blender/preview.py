@@ -7,7 +7,7 @@ import logging
 from ..core.dressing import Dresser
 from ..core.framecache import frame_key
 from ..core.runtime import sample_z
-from . import ahead, report, scene, state
+from . import ahead, report, shapekeys, state
 from .dresser import (
     _BAKING, _MUTED, USER_ERRORS, action_source, cached_dresser, current_pose, decode_frames, make_dresser, motion_for,
     outfit_vector, quietly, set_z, z_vector,
@@ -18,21 +18,21 @@ log = logging.getLogger(__name__)
 
 # ------------------------------------------------------------------ preview
 def has_preview(obj) -> bool:
-    """Whether ``obj`` has the live preview key the extension made (:func:`.scene.owns`)."""
-    return scene.owns(obj, scene.PREVIEW_KEY)
+    """Whether ``obj`` has the live preview key the extension made (:func:`.shapekeys.owns`)."""
+    return shapekeys.owns(obj, shapekeys.PREVIEW_KEY)
 
 
 def dress(obj, depsgraph=None, allow_fit: bool = False) -> Dresser:
     """Write the preview shape key for the current pose (creating Basis and key if needed).
     Validates first: on error nothing is changed (``allow_fit``: fit a mesh of another topology
     first if it has no fit yet)."""
-    scene.check_names_free(obj, [scene.PREVIEW_KEY])
+    shapekeys.check_names_free(obj, [shapekeys.PREVIEW_KEY])
     d, arm = make_dresser(obj, allow_fit=allow_fit)
     coords = _decode_current(obj, d, arm, depsgraph)
     if len(obj.cape.z) != d.bundle.latent_size:
         set_z(obj, sample_z(obj.cape.seed, d.bundle.latent_size))
-    scene.ensure_basis(obj, obj.cape)
-    scene.write_key(obj, scene.PREVIEW_KEY, coords)
+    shapekeys.ensure_basis(obj, obj.cape)
+    shapekeys.write_key(obj, shapekeys.PREVIEW_KEY, coords)
     split_garments(obj, d)
     mute_bake(obj, True)
     obj.cape.status = ""
@@ -117,7 +117,7 @@ def refresh_preview(obj, depsgraph=None) -> None:
     try:
         d, arm = cached_dresser(obj)
         coords = _decode_current(obj, d, arm, depsgraph)
-        scene.write_key(obj, scene.PREVIEW_KEY, coords)
+        shapekeys.write_key(obj, shapekeys.PREVIEW_KEY, coords)
         obj.cape.status = ""
     except Exception as exc:  # noqa: BLE001 (a frame handler must not raise: the status says why)
         said = str(exc) if isinstance(exc, USER_ERRORS) else None
@@ -131,12 +131,12 @@ def refresh_preview(obj, depsgraph=None) -> None:
 
 def mute_bake(obj, mute: bool) -> None:
     """Mute (or unmute) the extension's bake keys; a user's key is never touched."""
-    for name in scene.our_keys(obj, include_preview=False):
+    for name in shapekeys.our_keys(obj, include_preview=False):
         obj.data.shape_keys.key_blocks[name].mute = mute
 
 
 def _baked(obj) -> bool:
-    return bool(scene.our_keys(obj, include_preview=False))
+    return bool(shapekeys.our_keys(obj, include_preview=False))
 
 
 def store_for_save(objects) -> list[int]:
@@ -147,7 +147,7 @@ def store_for_save(objects) -> list[int]:
     out = []
     for obj in objects:
         if obj.type == "MESH" and has_preview(obj) and _baked(obj):
-            obj.data.shape_keys.key_blocks[scene.PREVIEW_KEY].mute = True
+            obj.data.shape_keys.key_blocks[shapekeys.PREVIEW_KEY].mute = True
             mute_bake(obj, False)
             out.append(obj.as_pointer())
     return out
@@ -157,13 +157,13 @@ def restore_after_save(objects) -> None:
     """The live preview shows again over the bake (after a save, or a load of such a file)."""
     for obj in objects:
         if obj.type == "MESH" and has_preview(obj) and obj.cape.live:
-            obj.data.shape_keys.key_blocks[scene.PREVIEW_KEY].mute = False
+            obj.data.shape_keys.key_blocks[shapekeys.PREVIEW_KEY].mute = False
             mute_bake(obj, True)
 
 
 def remove_preview(obj) -> None:
     if has_preview(obj):
-        scene.remove_keys(obj, obj.cape, [scene.PREVIEW_KEY])
+        shapekeys.remove_keys(obj, obj.cape, [shapekeys.PREVIEW_KEY])
     mute_bake(obj, False)
 
 
