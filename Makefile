@@ -66,7 +66,7 @@ data: $(STAMP)
 	$(PY) -m capenet.data.synthetic --out data/synthetic --seed 0
 
 # Training data from Blender's cloth solver on the default body (resumable: a rerun simulates
-# only what is missing; JOBS worker processes; ~1.7 h on 2 cores).
+# only what is missing; JOBS worker processes; ~45 min on 2 cores: 96 sequences in 44 min for the v3 data).
 JOBS ?= 2
 simdata: $(STAMP)
 	$(PY) -m capenet.data.simulated --out data/simulated --jobs $(JOBS)
