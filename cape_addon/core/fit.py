@@ -239,6 +239,29 @@ def _outward_preserving(M: np.ndarray, nb: np.ndarray, nt: np.ndarray) -> np.nda
     return M + nt[:, :, None] * (alpha * nb - mt)[:, None, :]
 
 
+def _icp_samples(V: int, P: np.ndarray, P_faces: np.ndarray, cfg: dict, keep: np.ndarray | None):
+    """The sizes ``cfg`` asks for of both registration steps: (handles (H,) the body vertices that
+    pull, evenly strided, less ``keep``; the target vertices (N, 3) and normals (N, 3) they pull
+    towards, evenly strided over the target's Vt vertices)."""
+    handles = np.arange(0, V, max(1, V // cfg["handles"]))
+    if keep is not None:
+        handles = handles[~keep[handles]]
+    sub = np.arange(0, len(P), max(1, len(P) // cfg["targets"]))
+    return handles, np.asarray(P, np.float64)[sub], vertex_normals(P, np.asarray(P_faces))[sub]
+
+
+def _icp_pairs(X: np.ndarray, faces: np.ndarray, handles: np.ndarray, Ps: np.ndarray, Pns: np.ndarray, cfg: dict,
+               scale: float):
+    """One ICP round's pairs: each handle of the body ``X`` (V, 3) and its nearest target vertex
+    (q (H, 3), its normal n (H, 3)), and whether the pair pulls (ok (H,): nearer than
+    ``max_distance`` × ``scale``, normals within ``min_cos``)."""
+    nn, d2 = knn(X[handles], Ps, 1)
+    q, n = Ps[nn[:, 0]], Pns[nn[:, 0]]
+    Nx = vertex_normals(X, faces)[handles]
+    ok = (np.sqrt(d2[:, 0]) < cfg["max_distance"] * scale) & ((Nx * n).sum(1) > cfg["min_cos"])
+    return q, n, ok
+
+
 #: the shape-space fit: ICP rounds, the assumed point-to-plane noise (metres of the bundle
 #: body) against the coefficients' prior spread, and which pairs pull (as in the registration)
 SHAPE_FIT = {"rounds": 8, "noise": 0.004, "handles": 3000, "targets": 6000, "max_distance": 0.08, "min_cos": 0.5}
@@ -261,20 +284,12 @@ def fit_shape(Va: np.ndarray, Mv: np.ndarray, body: Body, P: np.ndarray, P_faces
     """
     cfg = SHAPE_FIT
     D = np.einsum("vij,kvj->kvi", Mv, body.shape_directions)  # (K, V, 3) target units
-    V = len(Va)
-    handles = np.arange(0, V, max(1, V // cfg["handles"]))
-    if keep is not None:
-        handles = handles[~keep[handles]]
-    sub = np.arange(0, len(P), max(1, len(P) // cfg["targets"]))
-    Ps, Pns = np.asarray(P, np.float64)[sub], vertex_normals(P, np.asarray(P_faces))[sub]
+    handles, Ps, Pns = _icp_samples(len(Va), P, P_faces, cfg, keep)
     prior = (cfg["noise"] / np.maximum(body.shape_sd, 1e-9)) ** 2  # noise² / sd², both bundle metres
     c = np.zeros(len(D))
     for _ in range(cfg["rounds"]):
         X = Va + np.einsum("k,kvd->vd", c, D)
-        nn, d2 = knn(X[handles], Ps, 1)
-        q, n = Ps[nn[:, 0]], Pns[nn[:, 0]]
-        Nx = vertex_normals(X, body.faces)[handles]
-        ok = (np.sqrt(d2[:, 0]) < cfg["max_distance"] * scale) & ((Nx * n).sum(1) > cfg["min_cos"])
+        q, n, ok = _icp_pairs(X, body.faces, handles, Ps, Pns, cfg, scale)
         A = np.einsum("hd,khd->hk", n[ok], D[:, handles[ok]]) / scale  # per unit of c (bundle metres)
         b = ((q[ok] - Va[handles[ok]]) * n[ok]).sum(1) / scale
         c = np.linalg.solve(A.T @ A + np.diag(prior), A.T @ b)
@@ -313,21 +328,13 @@ def register_body(Va: np.ndarray, faces: np.ndarray, P: np.ndarray, P_faces: np.
     e = mesh_edges(faces)
     i, j = np.concatenate([e[:, 0], e[:, 1]]), np.concatenate([e[:, 1], e[:, 0]])  # both directions
     deg = np.bincount(i, minlength=V).astype(np.float64)
-    handles = np.arange(0, V, max(1, V // cfg["handles"]))
-    if keep is not None:
-        handles = handles[~keep[handles]]
-    Pn = vertex_normals(P, np.asarray(P_faces))
-    sub = np.arange(0, len(P), max(1, len(P) // cfg["targets"]))
-    Ps, Pns = np.asarray(P, np.float64)[sub], Pn[sub]
+    handles, Ps, Pns = _icp_samples(V, P, P_faces, cfg, keep)
     U = np.zeros((V, 3))
     for lam in cfg["stiffness"]:
         X = Va + U
-        nn, d2 = knn(X[handles], Ps, 1)
-        q, n = Ps[nn[:, 0]], Pns[nn[:, 0]]
+        q, n, ok = _icp_pairs(X, faces, handles, Ps, Pns, cfg, scale)
         Xh = X[handles]
         t = Xh - ((Xh - q) * n).sum(1)[:, None] * n  # onto the target's tangent plane
-        Nx = vertex_normals(X, faces)[handles]
-        ok = (np.sqrt(d2[:, 0]) < cfg["max_distance"] * scale) & ((Nx * n).sum(1) > cfg["min_cos"])
         w = np.zeros(V)
         D = np.zeros((V, 3))
         w[handles[ok]] = 1.0
@@ -370,15 +377,13 @@ def fit_correspondence(body: Body, topology_hash: str, target_vertices: np.ndarr
     tv = body.faces[tri]
     M = np.einsum("vk,vkij->vij", bary, Mv[tv])
     nb = np.einsum("vk,vkd->vd", bary, body.normals[tv])  # the bundle body's normal there (bundle frame)
+    n_at = np.einsum("vk,vkd->vd", bary, vertex_normals(Va, body.faces)[tv])  # the registered surface's normal
     if register or coeffs is not None:  # the local frame of the registered surface: the bones' map, turned
         # so that the bundle body's normal arrives along the registered surface's
-        n1 = np.einsum("vk,vkd->vd", bary, vertex_normals(Va, body.faces)[tv])
-        M = _rotations_between(np.einsum("vij,vj->vi", M, nb), n1) @ M
+        M = _rotations_between(np.einsum("vij,vj->vi", M, nb), n_at) @ M
     # validity: distance, normals, clothing-free regions
     Nt = vertex_normals(P, np.asarray(target_faces))
     M = _outward_preserving(M, nb, Nt)
-    Na = vertex_normals(Va, body.faces)
-    n_at = np.einsum("vk,vkd->vd", bary, Na[tv])
     n_at /= np.maximum(np.linalg.norm(n_at, axis=1, keepdims=True), 1e-12)
     cos = (Nt * n_at).sum(1)
     far = dist > max_distance * s
