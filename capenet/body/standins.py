@@ -16,12 +16,11 @@ from ..mesh import DECIMATION_CACHE, cached_decimation
 def subdivided(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """One midpoint subdivision: every triangle (F, 3) into four, a new vertex at the middle of
     every edge. Returns (V + E, 3) vertices (the originals first) and (4F, 3) triangles."""
-    e = mesh_edges(faces)
-    V = len(vertices)
-    mid = {(int(a), int(b)): V + k for k, (a, b) in enumerate(e)}
-    m = np.array([[mid[tuple(sorted((int(f[i]), int(f[(i + 1) % 3]))))] for i in range(3)] for f in faces])
-    a, b, c = faces.T
-    ab, bc, ca = m.T
+    f = np.asarray(faces, np.int64)
+    sides = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)  # (3F, 2): ab, bc, ca
+    e, side = np.unique(sides, axis=0, return_inverse=True)  # the edges as mesh_edges gives them
+    ab, bc, ca = (len(vertices) + side.reshape(-1)).reshape(3, -1)
+    a, b, c = f.T
     out = np.concatenate([np.stack(t, 1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
     return np.concatenate([vertices, 0.5 * (vertices[e[:, 0]] + vertices[e[:, 1]])]), out
 
