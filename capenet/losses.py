@@ -31,6 +31,13 @@ class LossWeights:
     # decoded displacements, against the body's rest normals; 0 in the paper. Cloth never lies
     # inside the body, so this costs the fit nothing and keeps the raw output out of the skin
     inside: float = 0.0
+    # weight of the fold loss (same unit as recon): per vertex, the difference in magnitude
+    # between the uniform mesh Laplacian of the decoded and of the true displacements
+    # (:func:`fold_loss`); 0 in the paper. An L1 loss is minimised by the median garment, which
+    # smooths away every fold whose place the inputs do not fix; this term asks for as much
+    # fold as the data has at each vertex, whatever its phase (what the paper's discriminator
+    # was to add, and in this project's runs did not: it sat at chance)
+    fold: float = 0.0
     # the discriminator's targets smoothed: real 1 − s, fake s, and the generator's adversarial
     # target 1 − s (the official code: 0.1; 0: hard labels)
     label_smoothing: float = 0.0
@@ -91,3 +98,23 @@ def inside_penalty(pred: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
     """Mean over vertices of how far displacements (B, V, 3) point into the body along the rest
     normals (V, 3): relu(−d·n)."""
     return torch.relu(-(pred * normals[None]).sum(-1)).mean()
+
+
+def uniform_laplacian(d: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
+    """The uniform mesh Laplacian of displacement fields (B, V, 3): each vertex's displacement
+    minus the mean of its mesh neighbours' (``edges`` (E, 2), each undirected edge once), in
+    the unit of ``d``. The same operator as ``capenet.evaluate.fold_measure``."""
+    a, b = edges[:, 0], edges[:, 1]
+    degree = torch.bincount(edges.reshape(-1), minlength=d.shape[1]).clamp(min=1).to(d.dtype)
+    s = torch.zeros_like(d).index_add(1, a, d[:, b]).index_add(1, b, d[:, a])
+    return d - s / degree[None, :, None]
+
+
+def fold_loss(pred: torch.Tensor, target: torch.Tensor, edges: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """Mean over vertices of | ‖L d̂‖ − ‖L d‖ |, L the uniform Laplacian (:func:`uniform_laplacian`)
+    of displacements (B, V, 3): how far the decoded field's local fold energy is from the
+    true one's at each vertex, whatever the folds' phase (a fold shifted by half a wavelength
+    costs nothing here, a smoothed one costs its whole amplitude)."""
+    lp = (uniform_laplacian(pred, edges).pow(2).sum(-1) + eps).sqrt()
+    lt = uniform_laplacian(target, edges).norm(dim=-1)
+    return (lp - lt).abs().mean()

@@ -42,7 +42,7 @@ from .curves import plot_curves
 from .data.layout import recorded_clothing
 from .data.splits import Split, dataset_body, prepare_data, training_splits
 from .distributed import dist_setup, over_ranks, train_device, wrap_networks
-from .losses import mesh_edges
+from .losses import mesh_edges, uniform_laplacian
 from .training import train_step
 from .nn.model import CAPE, MeshAutoencoder, displacement_stats, fc_kernels, set_normalization
 
@@ -73,24 +73,32 @@ PLOT_EVERY_S = 60.0
 
 
 @torch.no_grad()
-def validate(model, split: Split, device, clothing: np.ndarray | None = None, n_max=512, batch=32) -> dict:
+def validate(model, split: Split, device, clothing: np.ndarray | None = None, n_max=512, batch=32,
+             edges: torch.Tensor | None = None) -> dict:
     """Auto-encoding error (mm, per vertex, encoder mean) on up to ``n_max`` frames of ``split``:
     over all vertices, and over the ``clothing`` vertices (V,) bool when given (what selects
-    ``best.pt``)."""
+    ``best.pt``); with the mesh ``edges`` (E, 2) and ``clothing`` also the folds there (mean norm
+    of the uniform Laplacian, mm) of the data and of the reconstructions, as make eval measures
+    them."""
     model.eval()
     idx = np.linspace(0, len(split) - 1, min(n_max, len(split))).astype(int)
     dtype = next(model.parameters()).dtype
-    errs = []
+    errs, folds = [], []
     for s in range(0, len(idx), batch):
         x, pose, outfit = (t.to(dtype) for t in split.batch(idx[s:s + batch], device))
         mu, _ = model.encoder(x)
         rec = model.decoder(mu, pose, outfit)
         errs.append((rec - x).norm(dim=-1).cpu().numpy())
+        if edges is not None:
+            folds.append([uniform_laplacian(d, edges).norm(dim=-1).cpu().numpy() for d in (x, rec)])
     e = np.concatenate(errs) * 1000
     model.train()
     out = {"ae_mean_mm": float(e.mean()), "ae_median_mm": float(np.median(e)), "frames": int(len(idx))}
     if clothing is not None and clothing.any():
         out["ae_clothing_mm"] = float(e[:, clothing].mean())
+        if folds:
+            for k, name in enumerate(("folds_data_mm", "folds_reconstruction_mm")):
+                out[name] = float(np.concatenate([f[k] for f in folds])[:, clothing].mean() * 1000)
     return out
 
 
@@ -309,7 +317,7 @@ def validation_picture(r: Run, n: int = 3) -> np.ndarray:
 
 
 def _validate_and_checkpoint(r: Run, steps_per_epoch: int) -> None:
-    val = validate(r.model, r.val_split, r.device, r.clothing)
+    val = validate(r.model, r.val_split, r.device, r.clothing, edges=r.edges)
     at = r.state["epoch"] + r.state["step"] / steps_per_epoch
     with open(r.metrics_path, "a") as fh:
         fh.write(json.dumps({"kind": "val", "epoch": at, **val}) + "\n")
@@ -317,7 +325,8 @@ def _validate_and_checkpoint(r: Run, steps_per_epoch: int) -> None:
     if r.tb is not None:
         r.tb.scalars("val", val, r.state["global_step"])
         r.tb.image("val/decoded_frames", validation_picture(r), r.state["global_step"])
-    print(f"epoch {at:.2f}: val per-vertex error {key:.2f} mm on clothing vertices ({val['ae_mean_mm']:.2f} on all)", flush=True)
+    folds = f", folds {val['folds_reconstruction_mm'] / val['folds_data_mm']:.0%} of the data's" if "folds_data_mm" in val else ""
+    print(f"epoch {at:.2f}: val per-vertex error {key:.2f} mm on clothing vertices ({val['ae_mean_mm']:.2f} on all){folds}", flush=True)
     if key < r.state["best"]:
         r.state["best"], r.state["stale"] = key, 0
         checkpoint(r, os.path.join(r.args.run, "best.pt"), val)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from .losses import (
-    LossWeights, classifier_loss, confusion_loss, edge_loss, gan_loss, inside_penalty, kl_divergence, recon_l1,
+    LossWeights, classifier_loss, confusion_loss, edge_loss, fold_loss, gan_loss, inside_penalty, kl_divergence, recon_l1,
 )
 
 
@@ -42,6 +42,11 @@ def generator_losses(gen, disc, x, pose, outfit, edges, w: LossWeights, x_enc=No
         total = total + w.inside * l_in
         with torch.no_grad():
             parts["inside"] = inside_penalty(recon, normals).item()  # metres, for the logs
+    if w.fold > 0:
+        l_f = fold_loss(recon * k, x * k, edges)
+        total = total + w.fold * l_f
+        with torch.no_grad():
+            parts["fold"] = fold_loss(recon, x, edges).item()  # metres, for the logs
     if clf is not None and w.adv > 0:
         l_a = confusion_loss(clf(mu))
         total = total + w.adv * l_a

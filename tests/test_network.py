@@ -196,3 +196,33 @@ def test_encoder_input_scale_makes_the_code_depend_on_the_input(dec_hier, dec_me
                 np.testing.assert_allclose(enc(100.0 * x)[0].numpy(), mu.numpy(), rtol=1e-5, atol=1e-6)
         spread[s] = float(mu.std(0).mean())
     assert spread[100.0] > 20 * spread[1.0], spread
+
+
+def test_fold_loss_asks_for_the_folds_amplitude_not_their_phase(dec_mesh):
+    """The fold loss is the per-vertex gap in Laplacian magnitude: a field with the true folds
+    shifted by half a wavelength (negated) costs nothing or little, the smoothed field (the median
+    garment an L1 loss settles on) costs its fold amplitude, and descending it on the smooth
+    field brings the folds back. Its Laplacian is make eval's (``fold_measure``)."""
+    from capenet.evaluate import fold_measure, uniform_neighbours
+    from capenet.losses import fold_loss, uniform_laplacian
+
+    V, F = dec_mesh
+    edges = torch.as_tensor(mesh_edges(F))
+    P = torch.as_tensor(V, dtype=torch.float64)
+    smooth = 0.02 * torch.stack([torch.sin(2 * P[:, [2, 0, 1]])])
+    folds = 0.004 * torch.sin(60 * P[:, [1, 2, 0]])[None]
+    x = smooth + folds
+    everywhere = np.ones(len(V), bool)
+    lap = uniform_laplacian(x, edges)
+    assert abs(lap.norm(dim=-1).mean().item() * 1000 - fold_measure(x.numpy(), uniform_neighbours(F, len(V)), everywhere)) < 1e-6
+    assert fold_loss(-x, x, edges).item() < 1e-9
+    assert fold_loss(smooth - folds, x, edges).item() < 0.2 * fold_loss(smooth, x, edges).item()
+    assert fold_loss(smooth, x, edges).item() > 0.5 * uniform_laplacian(folds, edges).norm(dim=-1).mean().item()
+    y = smooth.clone().requires_grad_(True)
+    opt = torch.optim.Adam([y], lr=2e-4)
+    start = fold_loss(y, x, edges).item()
+    for _ in range(30):
+        opt.zero_grad()
+        fold_loss(y, x, edges).backward()
+        opt.step()
+    assert fold_loss(y, x, edges).item() < 0.5 * start
