@@ -79,6 +79,30 @@ def test_same_rate_is_a_copy():
     assert out.poses is not src.poses
 
 
+def test_a_window_starts_at_start_and_keeps_duration():
+    """resample(seq, fps, start, duration): the part from ``start`` s, ``duration`` s long, its
+    first frame at ``start`` (between two source frames here), the same rotations and
+    translations as the whole sequence resampled at those times; cut at the sequence's end; a
+    start outside the sequence refused."""
+    from cape_addon.core.errors import InputError
+
+    src = _seq(11, 10.0, seed=5)  # 1 s at 10 fps
+    whole = resample(src, 40.0)  # every 25 ms
+    part = resample(src, 40.0, start=0.125, duration=0.5)
+    assert len(part.poses) == 21 and part.fps == 40.0
+    assert _angle(part.poses, whole.poses[5:26]).max() < 1e-9
+    np.testing.assert_allclose(part.trans, whole.trans[5:26], atol=1e-12)
+    # same rate, a window: not the whole copy
+    same = resample(src, 10.0, start=0.3)
+    assert len(same.poses) == 8 and _angle(same.poses, src.poses[3:]).max() < 1e-9
+    assert len(resample(src, 40.0, start=0.75, duration=5.0).poses) == 11  # to the end
+    for start in (-0.1, 1.01):
+        with pytest.raises(InputError, match=r"start .* s is outside the sequence \(0 to 1 s\)"):
+            resample(src, 40.0, start=start)
+    with pytest.raises(InputError, match="duration -1 s must be 0 or more"):
+        resample(src, 40.0, duration=-1.0)
+
+
 def _npz(path, **arrays):
     np.savez(path, **arrays)
     return str(path)

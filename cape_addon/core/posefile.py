@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .rotations import axis_angle_to_matrix, matrix_to_axis_angle, matrix_to_quaternion
-from .errors import CapeError
+from .errors import CapeError, InputError
 from .npzio import npy_header
 
 
@@ -132,15 +132,30 @@ def _quat_to_matrix(q):
         2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1).reshape(q.shape[:-1] + (3, 3))
 
 
-def resample(seq: PoseSequence, fps: float) -> PoseSequence:
+def resample(seq: PoseSequence, fps: float, start: float = 0.0, duration: float | None = None) -> PoseSequence:
     """The sequence at another frame rate: joint rotations by quaternion slerp, translation
-    linearly, over the same duration (first frame kept)."""
-    if abs(seq.fps - fps) < 1e-9 or len(seq.poses) == 1:
-        return PoseSequence(seq.poses.copy(), None if seq.trans is None else seq.trans.copy(), fps, seq.source)
+    linearly, over the same duration (first frame kept); or only the part from ``start``
+    seconds for ``duration`` seconds (default: to the end), its first frame at ``start``.
+
+    Args:
+        seq: poses (F, 72) radians, trans (F, 3) metres or None, at ``seq.fps``.
+        fps: the frame rate wanted, frames/s.
+        start: seconds after the sequence's first frame, 0 to its duration ((F - 1) / seq.fps).
+        duration: seconds to keep (cut at the sequence's end), or None: to the end.
+    Returns:
+        floor(kept seconds * fps) + 1 frames at ``fps``.
+    """
     F = len(seq.poses)
-    duration = (F - 1) / seq.fps
-    n = int(np.floor(duration * fps + 1e-9)) + 1
-    t = np.arange(n) / fps * seq.fps  # positions in source frames
+    whole = (F - 1) / seq.fps
+    if not 0.0 <= start <= whole + 1e-9:
+        raise InputError(f"start {start:g} s is outside the sequence (0 to {whole:g} s)")
+    if duration is not None and not duration >= 0:
+        raise InputError(f"duration {duration:g} s must be 0 or more")
+    if start == 0.0 and duration is None and (abs(seq.fps - fps) < 1e-9 or F == 1):
+        return PoseSequence(seq.poses.copy(), None if seq.trans is None else seq.trans.copy(), fps, seq.source)
+    end = whole if duration is None else min(whole, start + duration)
+    n = int(np.floor((end - start) * fps + 1e-9)) + 1
+    t = start * seq.fps + np.arange(n) / fps * seq.fps  # positions in source frames
     i0 = np.clip(np.floor(t).astype(int), 0, F - 1)
     i1 = np.clip(i0 + 1, 0, F - 1)
     a = (t - i0)[:, None, None]
