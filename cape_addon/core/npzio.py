@@ -26,11 +26,13 @@ def npy_header(fh) -> tuple[tuple, bool, np.dtype]:
     return np.lib.format.read_array_header_2_0(fh)
 
 
-def save_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> None:
+def save_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray], keep_0d: bool = False) -> None:
     """Write ``arrays`` to ``path`` as a compressed npz, deterministically.
 
     Object arrays are refused (files must load with ``allow_pickle=False``). The file is written
-    to a temporary name first and moved into place, so a crash never leaves a half file.
+    to a temporary name first and moved into place, so a crash never leaves a half file. A 0-d
+    array (a scalar) is stored as a 1-element array, as the committed assets have them, unless
+    ``keep_0d`` (pose files: AMASS stores ``mocap_framerate`` and ``gender`` 0-d).
     """
     for name in arrays:
         if np.asarray(arrays[name]).dtype == object:
@@ -38,7 +40,8 @@ def save_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> None:
     with replaced(os.fspath(path), "npz file") as tmp, zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
         for name in sorted(arrays):
             buf = io.BytesIO()
-            np.lib.format.write_array(buf, np.ascontiguousarray(np.asarray(arrays[name])), allow_pickle=False)
+            a = np.asarray(arrays[name])
+            np.lib.format.write_array(buf, a if keep_0d and a.ndim == 0 else np.ascontiguousarray(a), allow_pickle=False)
             info = zipfile.ZipInfo(name + ".npy", date_time=_EPOCH)
             info.compress_type = zipfile.ZIP_DEFLATED
             info.external_attr = 0o644 << 16
