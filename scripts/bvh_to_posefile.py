@@ -35,7 +35,7 @@ body's leg length (hip-knee-ankle) to the BVH's. The SMPL rest joints are the de
 
 Bad input (not a BVH, no frames, joints missing for the SMPL mapping, a start or duration
 outside the clip, an output that cannot be written) ends with one line
-``bvh_to_posefile: error: ...`` on stderr and exit code 2, and nothing written; the output is
+``bvh_to_posefile: error: ...`` on stderr and exit code 1 (as bake_anim.py), and nothing written; the output is
 written under a temporary name, read back with the add-on's pose-file reader and only then
 renamed into place. Progress goes to stderr through :mod:`logging` (logger
 ``cape.scripts.bvh_to_posefile``), one summary line to stdout.
@@ -586,7 +586,7 @@ def parse(argv) -> argparse.Namespace:
         prog="bvh_to_posefile.py",
         description="Convert a BVH motion-capture clip into an SMPL-style pose file (.npz: poses, trans, "
                     "mocap_framerate) for the add-on's Import Pose File and bake_anim.py --pose-file.",
-        epilog="Errors: one line on stderr, exit code 2, nothing written.")
+        epilog="Errors: one line on stderr, exit code 1, nothing written.")
     ap.add_argument("bvh", metavar="IN.bvh", help="the BVH clip (Y up)")
     ap.add_argument("out", metavar="OUT.npz", help="the pose file to write (replaced atomically)")
     ap.add_argument("--start", type=float, default=0.0, metavar="S", help="seconds into the clip (default 0)")
@@ -640,7 +640,7 @@ def main(argv=None) -> int:
         summary = run(a)
     except CapeError as exc:  # BvhError, and the core's PoseFileError / InputError
         print(f"bvh_to_posefile: error: {exc}", file=sys.stderr, flush=True)
-        return 2
+        return 1
     finally:
         log.removeHandler(handler)
     print(summary, flush=True)

@@ -265,9 +265,9 @@ def _listing(folder):
 
 
 def _refused(b2p, capsys, args, fragment, folder):
-    """main(args) exits 2 with one line naming the fragment and leaves ``folder`` as it was."""
+    """main(args) exits 1 with one line naming the fragment and leaves ``folder`` as it was."""
     before = _listing(folder)
-    assert b2p.main(args) == 2
+    assert b2p.main(args) == 1
     stdout, stderr = capsys.readouterr()
     lines = stderr.splitlines()
     assert stdout == "" and lines and lines[-1].startswith("bvh_to_posefile: error: "), stderr
@@ -324,11 +324,11 @@ def test_d_an_output_that_cannot_be_written_or_does_not_read_back_is_refused(b2p
     _refused(b2p, capsys, [str(bvh), str(tmp_path / "out.npz")], "refused (test)", tmp_path)
 
 
-def test_d_the_command_exits_2_with_one_line(rest, tmp_path):
+def test_d_the_command_exits_1_with_one_line(rest, tmp_path):
     bvh = tmp_path / "bad.bvh"
     bvh.write_text("HIERARCHY\nROOT Hips\n{\n\tOFFSET 0 0 0\n}\nMOTION\nFrames: 0\nFrame Time: 0.01\n")
     r = subprocess.run([sys.executable, SCRIPT, str(bvh), str(tmp_path / "out.npz")], capture_output=True, text=True)
-    assert r.returncode == 2 and r.stdout == ""
+    assert r.returncode == 1 and r.stdout == ""
     assert r.stderr == f"bvh_to_posefile: error: {bvh}: no frames (Frames: 0, 0 values)\n"
     assert sorted(os.listdir(tmp_path)) == ["bad.bvh"]
 
