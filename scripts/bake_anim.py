@@ -76,7 +76,7 @@ def parse(argv):
 
 def build_demo(bpy, n_frames: int, bundle_dir: str | None):
     """An empty scene with the default body walking, raising its arms and squatting."""
-    return addon_module(bpy, "blender.body").demo_scene(bpy.context, n_frames, bundle_dir or "")[0]
+    return addon_module(bpy, "blender.io.body").demo_scene(bpy.context, n_frames, bundle_dir or "")[0]
 
 
 def find_object(bpy, name):
@@ -136,7 +136,7 @@ def set_bone_map_file(bpy, obj, path: str) -> None:
     the bundle's joints and the armature's bones; joints it leaves out are detected."""
     import json
 
-    dresser, state = addon_module(bpy, "blender.dresser"), addon_module(bpy, "blender.state")
+    dresser, state = addon_module(bpy, "blender.io.dresser"), addon_module(bpy, "blender.io.state")
     try:
         with open(path, encoding="utf-8") as fh:
             mapping = json.load(fh)
@@ -149,7 +149,7 @@ def set_bone_map_file(bpy, obj, path: str) -> None:
     unknown = sorted(set(mapping) - set(joints))
     if unknown:
         raise Fail(f"--bone-map {path}: {unknown} are not joints of the bundle (joints: {', '.join(joints)})")
-    arm = addon_module(bpy, "blender.scene").armature_of(obj)
+    arm = addon_module(bpy, "blender.io.scene").armature_of(obj)
     absent = sorted(b for b in mapping.values() if b not in arm.data.bones)
     if absent:
         raise Fail(f"--bone-map {path}: bones {absent} are not in the armature {arm.name}")
@@ -190,7 +190,7 @@ def apply_settings(bpy, obj, a) -> None:
             s.outfit = a.outfit
         except TypeError:
             try:
-                names = addon_module(bpy, "blender.state").bundle_for(obj).outfits
+                names = addon_module(bpy, "blender.io.state").bundle_for(obj).outfits
             except Exception as exc:  # the bundle itself does not load
                 raise Fail(str(exc)) from None
             raise Fail(f"--outfit {a.outfit!r} is not one of the bundle's outfits {names}") from None
@@ -214,7 +214,7 @@ def apply_settings(bpy, obj, a) -> None:
 def prepare(bpy, obj, a, bundle) -> None:
     """What the artist does before baking, through the same operators: Fit to Mesh where the
     mesh needs a fit (or --refit), Import Pose File on the armature (--pose-file)."""
-    if a.refit or addon_module(bpy, "blender.fitting").needs_fit(obj, bundle):
+    if a.refit or addon_module(bpy, "blender.io.fitting").needs_fit(obj, bundle):
         print(f"bake_anim: fitting the bundle's body to {obj.name} ({len(obj.data.vertices)} vertices)", flush=True)
         op(bpy.ops.cape.fit)
     if not a.pose_file:
@@ -263,7 +263,7 @@ def main(argv) -> int:
 
     obj = open_scene(bpy, a)
     apply_settings(bpy, obj, a)
-    bundle = addon_module(bpy, "blender.state").bundle_for(obj, networks=False)
+    bundle = addon_module(bpy, "blender.io.state").bundle_for(obj, networks=False)
     prepare(bpy, obj, a, bundle)
     start, end = parse_frames(a.frames, bpy.context.scene, addon_module(bpy, "core.dressing").MAX_FRAME)
     s = obj.cape

@@ -46,13 +46,13 @@ def peak_rss_mb() -> float:
 
 
 def demo_scene(bpy, frames: int, bundle: str = ""):
-    return addon_module(bpy, "blender.body").demo_scene(bpy.context, frames, bundle)
+    return addon_module(bpy, "blender.io.body").demo_scene(bpy.context, frames, bundle)
 
 
 def timed_handler(bpy):
     """Time the live preview's frame handler: (the preview module, its own refresh_preview to put
     back, the list each call's seconds are appended to)."""
-    preview = addon_module(bpy, "blender.preview")  # where the frame handler finds refresh_preview
+    preview = addon_module(bpy, "blender.preview.preview")  # where the frame handler finds refresh_preview
     orig = preview.refresh_preview
     handler_t: list[float] = []
 
@@ -67,13 +67,13 @@ def timed_handler(bpy):
 
 def bench_live(bpy, n: int = 100, bundle_dir: str = "") -> dict:
     obj, arm, bundle = demo_scene(bpy, 120, bundle_dir)
-    addon_module(bpy, "blender.ahead").ENABLED = False  # each frame decoded when reached (playback measures decode-ahead)
+    addon_module(bpy, "blender.preview.ahead").ENABLED = False  # each frame decoded when reached (playback measures decode-ahead)
     op(bpy.ops.cape.dress)
     scn = bpy.context.scene
     kb = obj.data.shape_keys.key_blocks["CAPE_preview"]
     preview, orig, handler_t = timed_handler(bpy)
     times = []
-    pts = addon_module(bpy, "blender.compat").key_points(kb)  # the fast read, as the add-on reads keys
+    pts = addon_module(bpy, "blender.io.compat").key_points(kb)  # the fast read, as the add-on reads keys
     co = np.empty(len(pts) * 3, np.float32)
     for i in range(n + 5):
         f = 2 + (i * 7) % 110
@@ -99,10 +99,10 @@ def bench_playback(bpy, frames: int = 250, bundle_dir: str = "") -> dict:
     import random
 
     obj, arm, bundle = demo_scene(bpy, frames, bundle_dir)
-    ahead = addon_module(bpy, "blender.ahead")
+    ahead = addon_module(bpy, "blender.preview.ahead")
     op(bpy.ops.cape.dress)
     scn = bpy.context.scene
-    cache = addon_module(bpy, "blender.state").frame_cache()
+    cache = addon_module(bpy, "blender.io.state").frame_cache()
     ahead.drop()
     cache.clear()
     del ahead.TIMELINE[:]
@@ -151,7 +151,7 @@ def bench_playback(bpy, frames: int = 250, bundle_dir: str = "") -> dict:
 
 def bench_bake(bpy, frames: int) -> dict:
     obj, arm, bundle = demo_scene(bpy, frames)
-    baking = addon_module(bpy, "blender.bake")
+    baking = addon_module(bpy, "blender.bake.bake")
     t0 = time.perf_counter()
     job = baking.BakeJob(bpy.context, obj, 1, frames)
     timings = job.run()

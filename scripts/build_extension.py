@@ -26,7 +26,7 @@ import tomllib
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STAGE = os.path.join(ROOT, "build", "extension")
 WHEEL_CACHE = os.path.join(ROOT, ".cache", "wheels")
-#: the add-on's default bundle folder name (cape_addon/blender/state.py DEFAULT_BUNDLE_NAME)
+#: the add-on's default bundle folder name (cape_addon/blender/io/state.py DEFAULT_BUNDLE_NAME)
 DEFAULT_BUNDLE_NAME = "cape-anny-default"
 BUNDLE = os.path.join(ROOT, "models", DEFAULT_BUNDLE_NAME)
 PLATFORM_TAGS = {"manylinux": "manylinux_2_28_x86_64", "win_amd64": "win_amd64", "macosx": "macosx_14_0_arm64"}

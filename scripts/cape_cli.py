@@ -61,11 +61,11 @@ def script_args() -> list[str]:
 
 
 def _user_error(exc: Exception) -> bool:
-    """Whether ``exc`` is one of the registered add-on's user errors (``blender.report.USER_ERRORS``)."""
+    """Whether ``exc`` is one of the registered add-on's user errors (``blender.io.report.USER_ERRORS``)."""
     try:
         import bpy
 
-        return isinstance(exc, addon_module(bpy, "blender.report").USER_ERRORS)
+        return isinstance(exc, addon_module(bpy, "blender.io.report").USER_ERRORS)
     except Exception:
         return False
 
@@ -76,7 +76,7 @@ def _internal(exc: Exception, prog: str) -> str:
     try:
         import bpy
 
-        return addon_module(bpy, "blender.report").internal_error(exc, prog)
+        return addon_module(bpy, "blender.io.report").internal_error(exc, prog)
     except Exception:  # noqa: BLE001
         return f"{exc.__class__.__name__}: {exc}"
 

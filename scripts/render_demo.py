@@ -34,14 +34,14 @@ def main(argv) -> int:
     obj = bpy.data.objects.get(a.object)
     if obj is None:
         raise Fail(f"no object {a.object!r} in {a.blend}")
-    evaluated = addon_module(bpy, "blender.scene").evaluated_world
+    evaluated = addon_module(bpy, "blender.io.scene").evaluated_world
     frames = [int(f) for f in a.frames.split(",")]
     outfits = a.outfits.split(",")
     scn = bpy.context.scene
     bpy.context.view_layer.objects.active = obj
     faces = np.array([p.vertices[:] for p in obj.data.polygons])
     keys = obj.data.shape_keys
-    materials = addon_module(bpy, "blender.materials")
+    materials = addon_module(bpy, "blender.io.materials")
     skin = np.array(materials.COLOURS[materials.SKIN][:3])
     rows = {"undressed": [], **{o: [] for o in outfits}}
     tint = {"undressed": np.tile(skin, (len(obj.data.vertices), 1))}
@@ -61,7 +61,7 @@ def main(argv) -> int:
             rows[outfit].append(evaluated(obj))
         obj.cape.live = False
     seed = obj.cape.seed
-    bundle = addon_module(bpy, "blender.state").bundle_for(obj)
+    bundle = addon_module(bpy, "blender.io.state").bundle_for(obj)
     meshes, colors, labels, vcols = [], [], [], []
     for name, verts in rows.items():
         for f, V in zip(frames, verts):

@@ -37,9 +37,9 @@ def main() -> int:
     import bpy
 
     ensure_addon()
-    rigging = addon_module(bpy, "blender.body")
-    state = addon_module(bpy, "blender.state")
-    scene = addon_module(bpy, "blender.scene")
+    rigging = addon_module(bpy, "blender.io.body")
+    state = addon_module(bpy, "blender.io.state")
+    scene = addon_module(bpy, "blender.io.scene")
     body = Body.load(os.path.join(os.path.dirname(HERE), "models", "bodies", "anny_default.npz"))
     targets = [("default shape, 12,000 vertices", remesh(body, 12000), smpl_fbx_names(body.joint_names)),
                ("heavy woman", remesh(build_default_body({"gender": 1.0, "weight": 1.0, "muscle": 0.0}), 12000),

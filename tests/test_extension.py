@@ -342,7 +342,7 @@ def test_bake_anim_writes_the_clothing_strength_inside_and_pose_files(blender_en
     transl = transl + np.linspace(0, 1, 200)[:, None] * [0.5, 0.0, 0.3]  # the root travels
     np.savez(tmp_path / "motion120.npz", poses=np.concatenate([poses, np.zeros((200, 84))], 1), trans=transl,
              mocap_framerate=np.array(120.0))
-    make30 = ("import sys, bpy, _bl; _bl.enable(); _bl.addon('blender.body').demo_scene(bpy.context, 12, fps=30); "
+    make30 = ("import sys, bpy, _bl; _bl.enable(); _bl.addon('blender.io.body').demo_scene(bpy.context, 12, fps=30); "
               "bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1])")
     run_py(["-c", make30, str(tmp_path / "scene30.blend")], blender_env)
     p = run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), "--blend", str(tmp_path / "scene30.blend"), "--pose-file",

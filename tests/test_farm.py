@@ -179,7 +179,7 @@ import sys, bpy
 sys.path.insert(0, sys.argv[1])
 from cape_cli import addon_module, ensure_addon
 ensure_addon()
-obj = addon_module(bpy, "blender.body").demo_scene(bpy.context, 5, "")[0]
+obj = addon_module(bpy, "blender.io.body").demo_scene(bpy.context, 5, "")[0]
 bpy.ops.wm.save_as_mainfile(filepath=sys.argv[2])
 obj.name = "Hero"
 bpy.ops.wm.save_as_mainfile(filepath=sys.argv[3])

@@ -1,7 +1,10 @@
-"""The Blender layer: properties, preferences, operators, panels and the live-preview handler."""
+"""The Blender layer: properties, preferences, operators, panels (``ui/``) and the live-preview
+handlers (``preview/``)."""
 import bpy
 
-from . import handlers, operators, panels, prefs, props, state
+from .io import state
+from .preview import handlers
+from .ui import operators, panels, prefs, props
 
 _CLASSES = props.classes + prefs.classes + operators.classes + panels.classes
 

@@ -1,7 +1,7 @@
 """The add-on's own exception types: what a user (or a pipeline) did that the add-on cannot
 use, each with a message that says why and what to do. Anything else raised inside the add-on
 is a bug, reported as an internal error with its traceback in a file
-(:mod:`cape_addon.blender.report`)."""
+(:mod:`cape_addon.blender.io.report`)."""
 from __future__ import annotations
 
 

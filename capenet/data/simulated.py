@@ -308,7 +308,7 @@ class BodyMapper:
 
 # ================================================================================ simulation (bpy)
 def _link_mesh(bpy, name, V, F, arm, weights, joint_names):
-    from cape_addon.blender.body import skinned_mesh
+    from cape_addon.blender.io.body import skinned_mesh
 
     return skinned_mesh(bpy.context.scene.collection, name, V, F, arm, weights, joint_names, min_weight=1e-4, smooth=False)
 
@@ -368,8 +368,8 @@ class Simulator:
         1..T. Returns (scene, [(cloth object, garment), ...] top first)."""
         import bpy
 
-        from cape_addon.blender.animate import keyframe_smpl_motion
-        from cape_addon.blender.body import create_rigged_body
+        from cape_addon.blender.io.animate import keyframe_smpl_motion
+        from cape_addon.blender.io.body import create_rigged_body
 
         body = self.body
         names = list(body.joint_names)

@@ -56,8 +56,8 @@ def add_body_with_motion(n_frames: int = 24, start: int = 1, name: str | None = 
 
 
 def key_motion(obj, arm, n_frames=24, start=1):
-    bundle = addon("blender.state").bundle_for(obj, networks=False)
-    return addon("blender.animate").key_demo_motion(obj, arm, bundle, n_frames, fps=24, frame_start=start)
+    bundle = addon("blender.io.state").bundle_for(obj, networks=False)
+    return addon("blender.io.animate").key_demo_motion(obj, arm, bundle, n_frames, fps=24, frame_start=start)
 
 
 def activate(obj):
@@ -80,7 +80,7 @@ def offsets(obj, name: str) -> np.ndarray:
 
 
 def evaluated_world(obj) -> np.ndarray:
-    return addon("blender.scene").evaluated_world(obj)
+    return addon("blender.io.scene").evaluated_world(obj)
 
 
 def evaluated_world_bare(obj) -> np.ndarray:

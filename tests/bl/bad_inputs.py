@@ -14,9 +14,9 @@ mod = _bl.enable()
 _bl.clean_scene()
 scn = bpy.context.scene
 obj, arm = _bl.add_body_with_motion(12)
-state = _bl.addon("blender.state")
-dresser = _bl.addon("blender.dresser")
-baking = _bl.addon("blender.bake")
+state = _bl.addon("blender.io.state")
+dresser = _bl.addon("blender.io.dresser")
+baking = _bl.addon("blender.bake.bake")
 
 
 def check(target, op, fragment, **kw):

@@ -59,7 +59,7 @@ bpy.ops.wm.open_mainfile(filepath=os.path.join(tmp, "posed.blend"))
 scn = bpy.context.scene
 assert scn.render.fps == 30
 arm = bpy.data.objects["CAPE Body Armature"]
-state = _bl.addon("blender.state")
+state = _bl.addon("blender.io.state")
 bundle = state.bundle_for(bpy.data.objects["CAPE Body"], networks=False)
 C = bundle.body.smpl_to_body
 for k in (0, 3, 9):

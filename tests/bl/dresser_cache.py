@@ -10,8 +10,8 @@ _bl.clean_scene()
 obj, arm = _bl.add_body_with_motion(12)
 _bl.activate(obj)
 assert bpy.ops.cape.dress() == {"FINISHED"}
-dresser = _bl.addon("blender.dresser")
-baking = _bl.addon("blender.bake")
+dresser = _bl.addon("blender.io.dresser")
+baking = _bl.addon("blender.bake.bake")
 d1, _ = dresser.cached_dresser(obj)
 assert dresser.cached_dresser(obj)[0] is d1  # nothing changed: reused
 scn = bpy.context.scene

@@ -10,7 +10,7 @@ import _bl
 
 obj, arm = _bl.dressed_body(sys.argv[1], 40)
 scn = bpy.context.scene
-state = _bl.addon("blender.state")
+state = _bl.addon("blender.io.state")
 cache = state.frame_cache()
 prefs = bpy.context.preferences.addons[_bl.EXT].preferences
 assert prefs.cache_mb == state.DEFAULT_CACHE_MB and cache.cap == prefs.cache_mb * 2**20
@@ -33,8 +33,8 @@ def fresh(f):
 # decode-ahead: Dress (at frame 1) queued the frames ahead on the worker; playing them decodes
 # nothing on the main thread, and each is the frame decoded on the spot (to float rounding: the
 # worker reads the pose from the F-curves, the spot decode from the depsgraph)
-ahead = _bl.addon("blender.ahead")
-view = _bl.addon("blender.preview")
+ahead = _bl.addon("blender.preview.ahead")
+view = _bl.addon("blender.preview.preview")
 assert ahead.pending() > 0, "Dress queued nothing ahead"
 ahead.wait()
 spot = view.decode_frames
@@ -70,7 +70,7 @@ def check(name, change, f=20):
     print(f"FRESH AFTER {name} OK")
 
 
-compat = _bl.addon("blender.compat")
+compat = _bl.addon("blender.io.compat")
 elbow = next(it.bone for it in obj.cape.bone_map if it.joint == "L_Elbow")
 fcurves, _, _ = compat.key_fcurves(arm, id_type="OBJECT")
 

@@ -10,7 +10,7 @@ import bpy
 import _bl
 
 obj, arm = _bl.dressed_body(sys.argv[-1], 12)
-preview = _bl.addon("blender.preview")
+preview = _bl.addon("blender.preview.preview")
 scn = bpy.context.scene
 
 

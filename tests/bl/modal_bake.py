@@ -8,7 +8,7 @@ import bpy
 import _bl
 
 _bl.enable()
-ops = _bl.addon("blender.operators")
+ops = _bl.addon("blender.ui.operators")
 _bl.clean_scene()
 obj, arm = _bl.add_body_with_motion(30)
 _bl.activate(obj)

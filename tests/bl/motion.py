@@ -65,14 +65,14 @@ print("FALLBACK OK")
 
 # a changed earlier keyframe changes the frames whose window holds it, and no others
 obj.cape.live = True
-compat = _bl.addon("blender.compat")
+compat = _bl.addon("blender.io.compat")
 fcurves, _, _ = compat.key_fcurves(arm, id_type="OBJECT")
 fc = fcurves.find(f'pose.bones["{elbow}"].rotation_quaternion', index=1)
 kp = next(k for k in fc.keyframe_points if abs(k.co[0] - 15) < 1e-6)
 saved = kp.co[1]
 kp.co[1] = saved + 0.4  # (its handles are automatic: update() moves them along)
 fc.update()
-bundle = _bl.addon("blender.state").bundle_for(obj)
+bundle = _bl.addon("blender.io.state").bundle_for(obj)
 back = bundle.motion.frames_back(24.0)
 # (a frame decoded again, on the spot or ahead by the worker, may differ by float rounding:
 # 1e-6 m is far below what a keyframe's 0.4 rad gives and far above the rounding)

@@ -21,9 +21,9 @@ scn.render.fps = 30
 N = 10
 core_body = _bl.addon("core.body")
 geometry = _bl.addon("core.geometry")
-dresser = _bl.addon("blender.dresser")
-rigging = _bl.addon("blender.body")
-state = _bl.addon("blender.state")
+dresser = _bl.addon("blender.io.dresser")
+rigging = _bl.addon("blender.io.body")
+state = _bl.addon("blender.io.state")
 names = json.load(open(os.path.join(tmp, "standins.json")))
 
 assert bpy.ops.cape.add_body() == {"FINISHED"}

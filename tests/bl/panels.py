@@ -14,8 +14,8 @@ import numpy as np
 import _bl
 
 _bl.enable()
-panels = _bl.addon("blender.panels")
-state = _bl.addon("blender.state")
+panels = _bl.addon("blender.ui.panels")
+state = _bl.addon("blender.io.state")
 ICONS = set(bpy.types.UILayout.bl_rna.functions["label"].parameters["icon"].enum_items.keys())
 
 
@@ -132,7 +132,7 @@ fit_lines = " ".join(t for k, t in sum(fitted_draw.values(), []) if k == "label"
 assert "Registered by shape space + smooth ICP; left: torso" in fit_lines, fit_lines
 # undo: every operator that changes the scene takes part in it; those that only write files
 # (exports) say in their description that they cannot be undone
-ops = _bl.addon("blender.operators")
+ops = _bl.addon("blender.ui.operators")
 for cls in ops.classes:
     if cls.bl_idname in ("cape.export_alembic", "cape.export_usd"):
         assert "UNDO" not in cls.bl_options and "not undoable" in cls.__doc__, cls.bl_idname

@@ -93,7 +93,7 @@ scn.frame_set(10)
 assert len(calls) <= 1, calls  # decoded now, or already ahead by decode-ahead's worker after Dress
 L10 = _bl.offsets(obj, "CAPE_preview")
 assert np.abs(L10 - A).max() > 1e-4
-state = _bl.addon("blender.state")
+state = _bl.addon("blender.io.state")
 body_mod = _bl.addon("core.body")
 motion = _bl.addon("core.motion")
 bundle = state.bundle_for(obj)
@@ -149,7 +149,7 @@ assert bpy.ops.cape.export_alembic() == {"FINISHED"}
 assert os.path.getsize(abc) > 100000
 # the panel's default path in a file never saved means the home folder, not the process's folder
 assert not bpy.data.filepath
-assert _bl.addon("blender.bake").alembic_target("//cape_dressed.abc") == os.path.join(os.path.expanduser("~"), "cape_dressed.abc")
+assert _bl.addon("blender.bake.bake").alembic_target("//cape_dressed.abc") == os.path.join(os.path.expanduser("~"), "cape_dressed.abc")
 ref = {}
 for f in range(1, 25):
     scn.frame_set(f)

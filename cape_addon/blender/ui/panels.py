@@ -1,7 +1,7 @@
 """The N-panel (3D viewport sidebar, tab "CAPE"). Layout only."""
 import bpy
 
-from . import dresser, scene, state
+from ..io import dresser, scene, state
 
 
 class _Base:
@@ -76,7 +76,7 @@ class CAPE_PT_model(_Sub, bpy.types.Panel):
             _wrapped(col.column(align=True), f"Licence: {b.licence}", icon="UNLOCKED" if b.redistributable else "LOCKED")
             if not b.redistributable:
                 col.label(text="Not redistributable: do not share it", icon="ERROR")
-            from . import fitting
+            from ..io import fitting
 
             if not fitting.same_topology(obj, b):
                 fit = fitting.stored_fit(obj, b)
@@ -86,7 +86,7 @@ class CAPE_PT_model(_Sub, bpy.types.Panel):
                 else:
                     i = fit.info
                     row.label(text=f"Fitted: {i['vertices'] - i['invalid']}/{i['vertices']} vertices dressed", icon="CHECKMARK")
-                    from ..core.fit import residual_line
+                    from ...core.fit import residual_line
 
                     _wrapped(col.column(align=True), residual_line(i), icon="MOD_SHRINKWRAP")
                     bare = [f"{r} {v['bare']}" for r, v in i.get("regions", {}).items() if v["bare"]]

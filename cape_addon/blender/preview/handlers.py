@@ -4,7 +4,8 @@ their bake without the extension (the live preview key is stored muted, see
 :func:`preview.store_for_save`)."""
 import bpy
 
-from . import ahead, dresser, preview, shapekeys
+from ..io import dresser, shapekeys
+from . import ahead, preview
 
 
 @bpy.app.handlers.persistent

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import logging
 
-from ..core.dressing import Dresser
-from ..core.framecache import frame_key
-from ..core.runtime import sample_z
-from . import ahead, report, shapekeys, state
-from .dresser import (
+from ...core.dressing import Dresser
+from ...core.framecache import frame_key
+from ...core.runtime import sample_z
+from ..io import report, shapekeys, state
+from ..io.dresser import (
     _BAKING, _MUTED, USER_ERRORS, action_source, cached_dresser, current_pose, decode_frames, make_dresser, motion_for,
     outfit_vector, quietly, set_z, z_vector,
 )
+from . import ahead
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +104,7 @@ def _ahead_inputs(obj, dresser, arm, source, frames: list[float]):
 
 def split_garments(obj, dresser) -> None:
     """Garments as materials for this dressing (:mod:`.materials`)."""
-    from . import materials
+    from ..io import materials
 
     bundle = dresser.bundle
     top, bottom = materials.garment_split(obj, dresser, z_vector(obj.cape, bundle.latent_size), outfit_vector(obj, bundle))

@@ -4,9 +4,9 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
-from ..core.body import bone_tail
-from ..core.bonemap import required_joints
-from ..core.runtime import bundle_to_zup, sample_z
+from ...core.body import bone_tail
+from ...core.bonemap import required_joints
+from ...core.runtime import bundle_to_zup, sample_z
 from . import state
 from .dresser import set_bone_map, set_z
 

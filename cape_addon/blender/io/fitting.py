@@ -6,10 +6,10 @@ import json
 
 import numpy as np
 
-from ..core.body import SMPL_JOINT_NAMES, topology_hash
-from ..core.bonemap import auto_bone_map
-from ..core.dressing import DressError
-from ..core.fit import Fit, FitError, fit_correspondence
+from ...core.body import SMPL_JOINT_NAMES, topology_hash
+from ...core.bonemap import auto_bone_map
+from ...core.dressing import DressError
+from ...core.fit import Fit, FitError, fit_correspondence
 from . import scene
 
 ATTR = {"tri": ("cape_fit_tri", "INT"), "bary": ("cape_fit_bary", "FLOAT_VECTOR"),

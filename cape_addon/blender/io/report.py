@@ -13,9 +13,9 @@ import tempfile
 import time
 import traceback
 
-from ..core.atomic import replaced
-from ..core.bundle import RuntimeMissing
-from ..core.errors import CapeError
+from ...core.atomic import replaced
+from ...core.bundle import RuntimeMissing
+from ...core.errors import CapeError
 
 #: what the add-on reports as the user's to fix: its own exception types only
 USER_ERRORS = (CapeError, RuntimeMissing)
@@ -36,7 +36,7 @@ def _versions() -> list[str]:
         out.append(f"Blender {bpy.app.version_string} ({'background' if bpy.app.background else 'UI'})")
     except Exception:  # noqa: BLE001 (a report must never fail)
         out.append("Blender: not importable")
-    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    here = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the add-on (<it>/blender/io/)
     version = "unknown"
     for cand in (os.path.join(here, "blender_manifest.toml"), os.path.join(os.path.dirname(here), "blender_manifest.toml")):
         if os.path.isfile(cand):

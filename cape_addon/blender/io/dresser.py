@@ -11,10 +11,10 @@ from contextlib import contextmanager
 import bpy
 import numpy as np
 
-from ..core.bonemap import auto_bone_map, required_joints
-from ..core.dressing import Dresser, DressError, check_bone_map
-from ..core.materials import BOTTOM, TOP
-from ..core.runtime import outfit_one_hot, sample_z
+from ...core.bonemap import auto_bone_map, required_joints
+from ...core.dressing import Dresser, DressError, check_bone_map
+from ...core.materials import BOTTOM, TOP
+from ...core.runtime import outfit_one_hot, sample_z
 from . import scene, state
 from .report import USER_ERRORS  # noqa: F401 (the add-on's own exception types: what operators report as the user's)
 

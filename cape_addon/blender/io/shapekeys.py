@@ -8,7 +8,7 @@ import functools
 
 import numpy as np
 
-from ..core.dressing import DressError
+from ...core.dressing import DressError
 from . import compat
 from .scene import key_coords, listed
 

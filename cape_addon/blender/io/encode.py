@@ -3,11 +3,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core.dressing import DressError, fit_strength, rest_pose_features
-from ..core.runtime import encode
+from ...core.dressing import DressError, fit_strength, rest_pose_features
+from ...core.runtime import encode
 from . import scene, shapekeys, state
 from .dresser import make_dresser, outfit_vector, quietly, set_z
-from .preview import refresh_preview, set_live
+from ..preview.preview import refresh_preview, set_live
 
 # ------------------------------------------------------------------ clear / encode
 def clear(obj) -> None:

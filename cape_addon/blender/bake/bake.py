@@ -8,12 +8,13 @@ import time
 import bpy
 import numpy as np
 
-from ..core.atomic import replaced
-from ..core.dressing import DressError, frame_range
-from . import ahead, scene, shapekeys
-from .dresser import (_BAKING, decode_frames, make_dresser, motion_for, outfit_vector, set_z, settings_signature,
-                      wants_motion, z_vector)
-from .preview import set_live
+from ...core.atomic import replaced
+from ...core.dressing import DressError, frame_range
+from ..io import scene, shapekeys
+from ..io.dresser import (_BAKING, decode_frames, make_dresser, motion_for, outfit_vector, set_z, settings_signature,
+                          wants_motion, z_vector)
+from ..preview import ahead
+from ..preview.preview import set_live
 
 
 
@@ -46,7 +47,7 @@ class BakeJob:
         self.pre: list[int] = []  # frames before the range posed for the window (not baked)
         self.motion_source = "none"
         if wants_motion(obj, self.dresser):
-            from .poses import scene_fps, why_not_from_action, window_frames
+            from ..io.poses import scene_fps, why_not_from_action, window_frames
 
             if why_not_from_action(self.arm) is None:
                 self.motion_source = "action"
@@ -129,7 +130,7 @@ class BakeJob:
         if self.motion_source == "action":
             return motion_for(self.obj, self.dresser, self.arm, self.frames)[0]
         if self.motion_source == "frames":
-            from .poses import scene_fps
+            from ..io.poses import scene_fps
 
             n = len(self.pre)
             return self.dresser.motion_input(self.posed, scene_fps(self.scene), np.arange(n, len(self.pose_frames)))

@@ -25,7 +25,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 
-from ..core.runtime import Decoder
+from ...core.runtime import Decoder
 
 #: how many frames ahead of the playhead are decoded, and how many per worker call
 AHEAD_FRAMES = 24

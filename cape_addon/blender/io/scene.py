@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core.dressing import DressError
+from ...core.dressing import DressError
 from . import compat
 
 def armature_of(obj):

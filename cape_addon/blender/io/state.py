@@ -5,11 +5,11 @@ import os
 
 import bpy
 
-from ..core.bundle import Bundle, BundleError, check_bundle_networks, load_bundle
-from ..core.framecache import FrameCache
+from ...core.bundle import Bundle, BundleError, check_bundle_networks, load_bundle
+from ...core.framecache import FrameCache
 
-PACKAGE = __package__.rsplit(".", 1)[0]  # "bl_ext.<repo>.cape_clothing", or "cape_addon" from a checkout
-_PKG_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PACKAGE = __package__.rsplit(".", 2)[0]  # "bl_ext.<repo>.cape_clothing", or "cape_addon" from a checkout (this is <it>.blender.io)
+_PKG_DIR = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 DEFAULT_BUNDLE_NAME = "cape-anny-default"
 
 

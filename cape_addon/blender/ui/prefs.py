@@ -1,7 +1,7 @@
 """Add-on preferences: the model bundle, onnxruntime threads and the frame cache's size."""
 import bpy
 
-from . import state
+from ..io import state
 
 
 def _changed(self, context):

@@ -19,8 +19,8 @@ import json
 import bpy
 import numpy as np
 
-from ..core.dressing import clamp_outside, rest_pose_features
-from ..core.materials import BOTTOM, TOP, face_garments, garment_weights
+from ...core.dressing import clamp_outside, rest_pose_features
+from ...core.materials import BOTTOM, TOP, face_garments, garment_weights
 
 SKIN = "CAPE_skin"
 ORIG_ATTR = "cape_material_orig"

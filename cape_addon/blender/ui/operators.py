@@ -7,7 +7,9 @@ import random
 import bpy
 from bpy.props import BoolProperty, IntProperty, StringProperty
 
-from . import bake, body, dresser, encode, preview, report, scene, shapekeys, state
+from ..bake import bake
+from ..io import body, dresser, encode, report, scene, shapekeys, state
+from ..preview import preview
 
 
 #: "not given" for integer operator properties (frames may be negative, so -1 will not do)
@@ -117,7 +119,7 @@ class CAPE_OT_dress(_OnMesh, bpy.types.Operator):
                       description="If the mesh has another topology than the bundle's body and no fit yet, fit it first")
 
     def invoke(self, context, event):
-        from . import fitting
+        from ..io import fitting
 
         obj = _mesh(context)
         try:
@@ -146,7 +148,7 @@ class CAPE_OT_fit(_OnMesh, bpy.types.Operator):
     bl_label = "Fit to Mesh"
 
     def run(self, context, obj):
-        from . import fitting
+        from ..io import fitting
 
         bundle = state.bundle_for(obj)
         if fitting.same_topology(obj, bundle):
@@ -185,9 +187,9 @@ class CAPE_OT_import_pose(_Runs, bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def run(self, context):
-        from ..core.body import SMPL_JOINT_NAMES
-        from ..core.posefile import read_pose_file, resample
-        from . import animate
+        from ...core.body import SMPL_JOINT_NAMES
+        from ...core.posefile import read_pose_file, resample
+        from ..io import animate
 
         obj = context.object
         arm = obj if obj.type == "ARMATURE" else scene.armature_of(obj)

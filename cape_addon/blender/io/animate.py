@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core.body import SMPL_JOINT_NAMES, SMPL_PARENTS
-from ..core.fit import CHAIN_CHILD
-from ..core.pose import orthonormalize, rest_offsets, similarity_fit
-from ..core.rotations import axis_angle_to_matrix, change_of_frame, matrix_to_quaternion
+from ...core.body import SMPL_JOINT_NAMES, SMPL_PARENTS
+from ...core.fit import CHAIN_CHILD
+from ...core.pose import orthonormalize, rest_offsets, similarity_fit
+from ...core.rotations import axis_angle_to_matrix, change_of_frame, matrix_to_quaternion
 from . import compat
 
 
@@ -148,7 +148,7 @@ def apply_motion(arm, bundle, poses, transl, bone_map: dict[str, str], frame_sta
 def key_demo_motion(obj, arm, bundle, n_frames: int, fps: float = 24.0, frame_start: int = 1) -> np.ndarray:
     """Key the built-in demo motion (:func:`core.motion.demo_motion`: a walk, an arm raise and a
     squat) on ``arm``, through ``obj``'s bone map; returns the poses (n_frames, 72)."""
-    from ..core.motion import demo_motion
+    from ...core.motion import demo_motion
 
     poses, transl = demo_motion(n_frames, fps=fps)
     bone_map = {it.joint: it.bone for it in obj.cape.bone_map if it.bone}

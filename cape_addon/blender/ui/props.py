@@ -3,9 +3,9 @@ import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
                        StringProperty)
 
-from ..core.dressing import MAX_FRAME, MAX_STRENGTH
-from ..core.runtime import MAX_DYNAMICS
-from . import state
+from ...core.dressing import MAX_FRAME, MAX_STRENGTH
+from ...core.runtime import MAX_DYNAMICS
+from ..io import state
 
 _ENUM_ITEMS: dict = {}  # keep enum item lists alive (Blender reads them after the callback returns)
 
@@ -23,25 +23,25 @@ def _outfit_items(self, context):
 
 
 def _changed(self, context):
-    from . import preview
+    from ..preview import preview
 
     preview.on_setting_changed(self.id_data)
 
 
 def _seed_changed(self, context):
-    from . import preview
+    from ..preview import preview
 
     preview.on_seed_changed(self.id_data)
 
 
 def _z_changed(self, context):
-    from . import preview
+    from ..preview import preview
 
     preview.on_setting_changed(self.id_data)
 
 
 def _live_changed(self, context):
-    from . import preview
+    from ..preview import preview
 
     preview.on_live_changed(self.id_data)
 
