@@ -11,10 +11,9 @@ import numpy as np
 from ...core.atomic import replaced
 from ...core.dressing import DressError, frame_range
 from ..io import scene, shapekeys
-from ..io.dresser import (_BAKING, decode_frames, make_dresser, motion_for, outfit_vector, set_z, settings_signature,
-                          wants_motion, z_vector)
+from ..io.dresser import (_BAKING, decode_frames, make_dresser, motion_for, outfit_vector, set_live, set_z,
+                          settings_signature, wants_motion, z_vector)
 from ..preview import ahead
-from ..preview.preview import set_live
 
 
 

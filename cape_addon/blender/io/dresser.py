@@ -16,7 +16,6 @@ from ...core.dressing import Dresser, DressError, check_bone_map
 from ...core.materials import BOTTOM, TOP
 from ...core.runtime import outfit_one_hot, sample_z
 from . import scene, state
-from .report import USER_ERRORS  # noqa: F401 (the add-on's own exception types: what operators report as the user's)
 
 _MUTED: set[int] = set()  # objects whose z is being rewritten (one decode per change)
 #: the bakes driving frame changes now (the live handler stands aside meanwhile); weak, so a job
@@ -86,6 +85,12 @@ def set_z(obj, values: np.ndarray) -> None:
             s.z.add()
         for it, v in zip(s.z, values):
             it.value = float(v)
+
+
+def set_live(obj, value: bool) -> None:
+    """Set the live flag without running its update (the caller has done the work)."""
+    with quietly(obj) as s:
+        s.live = value
 
 
 def settings_signature(obj, bundle) -> str:

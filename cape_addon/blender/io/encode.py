@@ -6,8 +6,7 @@ import numpy as np
 from ...core.dressing import DressError, fit_strength, rest_pose_features
 from ...core.runtime import encode
 from . import scene, shapekeys, state
-from .dresser import make_dresser, outfit_vector, quietly, set_z
-from ..preview.preview import refresh_preview, set_live
+from .dresser import make_dresser, outfit_vector, quietly, set_live, set_z
 
 # ------------------------------------------------------------------ clear / encode
 def clear(obj) -> None:
@@ -24,7 +23,7 @@ def clear(obj) -> None:
 
 def encode_from(obj, src) -> tuple[np.ndarray, float]:
     """Set z (and strength) so the decoder reproduces the garment of ``src`` (same topology,
-    rest pose). Returns (z, strength)."""
+    rest pose), without their updates: the caller refreshes the preview once. Returns (z, strength)."""
     if src is None or src.type != "MESH":
         raise DressError("pick a source mesh (a clothed registration in the rest pose)")
     if src == obj:
@@ -45,5 +44,4 @@ def encode_from(obj, src) -> tuple[np.ndarray, float]:
     set_z(obj, z)
     with quietly(obj) as s:
         s.strength = strength
-    refresh_preview(obj)
     return z, strength

@@ -9,9 +9,10 @@ from ...core.framecache import frame_key
 from ...core.runtime import sample_z
 from ..io import report, shapekeys, state
 from ..io.dresser import (
-    _BAKING, _MUTED, USER_ERRORS, action_source, cached_dresser, current_pose, decode_frames, make_dresser, motion_for,
-    outfit_vector, quietly, set_z, z_vector,
+    _BAKING, _MUTED, action_source, cached_dresser, current_pose, decode_frames, make_dresser, motion_for, outfit_vector,
+    set_live, set_z, z_vector,
 )
+from ..io.report import USER_ERRORS
 from . import ahead
 
 log = logging.getLogger(__name__)
@@ -197,12 +198,6 @@ def on_live_changed(obj) -> None:
             set_live(obj, False)
     else:
         remove_preview(obj)
-
-
-def set_live(obj, value: bool) -> None:
-    """Set the live flag without running its update (the caller has done the work)."""
-    with quietly(obj) as s:
-        s.live = value
 
 
 def frame_changed(scn, depsgraph) -> None:

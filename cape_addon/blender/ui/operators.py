@@ -7,6 +7,8 @@ import random
 import bpy
 from bpy.props import BoolProperty, IntProperty, StringProperty
 
+from ...core.bonemap import auto_bone_map, required_joints
+from ...core.dressing import DressError, check_bone_map
 from ..bake import bake
 from ..io import body, dresser, encode, report, scene, shapekeys, state
 from ..preview import preview
@@ -24,7 +26,7 @@ def _mesh(context):
 def _report_error(op, exc) -> set:
     """One error report: the message of a user error, or, for anything else (a bug), a line
     naming the report file that holds its traceback (:mod:`.report`)."""
-    if isinstance(exc, dresser.USER_ERRORS):
+    if isinstance(exc, report.USER_ERRORS):
         op.report({"ERROR"}, str(exc))
     else:
         op.report({"ERROR"}, report.internal_error(exc, type(op).bl_idname))
@@ -125,7 +127,7 @@ class CAPE_OT_dress(_OnMesh, bpy.types.Operator):
         try:
             bundle = state.bundle_for(obj)
             needs_fit = fitting.needs_fit(obj, bundle)
-        except dresser.USER_ERRORS as exc:
+        except report.USER_ERRORS as exc:
             return _report_error(self, exc)
         if needs_fit:  # offer the fit
             self.fit = True
@@ -152,13 +154,13 @@ class CAPE_OT_fit(_OnMesh, bpy.types.Operator):
 
         bundle = state.bundle_for(obj)
         if fitting.same_topology(obj, bundle):
-            raise dresser.DressError(f"{obj.name} already has the bundle body's topology: no fit needed")
+            raise DressError(f"{obj.name} already has the bundle body's topology: no fit needed")
         arm = scene.armature_of(obj)
-        mapping, detected = dresser.resolve_bone_map(obj, arm, dresser.required_joints(bundle.condition_joints))
-        dresser.check_bone_map(mapping, {b.name for b in arm.data.bones}, bundle.condition_joints)
+        mapping, detected = dresser.resolve_bone_map(obj, arm, required_joints(bundle.condition_joints))
+        check_bone_map(mapping, {b.name for b in arm.data.bones}, bundle.condition_joints)
         fit = fitting.fit_mesh(obj, bundle, mapping)
         if detected:
-            dresser.set_bone_map(obj.cape, mapping, dresser.required_joints(bundle.condition_joints))
+            dresser.set_bone_map(obj.cape, mapping, required_joints(bundle.condition_joints))
         preview.refresh_preview(obj)
         i = fit.info
         return (f"Fitted {obj.name}: {i['vertices'] - i['invalid']} of {i['vertices']} vertices dressed; "
@@ -198,12 +200,12 @@ class CAPE_OT_import_pose(_Runs, bpy.types.Operator):
         fps = scn.render.fps / (scn.render.fps_base or 1.0)
         seq = resample(seq, fps)
         # every SMPL joint the rig has (more than the conditioning ones: the whole body moves)
-        mapping = dresser.auto_bone_map([b.name for b in arm.data.bones], list(SMPL_JOINT_NAMES))
+        mapping = auto_bone_map([b.name for b in arm.data.bones], list(SMPL_JOINT_NAMES))
         if obj.type == "MESH":
             mapping.update(dresser.resolve_bone_map(obj, arm, list(SMPL_JOINT_NAMES))[0])
         missing = [j for j in ("Pelvis", "L_Hip", "R_Hip", "Spine1", "L_Shoulder", "R_Shoulder") if j not in mapping]
         if missing:
-            raise dresser.DressError(f"{arm.name}: no bones found for {', '.join(missing)} (SMPL, SMPL-X or MakeHuman names)")
+            raise DressError(f"{arm.name}: no bones found for {', '.join(missing)} (SMPL, SMPL-X or MakeHuman names)")
         bundle = state.bundle_for(obj if obj.type == "MESH" else None, networks=False)
         start = self.frame_start if self.frame_start != UNSET else context.scene.frame_start
         last = animate.apply_motion(arm, bundle, seq.poses, seq.trans if self.translation else None, mapping,
@@ -328,6 +330,7 @@ class CAPE_OT_encode(_OnMesh, bpy.types.Operator):
     def run(self, context, obj):
         src = bpy.data.objects.get(self.source) if self.source else obj.cape.encode_source
         z, strength = encode.encode_from(obj, src)
+        preview.refresh_preview(obj)
         return f"Encoded {src.name}: strength {strength:.2f}"
 
 

@@ -1,7 +1,7 @@
 """The N-panel (3D viewport sidebar, tab "CAPE"). Layout only."""
 import bpy
 
-from ..io import dresser, scene, state
+from ..io import dresser, report, scene, state
 
 
 class _Base:
@@ -53,7 +53,7 @@ class CAPE_PT_main(_Base, bpy.types.Panel):
         try:
             arm = scene.armature_of(obj)
             box.label(text=f"Armature: {arm.name}", icon="ARMATURE_DATA")
-        except dresser.USER_ERRORS as exc:
+        except report.USER_ERRORS as exc:
             box.label(text=str(exc), icon="ERROR")
         if obj.cape.status:
             box.label(text=obj.cape.status, icon="ERROR")
@@ -93,7 +93,7 @@ class CAPE_PT_model(_Sub, bpy.types.Panel):
                     if bare:  # the garment regions with vertices left bare (the fit's report)
                         _wrapped(col.column(align=True), "Bare: " + ", ".join(bare), icon="INFO")
                 col.operator("cape.fit", icon="MOD_SHRINKWRAP", text="Fit to Mesh" if fit is None else "Refit to Mesh")
-        except dresser.USER_ERRORS as exc:
+        except report.USER_ERRORS as exc:
             col.label(text=str(exc), icon="ERROR")
         col.prop(obj.cape, "bundle_path")
 
@@ -111,7 +111,7 @@ class CAPE_PT_bone_map(_Base, bpy.types.Panel):
         row.operator("cape.import_pose", icon="ARMATURE_DATA", text="Import Pose File")
         try:
             arm = scene.armature_of(obj)
-        except dresser.USER_ERRORS:
+        except report.USER_ERRORS:
             arm = None
         col = layout.column(align=True)
         for it in obj.cape.bone_map:
@@ -183,7 +183,7 @@ class CAPE_PT_bake(_Sub, bpy.types.Panel):
             try:
                 if dresser.settings_signature(obj, state.bundle_for(obj, networks=False)) != s.baked_settings:
                     col.label(text="Settings changed since the bake: re-bake", icon="ERROR")
-            except dresser.USER_ERRORS:
+            except report.USER_ERRORS:
                 pass
         col.separator()
         col.prop(s, "alembic_path")
