@@ -151,14 +151,14 @@ def bench_playback(bpy, frames: int = 250, bundle_dir: str = "") -> dict:
 
 def bench_bake(bpy, frames: int) -> dict:
     obj, arm, bundle = demo_scene(bpy, frames)
-    baking = addon_module(bpy, "blender.bake.bake")
+    baking, export = addon_module(bpy, "blender.bake.bake"), addon_module(bpy, "blender.bake.export")
     t0 = time.perf_counter()
     job = baking.BakeJob(bpy.context, obj, 1, frames)
     timings = job.run()
     t_bake = time.perf_counter() - t0
     path = os.path.join(tempfile.mkdtemp(), "bench.abc")
     t1 = time.perf_counter()
-    baking.export_alembic(bpy.context, obj, path)
+    export.export_alembic(bpy.context, obj, path)
     t_abc = time.perf_counter() - t1
     total = t_bake + t_abc
     peak_mb = peak_rss_mb()

@@ -149,7 +149,7 @@ assert bpy.ops.cape.export_alembic() == {"FINISHED"}
 assert os.path.getsize(abc) > 100000
 # the panel's default path in a file never saved means the home folder, not the process's folder
 assert not bpy.data.filepath
-assert _bl.addon("blender.bake.bake").alembic_target("//cape_dressed.abc") == os.path.join(os.path.expanduser("~"), "cape_dressed.abc")
+assert _bl.addon("blender.bake.export").alembic_target("//cape_dressed.abc") == os.path.join(os.path.expanduser("~"), "cape_dressed.abc")
 ref = {}
 for f in range(1, 25):
     scn.frame_set(f)

@@ -9,7 +9,7 @@ from bpy.props import BoolProperty, IntProperty, StringProperty
 
 from ...core.bonemap import auto_bone_map, required_joints
 from ...core.dressing import DressError, check_bone_map
-from ..bake import bake
+from ..bake import bake, export
 from ..io import body, dresser, encode, report, scene, shapekeys, state
 from ..preview import preview
 
@@ -346,7 +346,7 @@ class CAPE_OT_clear(_OnMesh, bpy.types.Operator):
 
 class _Export(_OnMesh):
     """Mixin: export the baked object to ``filepath`` (default: the panel's ``path_setting``)
-    through ``bake.<exporter>``."""
+    through ``export.<exporter>``."""
 
     bl_options = {"REGISTER"}
     edits_mesh = False
@@ -356,8 +356,8 @@ class _Export(_OnMesh):
 
     def run(self, context, obj):
         path = self.filepath or getattr(obj.cape, self.path_setting)
-        a, b = getattr(bake, self.exporter)(context, obj, path)
-        return f"Wrote {bake.alembic_target(path)} (frames {a}–{b})"
+        a, b = getattr(export, self.exporter)(context, obj, path)
+        return f"Wrote {export.alembic_target(path)} (frames {a}–{b})"
 
 
 class CAPE_OT_export_alembic(_Export, bpy.types.Operator):
