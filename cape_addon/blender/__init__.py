@@ -1,5 +1,8 @@
-"""The Blender layer: properties, preferences, operators, panels (``ui/``) and the live-preview
-handlers (``preview/``)."""
+"""The Blender layer, registered here: the settings, preferences, operators and panels of ``ui/``
+and the live preview's handlers of ``preview/``.
+
+Its four subpackages, in order: ``io`` (Blender data in and out), ``preview``, ``bake``, ``ui``;
+each imports only itself and those before it (tests/test_layout.py)."""
 import bpy
 
 from .io import state
