@@ -1,7 +1,13 @@
-"""The Blender layer: properties, preferences, operators, panels and the live-preview handler."""
+"""The Blender layer, registered here: the settings, preferences, operators and panels of ``ui/``
+and the live preview's handlers of ``preview/``.
+
+Its four subpackages, in order: ``io`` (Blender data in and out), ``preview``, ``bake``, ``ui``;
+each imports only itself and those before it (tests/test_layout.py)."""
 import bpy
 
-from . import handlers, operators, panels, prefs, props, state
+from .io import state
+from .preview import handlers
+from .ui import operators, panels, prefs, props
 
 _CLASSES = props.classes + prefs.classes + operators.classes + panels.classes
 

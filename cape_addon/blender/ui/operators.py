@@ -7,7 +7,11 @@ import random
 import bpy
 from bpy.props import BoolProperty, IntProperty, StringProperty
 
-from . import bake, body, dresser, encode, preview, report, scene, shapekeys, state
+from ...core.bonemap import auto_bone_map, required_joints
+from ...core.dressing import DressError, check_bone_map
+from ..bake import bake, export
+from ..io import body, dresser, encode, report, scene, shapekeys, state
+from ..preview import preview
 
 
 #: "not given" for integer operator properties (frames may be negative, so -1 will not do)
@@ -22,7 +26,7 @@ def _mesh(context):
 def _report_error(op, exc) -> set:
     """One error report: the message of a user error, or, for anything else (a bug), a line
     naming the report file that holds its traceback (:mod:`.report`)."""
-    if isinstance(exc, dresser.USER_ERRORS):
+    if isinstance(exc, report.USER_ERRORS):
         op.report({"ERROR"}, str(exc))
     else:
         op.report({"ERROR"}, report.internal_error(exc, type(op).bl_idname))
@@ -117,13 +121,13 @@ class CAPE_OT_dress(_OnMesh, bpy.types.Operator):
                       description="If the mesh has another topology than the bundle's body and no fit yet, fit it first")
 
     def invoke(self, context, event):
-        from . import fitting
+        from ..io import fitting
 
         obj = _mesh(context)
         try:
             bundle = state.bundle_for(obj)
             needs_fit = fitting.needs_fit(obj, bundle)
-        except dresser.USER_ERRORS as exc:
+        except report.USER_ERRORS as exc:
             return _report_error(self, exc)
         if needs_fit:  # offer the fit
             self.fit = True
@@ -146,17 +150,17 @@ class CAPE_OT_fit(_OnMesh, bpy.types.Operator):
     bl_label = "Fit to Mesh"
 
     def run(self, context, obj):
-        from . import fitting
+        from ..io import fitting
 
         bundle = state.bundle_for(obj)
         if fitting.same_topology(obj, bundle):
-            raise dresser.DressError(f"{obj.name} already has the bundle body's topology: no fit needed")
+            raise DressError(f"{obj.name} already has the bundle body's topology: no fit needed")
         arm = scene.armature_of(obj)
-        mapping, detected = dresser.resolve_bone_map(obj, arm, dresser.required_joints(bundle.condition_joints))
-        dresser.check_bone_map(mapping, {b.name for b in arm.data.bones}, bundle.condition_joints)
+        mapping, detected = dresser.resolve_bone_map(obj, arm, required_joints(bundle.condition_joints))
+        check_bone_map(mapping, {b.name for b in arm.data.bones}, bundle.condition_joints)
         fit = fitting.fit_mesh(obj, bundle, mapping)
         if detected:
-            dresser.set_bone_map(obj.cape, mapping, dresser.required_joints(bundle.condition_joints))
+            dresser.set_bone_map(obj.cape, mapping, required_joints(bundle.condition_joints))
         preview.refresh_preview(obj)
         i = fit.info
         return (f"Fitted {obj.name}: {i['vertices'] - i['invalid']} of {i['vertices']} vertices dressed; "
@@ -185,9 +189,9 @@ class CAPE_OT_import_pose(_Runs, bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def run(self, context):
-        from ..core.body import SMPL_JOINT_NAMES
-        from ..core.posefile import read_pose_file, resample
-        from . import animate
+        from ...core.body import SMPL_JOINT_NAMES
+        from ...core.posefile import read_pose_file, resample
+        from ..io import animate
 
         obj = context.object
         arm = obj if obj.type == "ARMATURE" else scene.armature_of(obj)
@@ -196,12 +200,12 @@ class CAPE_OT_import_pose(_Runs, bpy.types.Operator):
         fps = scn.render.fps / (scn.render.fps_base or 1.0)
         seq = resample(seq, fps)
         # every SMPL joint the rig has (more than the conditioning ones: the whole body moves)
-        mapping = dresser.auto_bone_map([b.name for b in arm.data.bones], list(SMPL_JOINT_NAMES))
+        mapping = auto_bone_map([b.name for b in arm.data.bones], list(SMPL_JOINT_NAMES))
         if obj.type == "MESH":
             mapping.update(dresser.resolve_bone_map(obj, arm, list(SMPL_JOINT_NAMES))[0])
         missing = [j for j in ("Pelvis", "L_Hip", "R_Hip", "Spine1", "L_Shoulder", "R_Shoulder") if j not in mapping]
         if missing:
-            raise dresser.DressError(f"{arm.name}: no bones found for {', '.join(missing)} (SMPL, SMPL-X or MakeHuman names)")
+            raise DressError(f"{arm.name}: no bones found for {', '.join(missing)} (SMPL, SMPL-X or MakeHuman names)")
         bundle = state.bundle_for(obj if obj.type == "MESH" else None, networks=False)
         start = self.frame_start if self.frame_start != UNSET else context.scene.frame_start
         last = animate.apply_motion(arm, bundle, seq.poses, seq.trans if self.translation else None, mapping,
@@ -326,6 +330,7 @@ class CAPE_OT_encode(_OnMesh, bpy.types.Operator):
     def run(self, context, obj):
         src = bpy.data.objects.get(self.source) if self.source else obj.cape.encode_source
         z, strength = encode.encode_from(obj, src)
+        preview.refresh_preview(obj)
         return f"Encoded {src.name}: strength {strength:.2f}"
 
 
@@ -341,7 +346,7 @@ class CAPE_OT_clear(_OnMesh, bpy.types.Operator):
 
 class _Export(_OnMesh):
     """Mixin: export the baked object to ``filepath`` (default: the panel's ``path_setting``)
-    through ``bake.<exporter>``."""
+    through ``export.<exporter>``."""
 
     bl_options = {"REGISTER"}
     edits_mesh = False
@@ -351,8 +356,8 @@ class _Export(_OnMesh):
 
     def run(self, context, obj):
         path = self.filepath or getattr(obj.cape, self.path_setting)
-        a, b = getattr(bake, self.exporter)(context, obj, path)
-        return f"Wrote {bake.alembic_target(path)} (frames {a}–{b})"
+        a, b = getattr(export, self.exporter)(context, obj, path)
+        return f"Wrote {export.alembic_target(path)} (frames {a}–{b})"
 
 
 class CAPE_OT_export_alembic(_Export, bpy.types.Operator):
