@@ -395,6 +395,7 @@ def optimiser_step(r: Run, nets: tuple, batch: tuple, real: tuple | None, step: 
 
 def _step_text(parts: dict) -> str:
     return (f"rec {parts['recon'] * 1000:.2f} mm edge {parts['edge'] * 1000:.2f} mm kl {parts['kl']:.1f}"
+            + (f" fold {parts['fold'] * 1000:.2f} mm" if "fold" in parts else "")
             + (f" G {parts['gan_g']:.2f} D {parts['gan_d']:.2f}" if "gan_g" in parts else "")
             + (f" adv {parts['adv_c']:.2f}" if "adv_c" in parts else ""))
 
