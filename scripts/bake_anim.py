@@ -37,7 +37,9 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from cape_cli import Fail, addon_module, ensure_addon, op, run_main  # noqa: E402
+from cape_cli import Fail, addon_module, ensure_addon, op, run_main, script_log  # noqa: E402
+
+log = script_log("bake_anim")
 
 
 #: the largest style seed (a 32-bit property)
@@ -128,7 +130,7 @@ def check_outputs(a, why_not_writable) -> None:
         if why:
             raise Fail(f"--{opt} {p}: {why}; nothing was baked")
     if same(a.save, a.blend):
-        print(f"bake_anim: warning: --save overwrites the input file {a.blend}", file=sys.stderr, flush=True)
+        log.warning(f"--save overwrites the input file {a.blend}")
 
 
 def set_bone_map_file(bpy, obj, path: str) -> None:
@@ -165,12 +167,12 @@ def open_scene(bpy, a):
         bpy.ops.wm.open_mainfile(filepath=os.path.abspath(a.blend))
     where = ensure_addon()
     check_outputs(a, addon_module(bpy, "core.atomic").why_not_writable)
-    print(f"bake_anim: CAPE add-on from {where}", flush=True)
+    log.info(f"CAPE add-on from {where}")
     if a.bundle and not os.path.isdir(a.bundle):
         raise Fail(f"--bundle: no such folder {a.bundle}")
     if a.demo:
         obj = build_demo(bpy, a.demo_frames, os.path.abspath(a.bundle) if a.bundle else None)
-        print(f"bake_anim: demo scene: {obj.name}, frames {bpy.context.scene.frame_start}-{bpy.context.scene.frame_end}", flush=True)
+        log.info(f"demo scene: {obj.name}, frames {bpy.context.scene.frame_start}-{bpy.context.scene.frame_end}")
     if not a.demo or a.object:
         obj = find_object(bpy, a.object)
     bpy.context.view_layer.objects.active = obj
@@ -215,7 +217,7 @@ def prepare(bpy, obj, a, bundle) -> None:
     """What the artist does before baking, through the same operators: Fit to Mesh where the
     mesh needs a fit (or --refit), Import Pose File on the armature (--pose-file)."""
     if a.refit or addon_module(bpy, "blender.io.fitting").needs_fit(obj, bundle):
-        print(f"bake_anim: fitting the bundle's body to {obj.name} ({len(obj.data.vertices)} vertices)", flush=True)
+        log.info(f"fitting the bundle's body to {obj.name} ({len(obj.data.vertices)} vertices)")
         op(bpy.ops.cape.fit)
     if not a.pose_file:
         return
@@ -228,8 +230,8 @@ def prepare(bpy, obj, a, bundle) -> None:
     op(bpy.ops.cape.import_pose, filepath=os.path.abspath(a.pose_file), frame_start=scn.frame_start,
        scene_range=not a.frames)  # the scene plays the motion, unless --frames says which frames
     if not a.frames and was != (scn.frame_start, scn.frame_end):
-        print(f"bake_anim: frames {scn.frame_start}-{scn.frame_end}: the pose file's motion (the scene had "
-              f"{was[0]}-{was[1]}; --frames A-B bakes others)", flush=True)
+        log.info(f"frames {scn.frame_start}-{scn.frame_end}: the pose file's motion (the scene had "
+                 f"{was[0]}-{was[1]}; --frames A-B bakes others)")
     view_layer.objects.active = obj
 
 
@@ -240,7 +242,7 @@ def write_outputs(bpy, a) -> None:
         if path:
             os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
             op(export, filepath=os.path.abspath(path))
-            print(f"bake_anim: wrote {os.path.abspath(path)}", flush=True)
+            log.info(f"wrote {os.path.abspath(path)}")
     if a.save:
         os.makedirs(os.path.dirname(os.path.abspath(a.save)) or ".", exist_ok=True)
         replaced = addon_module(bpy, "core.atomic").replaced
@@ -251,7 +253,7 @@ def write_outputs(bpy, a) -> None:
         except (OSError, RuntimeError) as exc:
             why = str(exc).strip().splitlines()[0].removeprefix("Error: ").replace(tmp + "@", "it").replace(tmp, "it")
             raise Fail(f"--save {a.save}: could not write the .blend file ({why})") from None
-        print(f"bake_anim: saved {os.path.abspath(a.save)}", flush=True)
+        log.info(f"saved {os.path.abspath(a.save)}")
 
 
 def main(argv) -> int:
@@ -270,11 +272,11 @@ def main(argv) -> int:
     dyn = f", dynamics {s.dynamics:g}" if bundle.motion is not None else ""
     if a.materials:  # Dress splits the garments into materials (the bake then replaces its preview key)
         op(bpy.ops.cape.dress)
-        print(f"bake_anim: garments as materials: {', '.join(m.name for m in obj.data.materials if m)}", flush=True)
-    print(f"bake_anim: baking {obj.name} frames {start}-{end}, outfit {s.outfit}, seed {s.seed}{dyn}", flush=True)
+        log.info(f"garments as materials: {', '.join(m.name for m in obj.data.materials if m)}")
+    log.info(f"baking {obj.name} frames {start}-{end}, outfit {s.outfit}, seed {s.seed}{dyn}")
     op(bpy.ops.cape.bake, frame_start=start, frame_end=end)
     write_outputs(bpy, a)
-    print(f"bake_anim: done in {time.perf_counter() - t0:.1f} s", flush=True)
+    log.info(f"done in {time.perf_counter() - t0:.1f} s")
     return 0
 
 

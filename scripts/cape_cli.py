@@ -1,6 +1,10 @@
-"""Shared by the command-line scripts: find the CAPE add-on, run its operators, fail in one line."""
+"""Shared by the command-line scripts: find the CAPE add-on, run its operators, fail in one line,
+and their messages through :mod:`logging`: each script logs to ``cape.scripts.<its name>``
+(:func:`script_log`), info on stdout as ``<name>: message``, warnings and errors on stderr as
+``<name>: warning: message`` (``error: ``)."""
 from __future__ import annotations
 
+import logging
 import os
 import sys
 
@@ -55,6 +59,51 @@ def op(fn, **kw):
         raise Fail(f"{fn.idname_py()} did not finish ({', '.join(r)})")
 
 
+class _Prefixed(logging.Formatter):
+    """``<prog>: message`` for info and below, ``<prog>: <level>: message`` above."""
+
+    def __init__(self, prog: str):
+        super().__init__("%(message)s")
+        self.prog = prog
+
+    def format(self, record: logging.LogRecord) -> str:
+        level = "" if record.levelno <= logging.INFO else record.levelname.lower() + ": "
+        return f"{self.prog}: {level}{super().format(record)}"
+
+
+class _Flushing(logging.StreamHandler):
+    """A stream handler on ``sys.stdout`` or ``sys.stderr`` as they are at each record (a
+    test's capture, Blender's console), flushed at once so that a farm's log keeps the order."""
+
+    def __init__(self, err: bool):
+        super().__init__()
+        self.err = err
+
+    @property
+    def stream(self):
+        return sys.stderr if self.err else sys.stdout
+
+    @stream.setter
+    def stream(self, _value):
+        pass
+
+
+def script_log(prog: str, level: int = logging.INFO) -> logging.Logger:
+    """The logger ``cape.scripts.<prog>``, set up once: records up to info go to stdout,
+    warnings and errors to stderr, each one line prefixed with ``prog``."""
+    log = logging.getLogger(f"cape.scripts.{prog}")
+    if not log.handlers:
+        out, err = _Flushing(err=False), _Flushing(err=True)
+        out.addFilter(lambda r: r.levelno <= logging.INFO)
+        err.setLevel(logging.WARNING)
+        for h in (out, err):
+            h.setFormatter(_Prefixed(prog))
+            log.addHandler(h)
+        log.propagate = False
+    log.setLevel(level)
+    return log
+
+
 def script_args() -> list[str]:
     """Arguments after ``--`` (Blender) or after the script name (python)."""
     return sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
@@ -70,28 +119,36 @@ def _user_error(exc: Exception) -> bool:
         return False
 
 
-def _internal(exc: Exception, prog: str) -> str:
+def _internal(exc: Exception, prog: str) -> str | None:
     """The add-on's internal-error line (its report file holds the traceback and versions), or
-    the exception itself where the add-on is not importable."""
+    None where the add-on is not importable (a pure-Python script such as farm_shot.py)."""
     try:
         import bpy
 
         return addon_module(bpy, "blender.io.report").internal_error(exc, prog)
     except Exception:  # noqa: BLE001
-        return f"{exc.__class__.__name__}: {exc}"
+        return None
 
 
-def run_main(main, prog: str) -> None:
+def run_main(main, prog: str, args: list[str] | None = None) -> None:
+    """Run ``main(args)`` (default: :func:`script_args`) and exit with its code: a user error
+    (:class:`Fail`, the add-on's own) is one ``<prog>: error:`` line and exit 1, anything else
+    a bug, told in one line naming its report file, exit 2."""
+    log = script_log(prog)
     try:
-        code = main(script_args())
+        code = main(script_args() if args is None else args)
     except Fail as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr, flush=True)
+        log.error("%s", exc)
         code = 1
     except Exception as exc:
         if _user_error(exc):  # the add-on's own user errors (a bad bundle, a body it cannot dress)
-            print(f"{prog}: error: {exc}", file=sys.stderr, flush=True)
+            log.error("%s", exc)
             code = 1
         else:  # a bug: still one line (the traceback in a report file), and exit 2
-            print(f"{prog}: error: {_internal(exc, prog)}", file=sys.stderr, flush=True)
+            line = _internal(exc, prog)
+            if line is None:  # no report file to name: the traceback goes to stderr
+                log.error("internal error (a bug, not your input): %s: %s", type(exc).__name__, exc, exc_info=exc)
+            else:
+                log.error("%s", line)
             code = 2
     sys.exit(code)

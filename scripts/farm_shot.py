@@ -34,11 +34,13 @@ import time
 from pathlib import PurePosixPath, PureWindowsPath
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from cape_cli import ROOT, Fail  # noqa: E402  (pure: no bpy at import)
+from cape_cli import ROOT, Fail, run_main, script_log  # noqa: E402  (pure: no bpy at import)
 
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 from cape_addon.core.atomic import replaced  # noqa: E402  (stdlib only: no numpy, no bpy)
+
+log = script_log("farm_shot")
 
 #: shot list fields: name -> kind
 FIELDS = {
@@ -350,10 +352,10 @@ def bake(a) -> int:
     why = "forced" if a.force == "yes" else stale_reason(shot, args)
     if why is None:
         outs = ", ".join(shot[k] for k in OUTPUTS if k in shot)
-        print(f"farm_shot: {label}: up to date, skipped ({outs} newer than the shot's inputs)", flush=True)
+        log.info(f"{label}: up to date, skipped ({outs} newer than the shot's inputs)")
         return 0
     cmd = bake_command(a.blender, shot["blend"], args, a.project)
-    print(f"farm_shot: {label}: baking ({why}): {shlex.join(cmd)}", flush=True)
+    log.info(f"{label}: baking ({why}): {shlex.join(cmd)}")
     if os.path.exists(record_path(shot)):
         os.remove(record_path(shot))  # a bake that fails half-way leaves no record: the next run bakes again
     t0 = time.perf_counter()
@@ -368,13 +370,13 @@ def bake(a) -> int:
         reason = said[-1] if said else None
         if reason is None:
             reason = f"{os.path.basename(cmd[0])} exited {code} without a reason (see the lines above)"
-        print(f"farm_shot: error: {label}: {reason}", file=sys.stderr, flush=True)
+        log.error("%s: %s", label, reason)
         return code if code > 0 else 2
     missing = [shot[k] for k in OUTPUTS if k in shot and not os.path.isfile(shot[k])]
     if missing:
         raise Fail(f"{label}: bake_anim.py finished but wrote no {missing[0]}")
     write_record(shot, args)
-    print(f"farm_shot: {label}: baked in {time.perf_counter() - t0:.1f} s", flush=True)
+    log.info(f"{label}: baked in {time.perf_counter() - t0:.1f} s")
     return 0
 
 
@@ -391,7 +393,7 @@ def local(a) -> int:
     baked, skipped, failed = [], [], []
     for i in range(1, n + 1):
         run = [*cmd, "-p", f"ShotList={shots}", "-p", f"ShotCount={n}", "--task-param", f"Shot={i}"]
-        print(f"farm_shot: shot {i} of {n}: {shlex.join(run)}", flush=True)
+        log.info(f"shot {i} of {n}: {shlex.join(run)}")
         seen = {"up_to_date": False, "reason": None}
 
         def watch(line):
@@ -406,9 +408,9 @@ def local(a) -> int:
             failed.append(seen["reason"] or f"shot {i}: openjd run exited {code} (see its log above)")
         else:
             (skipped if seen["up_to_date"] else baked).append(i)
-    print(f"farm_shot: {n} shots: {len(baked)} baked, {len(skipped)} up to date, {len(failed)} failed", flush=True)
+    log.info(f"{n} shots: {len(baked)} baked, {len(skipped)} up to date, {len(failed)} failed")
     for r in failed:
-        print(f"farm_shot: failed: {r}", flush=True)
+        log.info(f"failed: {r}")
     return 1 if failed else 0
 
 
@@ -445,9 +447,4 @@ def main(argv) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        code = main(sys.argv[1:])
-    except Fail as exc:
-        print(f"farm_shot: error: {exc}", file=sys.stderr, flush=True)
-        code = 1
-    sys.exit(code)
+    run_main(main, "farm_shot", sys.argv[1:])  # its own arguments hold a "--" (local)

@@ -13,7 +13,9 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from cape_cli import Fail, addon_module, ensure_addon, op, run_main  # noqa: E402
+from cape_cli import Fail, addon_module, ensure_addon, op, run_main, script_log  # noqa: E402
+
+log = script_log("render_demo")
 
 
 def main(argv) -> int:
@@ -72,7 +74,7 @@ def main(argv) -> int:
     render = addon_free_render()
     W, H = (int(s) for s in a.size.split("x"))
     render(meshes, os.path.abspath(a.out), colors, labels, (W, H), "front", 0.3, len(rows), vertex_colors=vcols)
-    print(f"render_demo: {bundle.name}{'' if bundle.trained else ' (UNTRAINED placeholder)'}: wrote {a.out}")
+    log.info(f"{bundle.name}{'' if bundle.trained else ' (UNTRAINED placeholder)'}: wrote {a.out}")
     return 0
 
 

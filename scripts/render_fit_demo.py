@@ -19,7 +19,9 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.dirname(HERE))
-from cape_cli import addon_module, ensure_addon, op  # noqa: E402
+from cape_cli import addon_module, ensure_addon, op, script_log  # noqa: E402
+
+log = script_log("render_fit_demo")
 
 
 def main() -> int:
@@ -84,7 +86,7 @@ def main() -> int:
         vcols = [np.where(c[:, None], cloth, skin) for row in rows for _, _, _, c in row]
         render(meshes, os.path.abspath(a.out), None, labels, (600 * len(targets), 750 * len(outfits)), "front", 0.35,
                len(outfits), vertex_colors=vcols)
-        print(f"render_fit_demo: {bundle.name}: wrote {a.out}")
+        log.info(f"{bundle.name}: wrote {a.out}")
     return 0
 
 

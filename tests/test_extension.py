@@ -350,6 +350,9 @@ def test_bake_anim_writes_the_clothing_strength_inside_and_pose_files(blender_en
     # the scene's range becomes the motion's (200 frames at 120 fps: 50 at 30), and says so
     assert "bake_anim: frames 1-50: the pose file's motion (the scene had 1-12;" in p.stdout, p.stdout[-2000:]
     assert "bake_anim: baking CAPE Body frames 1-50," in p.stdout
+    # the add-on's own progress reaches a farm log through its logger (one line per 10 %, in order)
+    progress = [l for l in p.stdout.splitlines() if l.startswith("CAPE: bake CAPE Body: ")]
+    assert progress and progress[-1] == "CAPE: bake CAPE Body: 100% (done)", p.stdout[-2000:]
     assert "BAKE OUTPUTS OK" in scenario("bake_outputs.py", blender_env, tmp_path).stdout
 
 

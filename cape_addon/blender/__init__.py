@@ -5,7 +5,7 @@ Its four subpackages, in order: ``io`` (Blender data in and out), ``preview``, `
 each imports only itself and those before it (tests/test_layout.py)."""
 import bpy
 
-from .io import state
+from .io import report, state
 from .preview import handlers
 from .ui import operators, panels, prefs, props
 
@@ -13,6 +13,7 @@ _CLASSES = props.classes + prefs.classes + operators.classes + panels.classes
 
 
 def register():
+    report.attach_console(bpy.app.background)
     for cls in _CLASSES:
         bpy.utils.register_class(cls)
     props.register_pointers()
@@ -26,3 +27,4 @@ def unregister():
     props.unregister_pointers()
     for cls in reversed(_CLASSES):
         bpy.utils.unregister_class(cls)
+    report.detach_console()

@@ -1,7 +1,12 @@
 """Internal errors, told truthfully: an exception that is not one of the add-on's user errors
 (:data:`USER_ERRORS`) is a bug. The user gets one short line naming a report file; the file
 holds the traceback and the versions a bug report needs (Blender, the extension, onnxruntime,
-numpy, Python, the platform)."""
+numpy, Python, the platform).
+
+The add-on's messages go through :mod:`logging`, to the logger ``cape_addon`` and its children
+(:func:`logger`); :func:`attach_console` gives it Blender's console (stdout) while the add-on is
+registered: info and up in background mode (a bake's progress in a farm log), warnings and up
+in the UI."""
 from __future__ import annotations
 
 import itertools
@@ -22,6 +27,48 @@ USER_ERRORS = (CapeError, RuntimeMissing)
 
 log = logging.getLogger("cape_addon")
 _SERIAL = itertools.count(1)
+
+
+def logger(name: str) -> logging.Logger:
+    """The add-on's logger for one part of it, ``cape_addon.<name>`` (the same name whether the
+    add-on runs from a checkout or as an installed extension)."""
+    return log.getChild(name)
+
+
+class _Console(logging.StreamHandler):
+    """``CAPE: message`` (``CAPE warning: message`` above info) on ``sys.stdout`` as it is at
+    each record, flushed at once."""
+
+    def __init__(self):
+        super().__init__()
+        self.setFormatter(logging.Formatter("%(message)s"))
+
+    @property
+    def stream(self):
+        return sys.stdout
+
+    @stream.setter
+    def stream(self, _value):
+        pass
+
+    def format(self, record: logging.LogRecord) -> str:
+        level = ":" if record.levelno <= logging.INFO else f" {record.levelname.lower()}:"
+        return f"CAPE{level} {super().format(record)}"
+
+
+def attach_console(background: bool) -> None:
+    """Give the ``cape_addon`` logger one console handler (none is added twice), at info in
+    background mode and at warning in the UI; records do not also reach the root logger."""
+    detach_console()
+    log.addHandler(_Console())
+    log.setLevel(logging.INFO if background else logging.WARNING)
+    log.propagate = False
+
+
+def detach_console() -> None:
+    for h in [h for h in log.handlers if isinstance(h, _Console)]:
+        log.removeHandler(h)
+    log.propagate = True
 
 
 def reports_dir() -> str:

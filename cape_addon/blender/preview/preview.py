@@ -2,8 +2,6 @@
 changes and setting changes; its bookkeeping around saves; garments as materials per dressing."""
 from __future__ import annotations
 
-import logging
-
 from ...core.dressing import Dresser
 from ...core.framecache import frame_key
 from ...core.runtime import sample_z
@@ -15,7 +13,7 @@ from ..io.dresser import (
 from ..io.report import USER_ERRORS
 from . import ahead
 
-log = logging.getLogger(__name__)
+log = report.logger("preview")
 
 
 # ------------------------------------------------------------------ preview

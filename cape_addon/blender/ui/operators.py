@@ -13,6 +13,8 @@ from ..bake import bake, export
 from ..io import body, dresser, encode, report, scene, shapekeys, state
 from ..preview import preview
 
+log = report.logger("operators")
+
 
 #: "not given" for integer operator properties (frames may be negative, so -1 will not do)
 UNSET = -(2**31)
@@ -263,7 +265,7 @@ class CAPE_OT_bake(_OnMesh, bpy.types.Operator):
             pct = int(frac * 100) // 10 * 10
             if bpy.app.background and pct != last[0]:
                 last[0] = pct
-                print(f"CAPE bake {job.obj.name}: {pct:3d}% ({phase})", flush=True)
+                log.info("bake %s: %3d%% (%s)", job.obj.name, pct, phase)
         try:
             job.run(report)
         finally:
