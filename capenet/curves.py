@@ -21,8 +21,9 @@ def plot_curves(run_dir: str) -> None:
         return
     fig, ax = plt.subplots(1, 3, figsize=(15, 4))
     x = [r["epoch"] for r in tr]
-    for k in ("recon", "edge"):
-        ax[0].plot(x, [r[k] * 1000 for r in tr], label=f"{k} (mm)")
+    for k in ("recon", "edge", "fold"):
+        if k in tr[0]:  # fold: only runs that weigh the fold loss log it
+            ax[0].plot(x, [r[k] * 1000 for r in tr], label=f"{k} (mm)")
     ax[0].set_yscale("log")
     ax[0].set_xlabel("epoch")
     ax[0].legend()
