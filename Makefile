@@ -24,7 +24,7 @@ FACES ?=
 # TB=DIR: make train also writes TensorBoard event files there (docs/farm.md)
 TB ?=
 
-.PHONY: venv test demo body bundle-untrained extension data simdata farm-simdata farm-bake train train-baseline dynfit eval eval-doc bundle bench bench-doc clean
+.PHONY: venv test demo mocap-picture body bundle-untrained extension data simdata farm-simdata farm-bake train train-baseline dynfit eval eval-doc bundle bench bench-doc clean
 
 $(STAMP): requirements.txt
 	@test -x $(PY) || $(PY_SYS) -m venv $(VENV)
@@ -60,6 +60,13 @@ demo: $(STAMP)
 	$(PY) scripts/bake_anim.py --demo --outfit shortlong --seed 3 --materials --alembic out/demo.abc --save out/demo.blend
 	$(PY) scripts/render_demo.py --blend out/demo.blend --out out/demo.png --outfits shortshort,longlong
 	@echo "demo: out/demo.abc, out/demo.blend, out/demo.png"
+
+# The default model on captured motion (3.2 s of CMU mocap, docs/motions/README.md): baked on the
+# demo rig and rendered undressed and in two outfits, docs/images/mocap.png.
+mocap-picture: $(STAMP)
+	@mkdir -p out
+	$(PY) scripts/bake_anim.py --demo --pose-file docs/motions/cmu_131_01_dance.npz --outfit longlong --seed 0 --materials --save out/mocap.blend
+	$(PY) scripts/render_demo.py --blend out/mocap.blend --out docs/images/mocap.png --frames 1,14,27,40,53,66,77 --outfits shortshort,longlong --size 2600x1900
 
 # Synthetic training data on the default body (deterministic by seed).
 data: $(STAMP)

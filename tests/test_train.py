@@ -220,15 +220,18 @@ def test_coma_baseline_trains_without_conditions(tiny_data, tmp_path):
 
 
 def test_learning_rate_schedule():
-    """The paper's warm-up then decay (code defaults), and the shipped config's annealing epoch."""
+    """The paper's warm-up then decay (code defaults), an annealing phase (v2's and v3's
+    schedules: the last epoch at final_lr), and the shipped config's rate from its first step."""
     from capenet.config import OptimConfig, load_config
 
     o = OptimConfig()
     assert o.lr_at(0) == pytest.approx(2e-3) and o.lr_at(4) == pytest.approx(1e-2)
     assert o.lr_at(5.5) == pytest.approx(1e-2 * 0.99) and o.final_epochs == 0
+    a = OptimConfig(lr=5e-4, warmup_epochs=0, decay=0.8, epochs=4, final_epochs=1.0, final_lr=1e-4)
+    assert [a.lr_at(e) for e in (0, 1.5, 2.9)] == pytest.approx([5e-4, 4e-4, 5e-4 * 0.64])
+    assert a.lr_at(3) == a.lr_at(3.99) == pytest.approx(1e-4)
     d = load_config(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", "default.toml")).optim
-    assert d.lr_at(0) == pytest.approx(d.lr) and 0 < d.final_epochs <= d.epochs
-    assert d.lr_at(d.epochs - d.final_epochs / 2) == pytest.approx(d.final_lr) and d.final_lr < d.lr
+    assert d.lr_at(0) == pytest.approx(d.lr) and d.lr_at(d.epochs - 0.01) == pytest.approx(d.lr * d.decay ** int(d.epochs - 0.01))
 
 
 def test_encode_other_frame_pairs_frames_of_one_sequence(tiny_data, tmp_path, monkeypatch):
