@@ -9,6 +9,9 @@ import os
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.append(ROOT)  # the checkout's pure core (stdlib and numpy only), after any installed add-on
+from cape_addon.core.console import Console  # noqa: E402
 
 
 class Fail(Exception):
@@ -59,45 +62,15 @@ def op(fn, **kw):
         raise Fail(f"{fn.idname_py()} did not finish ({', '.join(r)})")
 
 
-class _Prefixed(logging.Formatter):
-    """``<prog>: message`` for info and below, ``<prog>: <level>: message`` above."""
-
-    def __init__(self, prog: str):
-        super().__init__("%(message)s")
-        self.prog = prog
-
-    def format(self, record: logging.LogRecord) -> str:
-        level = "" if record.levelno <= logging.INFO else record.levelname.lower() + ": "
-        return f"{self.prog}: {level}{super().format(record)}"
-
-
-class _Flushing(logging.StreamHandler):
-    """A stream handler on ``sys.stdout`` or ``sys.stderr`` as they are at each record (a
-    test's capture, Blender's console), flushed at once so that a farm's log keeps the order."""
-
-    def __init__(self, err: bool):
-        super().__init__()
-        self.err = err
-
-    @property
-    def stream(self):
-        return sys.stderr if self.err else sys.stdout
-
-    @stream.setter
-    def stream(self, _value):
-        pass
-
-
 def script_log(prog: str, level: int = logging.INFO) -> logging.Logger:
     """The logger ``cape.scripts.<prog>``, set up once: records up to info go to stdout,
     warnings and errors to stderr, each one line prefixed with ``prog``."""
     log = logging.getLogger(f"cape.scripts.{prog}")
     if not log.handlers:
-        out, err = _Flushing(err=False), _Flushing(err=True)
+        out, err = Console(prog), Console(prog, err=True)
         out.addFilter(lambda r: r.levelno <= logging.INFO)
         err.setLevel(logging.WARNING)
         for h in (out, err):
-            h.setFormatter(_Prefixed(prog))
             log.addHandler(h)
         log.propagate = False
     log.setLevel(level)

@@ -4,8 +4,8 @@ holds the traceback and the versions a bug report needs (Blender, the extension,
 numpy, Python, the platform).
 
 The add-on's messages go through :mod:`logging`, to the logger ``cape_addon`` and its children
-(:func:`logger`); :func:`attach_console` gives it Blender's console (stdout) while the add-on is
-registered: info and up in background mode (a bake's progress in a farm log), warnings and up
+(:func:`logger`); :func:`attach_console` gives it Blender's console (stdout, ``CAPE: message``)
+while the add-on is registered: info and up in background mode (a bake's progress in a farm log), warnings and up
 in the UI."""
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ import traceback
 
 from ...core.atomic import replaced
 from ...core.bundle import RuntimeMissing
+from ...core.console import Console
 from ...core.errors import CapeError
 
 #: what the add-on reports as the user's to fix: its own exception types only
@@ -35,38 +36,17 @@ def logger(name: str) -> logging.Logger:
     return log.getChild(name)
 
 
-class _Console(logging.StreamHandler):
-    """``CAPE: message`` (``CAPE warning: message`` above info) on ``sys.stdout`` as it is at
-    each record, flushed at once."""
-
-    def __init__(self):
-        super().__init__()
-        self.setFormatter(logging.Formatter("%(message)s"))
-
-    @property
-    def stream(self):
-        return sys.stdout
-
-    @stream.setter
-    def stream(self, _value):
-        pass
-
-    def format(self, record: logging.LogRecord) -> str:
-        level = ":" if record.levelno <= logging.INFO else f" {record.levelname.lower()}:"
-        return f"CAPE{level} {super().format(record)}"
-
-
 def attach_console(background: bool) -> None:
     """Give the ``cape_addon`` logger one console handler (none is added twice), at info in
     background mode and at warning in the UI; records do not also reach the root logger."""
     detach_console()
-    log.addHandler(_Console())
+    log.addHandler(Console("CAPE"))
     log.setLevel(logging.INFO if background else logging.WARNING)
     log.propagate = False
 
 
 def detach_console() -> None:
-    for h in [h for h in log.handlers if isinstance(h, _Console)]:
+    for h in [h for h in log.handlers if isinstance(h, Console)]:
         log.removeHandler(h)
     log.propagate = True
 
