@@ -149,22 +149,16 @@ def same_pose_frames(pose: np.ndarray) -> np.ndarray:
     return out
 
 
-def fold_measure(disp: np.ndarray, neighbours, garment: np.ndarray) -> float:
+def fold_measure(disp: np.ndarray, edges, garment: np.ndarray) -> float:
     """Folds: the mean norm (mm) of the uniform mesh Laplacian of displacement fields (B, V, 3)
-    (each vertex's displacement minus its neighbours' mean) over the ``garment`` vertices (V,)."""
-    d = np.asarray(disp, np.float64)
-    lap = d - np.stack([neighbours @ x for x in d])
-    return float(np.linalg.norm(lap[:, garment], axis=-1).mean() * 1000)
+    (each vertex's displacement minus its neighbours' mean, :func:`capenet.losses.uniform_laplacian`
+    over the mesh ``edges`` (E, 2)) over the ``garment`` vertices (V,)."""
+    import torch
 
+    from .losses import uniform_laplacian
 
-def uniform_neighbours(faces: np.ndarray, n: int):
-    """(n, n) sparse row-normalised adjacency: the mean over each vertex's mesh neighbours."""
-    import scipy.sparse as sp
-
-    from .mesh.hierarchy import adjacency
-
-    A = adjacency(faces, n)
-    return sp.diags(1.0 / np.maximum(np.asarray(A.sum(1)).ravel(), 1)) @ A
+    lap = uniform_laplacian(torch.as_tensor(np.asarray(disp, np.float64)), torch.as_tensor(edges))
+    return float(lap.norm(dim=-1)[:, garment].mean() * 1000)
 
 
 def style_spread(dec, bundle, train, test, pose, outfit, frames, garment, n_samples: int = 24,
@@ -241,7 +235,7 @@ def load_coma(coma_ckpt: str | None, body):
     return load_checkpoint(coma_ckpt, hier)[0]
 
 
-def autoencoding(t: TestSplit, pca: PCA, coma, neighbours, garment: np.ndarray, log=print) -> tuple[dict, dict]:
+def autoencoding(t: TestSplit, pca: PCA, coma, edges, garment: np.ndarray, log=print) -> tuple[dict, dict]:
     """Every test frame encoded and decoded with its own pose and outfit (and motion window; for a
     motion bundle also at Dynamics 0), by PCA and the CoMA-style baseline. Returns the per-vertex
     errors (m) {method: [(B, V)]} and the folds {"simulator", "reconstruction": [per batch]}."""
@@ -256,8 +250,8 @@ def autoencoding(t: TestSplit, pca: PCA, coma, neighbours, garment: np.ndarray, 
         if t.motion is not None:
             rec0 = t.dec.decode(mu, t.pose[s:e], t.outfit[s:e], motion=t.mo(slice(s, e)), dynamics=0.0)
             err["dynamics_zero"].append(np.linalg.norm(rec0 - gt, axis=-1))
-        folds["simulator"].append(fold_measure(gt, neighbours, garment))
-        folds["reconstruction"].append(fold_measure(rec, neighbours, garment))
+        folds["simulator"].append(fold_measure(gt, edges, garment))
+        folds["reconstruction"].append(fold_measure(rec, edges, garment))
         err["pca"].append(np.linalg.norm(pca.reconstruct(gt) - gt, axis=-1))
         if coma is not None:
             import torch
@@ -350,7 +344,7 @@ def pose_dependence(t: TestSplit, report: dict) -> None:
     report["posedep_garment_by_offset_mm"] = by
 
 
-def sample_validity(t: TestSplit, picks, neighbours, normals: np.ndarray, garment: np.ndarray, n_samples: int) -> tuple[dict, list]:
+def sample_validity(t: TestSplit, picks, edges, normals: np.ndarray, garment: np.ndarray, n_samples: int) -> tuple[dict, list]:
     """``n_samples`` samples of random z at each test frame of ``picks``: the fraction of garment
     vertices more than 1 mm inside the body and the spread across samples (the report's
     ``samples``), and their folds (one per frame)."""
@@ -359,7 +353,7 @@ def sample_validity(t: TestSplit, picks, neighbours, normals: np.ndarray, garmen
         Z = np.stack([sample_z(1000 + j, t.bundle.latent_size) for j in range(n_samples)])
         S = t.dec.decode(Z, np.repeat(t.pose[k:k + 1], n_samples, 0), np.repeat(t.outfit[k:k + 1], n_samples, 0),
                          motion=None if t.motion is None else np.repeat(t.motion[k:k + 1], n_samples, 0))
-        folds.append(fold_measure(S, neighbours, garment))
+        folds.append(fold_measure(S, edges, garment))
         dn = np.einsum("svk,vk->sv", S, normals)
         inside.append((dn[:, garment] < -1e-3).mean())
         spread.append(S.std(0).mean() * 1000)
@@ -403,9 +397,11 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
     t0 = time.time()
     t = TestSplit(bundle_dir, data_dir, batch, n_frames, threads)
     N = t.n
-    neighbours = uniform_neighbours(t.body.faces, t.body.n_vertices)
+    from .losses import mesh_edges
+
+    edges = mesh_edges(t.body.faces)
     covered = covered_vertices(t.test.disp, N)  # vertices some test garment covers
-    err, folds = autoencoding(t, PCA(t.train.disp, t.bundle.latent_size), load_coma(coma_ckpt, t.body), neighbours, covered, log)
+    err, folds = autoencoding(t, PCA(t.train.disp, t.bundle.latent_size), load_coma(coma_ckpt, t.body), edges, covered, log)
     report = {"bundle": t.bundle.name, "data": os.path.relpath(os.path.abspath(data_dir), ROOT), "test_frames": int(N),
               "splits": splits_of(data_dir)}
     clothing, report["clothing_source"] = clothing_vertices(t.train, t.test, data_dir=data_dir)
@@ -417,7 +413,7 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
     normals = vertex_normals(t.body.vertices, t.body.faces)
     garment = covered_vertices(t.test.disp, min(N, 200))
     picks = np.random.default_rng(0).choice(N, min(8, N), replace=False)
-    report["samples"], folds["samples"] = sample_validity(t, picks, neighbours, normals, garment, n_samples)
+    report["samples"], folds["samples"] = sample_validity(t, picks, edges, normals, garment, n_samples)
     report["label_adherence"], raw = label_adherence(t, clothing, normals)
     report["samples"].update(raw)
     report["folds"] = {k: float(np.mean(v)) for k, v in folds.items()}

@@ -203,7 +203,7 @@ def test_fold_loss_asks_for_the_folds_amplitude_not_their_phase(dec_mesh):
     shifted by half a wavelength (negated) costs nothing or little, the smoothed field (the median
     garment an L1 loss settles on) costs its fold amplitude, and descending it on the smooth
     field brings the folds back. Its Laplacian is make eval's (``fold_measure``)."""
-    from capenet.evaluate import fold_measure, uniform_neighbours
+    from capenet.evaluate import fold_measure
     from capenet.losses import fold_loss, uniform_laplacian
 
     V, F = dec_mesh
@@ -214,7 +214,7 @@ def test_fold_loss_asks_for_the_folds_amplitude_not_their_phase(dec_mesh):
     x = smooth + folds
     everywhere = np.ones(len(V), bool)
     lap = uniform_laplacian(x, edges)
-    assert abs(lap.norm(dim=-1).mean().item() * 1000 - fold_measure(x.numpy(), uniform_neighbours(F, len(V)), everywhere)) < 1e-6
+    assert abs(lap.norm(dim=-1).mean().item() * 1000 - fold_measure(x.numpy(), edges.numpy(), everywhere)) < 1e-6
     assert fold_loss(-x, x, edges).item() < 1e-9
     assert fold_loss(smooth - folds, x, edges).item() < 0.2 * fold_loss(smooth, x, edges).item()
     assert fold_loss(smooth, x, edges).item() > 0.5 * uniform_laplacian(folds, edges).norm(dim=-1).mean().item()
