@@ -45,8 +45,11 @@ def generator_losses(gen, disc, x, pose, outfit, edges, w: LossWeights, x_enc=No
     if w.fold > 0:
         l_f = fold_loss(recon * k, x * k, edges)
         total = total + w.fold * l_f
-        with torch.no_grad():
-            parts["fold"] = fold_loss(recon, x, edges).item()  # metres, for the logs
+        if isinstance(k, torch.Tensor):
+            with torch.no_grad():
+                parts["fold"] = fold_loss(recon, x, edges).item()  # metres, for the logs
+        else:  # a number: the loss scales with it (as recon and edge above)
+            parts["fold"] = l_f.item() / k
     if clf is not None and w.adv > 0:
         l_a = confusion_loss(clf(mu))
         total = total + w.adv * l_a
