@@ -344,6 +344,64 @@ def pose_dependence(t: TestSplit, report: dict) -> None:
     report["posedep_garment_by_offset_mm"] = by
 
 
+def speed_pair_frames(t: TestSplit) -> list[tuple[float, np.ndarray, np.ndarray]]:
+    """The test split's speed replays (a sequence's motion and garment played at another speed,
+    docs/training-data.md) against their sequences: per replay whose sequence is in the split,
+    (speed, replay rows, sequence rows) of the motion frames that show the same pose (replay
+    motion frame i against the sequence's frame i·speed where that is a whole frame)."""
+    ph = t.test.meta.get("phases", {}).get("test", {})
+    names, infos = ph.get("sequences", []), ph.get("info", [])
+    m = t.test.meta
+    m0 = m.get("settle_frames", 0) + m.get("transition_frames", 0) - m.get("recorded_from_frame", 0)
+    seqs = np.asarray(t.test.seq[:t.n])
+    out = []
+    for j, info in enumerate(infos):
+        if not info.get("replay_of") or info["replay_of"] not in names:
+            continue
+        rr, rb = np.flatnonzero(seqs == j), np.flatnonzero(seqs == names.index(info["replay_of"]))
+        u = np.arange(max(len(rr) - m0, 0)) * float(info["speed"])
+        keep = (np.abs(u - np.round(u)) < 1e-6) & (m0 + np.round(u) < len(rb))
+        if keep.any() and len(rb):
+            out.append((float(info["speed"]), rr[m0 + np.flatnonzero(keep)], rb[m0 + np.round(u[keep]).astype(int)]))
+    return out
+
+
+def speed_pairs(t: TestSplit) -> dict | None:
+    """What the speed alone changes: over the frame pairs of :func:`speed_pair_frames` (the same
+    pose at two speeds), the simulator's difference between the two frames against the model's
+    (both decoded from the code of the sequence's middle frame, each with its own motion
+    window): mean norms per garment vertex (mm) of the simulator's difference, the model's, and
+    the error of the model's (at Dynamics 0 the model's difference is nothing: its error is the
+    simulator's difference). None without replays or a motion input."""
+    pairs = speed_pair_frames(t)
+    if not pairs or t.motion is None:
+        return None
+    rows: dict[str, list] = {"simulator": [], "cape": [], "cape_error": [], "dynamics_zero_error": []}
+    by_speed: dict[float, list] = {}
+    for speed, rr, rb in pairs:
+        gr, gb = (np.asarray(t.test.disp[r], np.float32) for r in (rr, rb))
+        mid = rb[len(rb) // 2]
+        mu = np.repeat(t.encode(np.asarray(t.test.disp[mid:mid + 1], np.float32)), len(rr), 0)
+        dr = t.dec.decode(mu, t.pose[rr], t.outfit[rr], motion=t.mo(rr))
+        db = t.dec.decode(mu, t.pose[rb], t.outfit[rb], motion=t.mo(rb))
+        zr = t.dec.decode(mu, t.pose[rr], t.outfit[rr], motion=t.mo(rr), dynamics=0.0)
+        zb = t.dec.decode(mu, t.pose[rb], t.outfit[rb], motion=t.mo(rb), dynamics=0.0)
+        cloth = (np.abs(gr).max(axis=(0, 2)) > 1e-4) | (np.abs(gb).max(axis=(0, 2)) > 1e-4)
+        norm = lambda x: np.linalg.norm(x, axis=-1)[:, cloth].mean(1) * 1000  # noqa: E731
+        sim, model = gr - gb, dr - db
+        got = {"simulator": norm(sim), "cape": norm(model), "cape_error": norm(sim - model),
+               "dynamics_zero_error": norm(sim - (zr - zb))}
+        for k, v in got.items():
+            rows[k].append(v)
+        by_speed.setdefault(speed, []).append(got)
+    out = {f"{k}_mm": float(np.concatenate(v).mean()) for k, v in rows.items()}
+    out["explained"] = 1.0 - out["cape_error_mm"] / out["dynamics_zero_error_mm"]
+    out.update(pairs=int(sum(len(rr) for _, rr, _ in pairs)), replays=len(pairs),
+               by_speed={f"{s:g}": {k: float(np.concatenate([g[k] for g in v]).mean()) for k in rows}
+                         for s, v in sorted(by_speed.items())})
+    return out
+
+
 def sample_validity(t: TestSplit, picks, edges, normals: np.ndarray, garment: np.ndarray, n_samples: int) -> tuple[dict, list]:
     """``n_samples`` samples of random z at each test frame of ``picks``: the fraction of garment
     vertices more than 1 mm inside the body and the spread across samples (the report's
@@ -409,6 +467,9 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
     report["clothing_vertices"] = int(clothing.sum())
     report["covered_vertices"] = int(covered.sum())
     pose_dependence(t, report)
+    sp = speed_pairs(t)
+    if sp:
+        report["speed_pairs"] = sp
     # samples: validity and diversity, at 8 test frames
     normals = vertex_normals(t.body.vertices, t.body.faces)
     garment = covered_vertices(t.test.disp, min(N, 200))

@@ -201,6 +201,14 @@ def motion_style_folds_lines(report: dict) -> list[str]:
         lines += [f"Same-pose frames ({sp['frames']} test frames that revisit a pose of their sequence, {sp['rule']}): "
                   f"garment error {sp['cape_garment_mm']:.2f} mm with the motion window against "
                   f"{sp['dynamics_zero_garment_mm']:.2f} mm at Dynamics 0 (decoded from the middle frame's code).", ""]
+    sp = report.get("speed_pairs")
+    if sp:
+        lines += [f"Speed replays ({sp['replays']} test sequences replayed at another speed, {sp['pairs']} frame pairs "
+                  f"showing the same pose at two speeds, decoded from the sequence's middle frame's code): the simulator's "
+                  f"cloth differs between the two by {sp['simulator_mm']:.2f} mm per garment vertex, the model's by "
+                  f"{sp['cape_mm']:.2f} mm; the model's difference misses the simulator's by {sp['cape_error_mm']:.2f} mm, "
+                  f"against {sp['dynamics_zero_error_mm']:.2f} mm at Dynamics 0 (no difference): "
+                  f"{100 * sp['explained']:.1f} % of it explained.", ""]
     fo, st = report.get("folds"), report.get("style")
     if fo:
         lines += [f"Folds ({fo['measure']}): simulator {fo['simulator']:.3f}, reconstructions {fo['reconstruction']:.3f} "

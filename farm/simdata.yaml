@@ -34,6 +34,10 @@ parameterDefinitions:
   type: STRING
   default: train=36,val=36,test=60
   description: Motion frames per sequence, per phase.
+- name: Replays
+  type: STRING
+  default: train=36,val=8,test=8
+  description: Speed replays per phase (replay j plays sequence j's motion and garment at another speed).
 - name: Seed
   type: INT
   default: 0
@@ -54,7 +58,7 @@ steps:
       onRun:
         command: "{{Param.Python}}"
         args: ["-u", "-m", "capenet.data.simulated", "--out", "{{Param.OutDir}}", "--chunk", "{{Task.Param.Chunk}}/{{Param.Chunks}}",
-               "--sequences", "{{Param.Sequences}}", "--frames", "{{Param.Frames}}", "--seed", "{{Param.Seed}}"]
+               "--sequences", "{{Param.Sequences}}", "--frames", "{{Param.Frames}}", "--replays", "{{Param.Replays}}", "--seed", "{{Param.Seed}}"]
 - name: Pack
   dependencies:
   - dependsOn: Simulate
@@ -63,4 +67,4 @@ steps:
       onRun:
         command: "{{Param.Python}}"
         args: ["-u", "-m", "capenet.data.simulated", "--out", "{{Param.OutDir}}", "--pack",
-               "--sequences", "{{Param.Sequences}}", "--frames", "{{Param.Frames}}", "--seed", "{{Param.Seed}}"]
+               "--sequences", "{{Param.Sequences}}", "--frames", "{{Param.Frames}}", "--replays", "{{Param.Replays}}", "--seed", "{{Param.Seed}}"]

@@ -104,6 +104,52 @@ def test_plan_splits_motions_by_type_and_balances_outfits():
     np.testing.assert_allclose(poses[S.SETTLE + S.TRANSITION - 1], poses[S.SETTLE + S.TRANSITION], atol=1e-9)
 
 
+def test_speed_replays_play_their_sequences_motion_and_garment_at_another_speed(body):
+    """Replay j plays sequence j's motion (same outfit, same style) at SPEEDS[j % 3]: its frame i
+    is the motion at frame i·speed, root travel included; the sequences without replays keep
+    the keys they had (so adding replays re-simulates nothing that exists)."""
+    from capenet.data import simulated as S
+
+    plans = S.plan(0, {"train": (6, 10, 3), "val": (2, 10)})
+    assert plans == S.plan(0, S._counts_of(plans))
+    own = [p for p in plans if p.base is None]
+    assert own == S.plan(0, {"train": (6, 10), "val": (2, 10)})
+    rep = [p for p in plans if p.base is not None]
+    assert [(p.k, p.base, p.speed) for p in rep] == [(S.REPLAY_K0 + j, j, S.SPEEDS[j]) for j in range(3)]
+    p0 = own[0]
+    assert p0.key() == __import__("hashlib").sha256(__import__("json").dumps(
+        [S.SIM_VERSION, "train", 0, p0.generator, 10, p0.outfit, 0]).encode()).hexdigest()[:16]
+    with pytest.raises(ValueError, match="replays"):
+        S.plan(0, {"train": (2, 10, 3)})
+    for r in rep:
+        b = own[r.base]
+        assert (r.generator, r.outfit, r.style()) == (b.generator, b.outfit, b.style()) and r.key() != b.key()
+        m = r.motion()
+        assert len(m.poses) == int(np.ceil(9 * r.speed - 1e-9)) + 1
+        trans = S.root_translation(body, r.generator, m.poses, m.params)
+        poses, t = r.retime(m.poses, trans)
+        assert poses.shape == (10, 72) and t.shape == (10, 3)
+        whole = [i for i in range(10) if abs(i * r.speed - round(i * r.speed)) < 1e-9]
+        R = lambda P: S.axis_angle_to_matrix(P.reshape(-1, 24, 3))  # noqa: E731
+        np.testing.assert_allclose(R(poses[whole]), R(m.poses[[round(i * r.speed) for i in whole]]), atol=1e-9)
+        np.testing.assert_allclose(t[whole], trans[[round(i * r.speed) for i in whole]], atol=1e-12)
+    # every motion type (over time or spread over its clip): a double-speed replay's first half
+    # is its sequence's motion twice as fast, a half-speed replay the first half of it slowed
+    from capenet.data.motions import GENERATORS
+
+    for gen in GENERATORS:
+        phase = "test" if gen in S.TEST_MOTIONS else "train"
+        seq = S.Plan(phase, 0, gen, 10, 0, 0).motion().poses
+        for speed in (2.0, 0.5):
+            r = S.Plan(phase, S.REPLAY_K0, gen, 10, 0, 0, speed, 0)
+            mr = r.motion().poses
+            got = R(r.retime(mr, np.zeros((len(mr), 3)))[0])
+            i = np.arange(10)[(np.arange(10) * speed) % 1 == 0]
+            i = i[i * speed <= 9]
+            np.testing.assert_allclose(got[i], R(seq[(i * speed).astype(int)]), atol=1e-9, err_msg=f"{gen} x{speed}")
+            assert np.abs(got - R(seq)).max() > 0.01, f"{gen} x{speed}: the replay is its sequence at the same speed"
+
+
 def test_holes_are_filled_only_where_the_garment_surrounds_them(body, base):
     """Skin poking through the cloth (a patch without cloth inside the rest coverage) gets the
     offsets around it; a bare patch open to uncovered skin (a hem that rode up) stays bare."""
@@ -168,9 +214,9 @@ def test_the_solver_run_maps_cloth_back_onto_the_body():
     assert "SIMULATE OK" in out
 
 
-#: the tiny dataset of the end-to-end tests: 4 sequences, 6 to 8 motion frames each
-SIM_ARGS = ["--sequences", "train=2,val=1,test=1", "--frames", "train=6,val=6,test=8"]
-SIM_COUNTS = {"train": (2, 6), "val": (1, 6), "test": (1, 8)}
+#: the tiny dataset of the end-to-end tests: 5 sequences (one a speed replay), 6 to 8 motion frames each
+SIM_ARGS = ["--sequences", "train=2,val=1,test=1", "--frames", "train=6,val=6,test=8", "--replays", "train=1,val=0,test=0"]
+SIM_COUNTS = {"train": (2, 6, 1), "val": (1, 6), "test": (1, 8)}
 
 
 @pytest.fixture(scope="module")
@@ -194,7 +240,7 @@ def test_make_simdata_end_to_end_resumes_and_packs(simdata, tmp_path):
     from capenet.data.layout import read_dataset
 
     src, log = simdata
-    assert "4 to go" in log and "4/4 sequences" in log and "eta" in log
+    assert "5 to go" in log and "5/5 sequences" in log and "eta" in log
     out = tmp_path / "sim"
     shutil.copytree(src, out)
     meta = json.load(open(out / "meta.json"))
@@ -202,7 +248,7 @@ def test_make_simdata_end_to_end_resumes_and_packs(simdata, tmp_path):
     from capenet.data import simulated as S
 
     recorded = lambda m: 1 + S.TRANSITION + m - S.DROP  # noqa: E731  (the settled rest, the transition, the motion)
-    for ph, frames in (("train", 2 * recorded(6)), ("val", recorded(6)), ("test", recorded(8))):
+    for ph, frames in (("train", 3 * recorded(6)), ("val", recorded(6)), ("test", recorded(8))):
         d = read_dataset(str(out), ph)
         assert len(d.pose) == frames and d.disp.shape[1:] == (13718, 3), ph
         assert np.isfinite(d.disp).all() and np.abs(d.disp).max() < 0.15
@@ -274,18 +320,17 @@ def test_the_farm_template_simulates_in_chunks_and_packs_the_same_dataset(simdat
         dst.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(f, dst)
     params = ["-p", f"ProjectDir={ROOT}", "-p", f"OutDir={out}", "-p", f"Python={sys.executable}", "-p", "Chunks=2",
-              "-p", "Sequences=train=2,val=1,test=1", "-p", "Frames=train=6,val=6,test=8"]
+              "-p", "Sequences=train=2,val=1,test=1", "-p", "Frames=train=6,val=6,test=8", "-p", "Replays=train=1,val=0,test=0"]
     p = subprocess.run([openjd, "run", template, *params, "--step", "Pack", "--run-dependencies"], capture_output=True,
                        text=True, timeout=1200, env=dict(os.environ, PYTHONPATH=ROOT))
     assert p.returncode == 0, p.stdout[-4000:] + p.stderr[-2000:]
     assert "Chunks run: 3" in p.stdout  # two Simulate tasks and the Pack
     assert p.stdout.count("frames simulated in") == 1, p.stdout[-4000:]  # chunk 1's missing sequence
     meta = json.load(open(out / "meta.json"))
-    assert {ph: c["sequences"] for ph, c in meta["counts"].items()} == {"train": 2, "val": 1, "test": 1}
+    assert {ph: c["sequences"] for ph, c in meta["counts"].items()} == {"train": 3, "val": 1, "test": 1}
     other = tmp_path / "one_machine"
     shutil.copytree(out / "sequences", other / "sequences")
-    _run(["-m", "capenet.data.simulated", "--out", str(other), "--pack", "--sequences", "train=2,val=1,test=1",
-          "--frames", "train=6,val=6,test=8"])
+    _run(["-m", "capenet.data.simulated", "--out", str(other), "--pack", *SIM_ARGS])
     for f in sorted(os.listdir(out)):
         if f.endswith(".npy") or f == "meta.json":
             assert (out / f).read_bytes() == (other / f).read_bytes(), f

@@ -557,21 +557,26 @@ def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
     rng = np.random.default_rng(3)
     lag = np.stack([np.sin(3 * V[:, 1]), np.cos(2 * V[:, 2]), 0.5 * np.sin(5 * V[:, 0])], 1)  # (V, 3) the lag's shape
 
-    def seq(k, T=30):
-        t = np.arange(T) / 30.0
+    def seq(k, T=30, speed=1.0):
+        """Sequence k (its motion drawn from its own stream); at ``speed`` ≠ 1 a replay of it
+        (frame i shows its motion at frame i·speed: the same poses, the velocity × speed)."""
+        r = np.random.default_rng([3, k])
+        f, ph, A, fv, pv = r.uniform(0.5, 1.5), r.uniform(0, 6, 3), r.uniform(-1.5, 1.5), r.uniform(0.3, 1.0), r.uniform(0, 6)
+        t = np.arange(T) / 30.0 * speed  # the motion's own time
         pose = np.zeros((T, 72))
-        pose[:, 3 * 18:3 * 18 + 3] = 0.4 * np.sin(2 * np.pi * rng.uniform(0.5, 1.5) * t[:, None] + rng.uniform(0, 6, 3))
-        speed = rng.uniform(-1.5, 1.5) * np.sin(2 * np.pi * rng.uniform(0.3, 1.0) * t + rng.uniform(0, 6))  # m/s along x
+        pose[:, 3 * 18:3 * 18 + 3] = 0.4 * np.sin(2 * np.pi * f * t[:, None] + ph)
         trans = np.zeros((T, 3))
-        trans[:, 0] = np.cumsum(speed) / 30.0
+        trans[:, 0] = np.cumsum(A * np.sin(2 * np.pi * fv * t + pv)) * speed / 30.0  # A sin(...) m/s along x, at speed 1
         v = np.gradient(trans[:, 0]) * 30.0  # m/s
         disp = np.stack([0.006 * np.sin(4 * V[:, [2, 0, 1]] + pose[i, 54:57].sum()) + 0.01 * v[i] * lag for i in range(T)])
-        return Sequence(f"m{k}", pose, small.smpl_pose_to_rotmats(pose), disp.astype(np.float32), k % 4, trans=trans)
+        info = {} if speed == 1.0 else {"speed": speed, "replay_of": f"m{k}"}
+        return Sequence(f"m{k}" + ("" if speed == 1.0 else f"x{speed:g}"), pose, small.smpl_pose_to_rotmats(pose),
+                        disp.astype(np.float32), k % 4, info, trans=trans)
 
     data = tmp_path / "data"
     data.mkdir()
     write_tiny(data, small, {"train": [seq(k) for k in range(12)], "val": [seq(k) for k in range(12, 15)],
-                             "test": [seq(k) for k in range(15, 19)]})
+                             "test": [seq(k) for k in range(15, 19)] + [seq(15, speed=2.0)]})
     cfg = tmp_path / "motion.toml"
     # the encoder sees another frame of the sequence: the code cannot carry this frame's lag; the
     # decoder works in centimetres as the shipped config's (an untrained one starts near zero)
@@ -616,6 +621,13 @@ def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
     assert len(by["dynamics_zero"]) == len(by["cape"]) == len(by["offset_frames"])
     assert set(rep["folds"]) >= {"simulator", "reconstruction", "samples"} and rep["folds"]["simulator"] > 0
     assert rep["style"]["data_sd_mm"] > 0 and rep["style"]["samples_sd_mm"] >= 0
+    # the speed replay: the same poses at twice the speed differ by the doubled lag alone; the
+    # pose-only part decodes them alike, the motion model explains a good part of the difference (36 % here, at
+    # twice the largest training velocity)
+    sp = rep["speed_pairs"]
+    assert sp["replays"] == 1 and sp["pairs"] == 15 and sp["simulator_mm"] > 0.5, sp
+    assert abs(sp["dynamics_zero_error_mm"] - sp["simulator_mm"]) < 0.01 * sp["simulator_mm"], sp
+    assert sp["explained"] > 0.2 and sp["by_speed"]["2"]["cape_error"] == pytest.approx(sp["cape_error_mm"]), sp
     # stage two (capenet.dynfit): the head alone, from zero, fitted to the frozen pose-only
     # network's residuals finds the lag again; the rest of the network is bit for bit unchanged
     from capenet.dynfit import main as dynfit_main

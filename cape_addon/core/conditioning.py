@@ -134,7 +134,7 @@ def _slerp(R0: np.ndarray, R1: np.ndarray, a: np.ndarray) -> np.ndarray:
     return R0 @ axis_angle_to_matrix(rel * np.asarray(a)[..., None])
 
 
-def _sample(rot: np.ndarray, trans: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def sample_at(rot: np.ndarray, trans: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rotations (..., J, 3, 3) and translations (..., 3) at fractional frame positions ``u``
     (any shape), clamped to the sequence (before the first frame: the first pose held)."""
     T = len(rot)
@@ -168,7 +168,7 @@ def motion_features(spec: MotionSpec, rotmats: np.ndarray, translation: np.ndarr
     rot = rotmats[:, idx]  # (T, 1 + J, 3, 3): the pelvis, then the feature joints
     step = float(fps) / spec.rate  # frames per window interval
     u = frames[:, None] - step * np.arange(spec.samples + 1)[None]  # (F, S + 1), newest first
-    R, t = _sample(rot, translation, u)
+    R, t = sample_at(rot, translation, u)
     # joint steps: rotation from the older to the newer sample, local frame
     d = matrix_to_axis_angle(np.swapaxes(R[:, 1:, 1:], -1, -2) @ R[:, :-1, 1:])  # (F, S, J, 3)
     pelvis = rot[frames, 0]  # (F, 3, 3) pelvis orientation of the current frame

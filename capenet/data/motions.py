@@ -150,6 +150,12 @@ class Params:
         self.split = split
         self.drawn: dict = {}
         self.units: dict = {}  # the unit variable behind each continuous parameter
+        #: seconds the clip-spread cycles (:data:`CLIP_SPREAD`) are spread over (None: the clip's own length)
+        self.clip_s: float | None = None
+
+    def span(self, t: np.ndarray) -> float:
+        """Seconds the cycles of a clip-spread motion with times ``t`` are spread over."""
+        return self.clip_s if self.clip_s is not None else max(float(t[-1]), 1e-6)
 
     def unit(self) -> float:
         lo, hi = HELD_OUT
@@ -240,7 +246,7 @@ def _cyc(p: Params, T: int, name="cycles", lo=0.5, hi=1.3):
     t = _t(T)
     reps = p.uniform(name, lo, hi)
     ph = p.phase("phase")
-    return 0.5 - 0.5 * np.cos(2 * np.pi * reps * t / max(t[-1], 1e-6) + ph)
+    return 0.5 - 0.5 * np.cos(2 * np.pi * reps * t / p.span(t) + ph)
 
 
 # ------------------------------------------------------------------------- generators
@@ -368,7 +374,7 @@ def _arm_raise(p: Params, T: int, mode: str):
     which = p.choice("arms", ["both", "left", "right", "alternate"])
     elbow = p.uniform("elbow", 0.0, 0.5) if mode != "overhead" else p.uniform("elbow", 0.0, 1.3)
     ph = p.phase("phase")
-    base = 2 * np.pi * reps * t / max(t[-1], 1e-6) + ph
+    base = 2 * np.pi * reps * t / p.span(t) + ph
     for side, s in (("L", 1.0), ("R", -1.0)):
         if (which == "right" and side == "L") or (which == "left" and side == "R"):
             continue
@@ -618,9 +624,17 @@ class Motion:
     units: dict = field(default_factory=dict)  # unit variables of the continuous parameters
 
 
-def make_motion(generator: str, rng: np.random.Generator, split: str, frames: int) -> Motion:
-    """One motion from a named generator with parameters drawn from ``rng``."""
+#: generators whose cycles are spread over the clip's length (the others are functions of time)
+CLIP_SPREAD = ("squat", "lunge", "arm_raise_front", "arm_raise_side", "arm_raise_overhead", "torso_bend")
+
+
+def make_motion(generator: str, rng: np.random.Generator, split: str, frames: int, clip_frames: int | None = None) -> Motion:
+    """One motion of ``frames`` frames from a named generator with parameters drawn from ``rng``.
+    ``clip_frames``: the clip length the cycles of a :data:`CLIP_SPREAD` motion are spread over
+    (default ``frames``), so a longer motion continues the same cycles at the same speed."""
     p = Params(rng, split)
+    if clip_frames is not None:
+        p.clip_s = (clip_frames - 1) / FPS
     side = "L"
     if generator in SIDED:
         side = "L" if rng.random() < 0.5 else "R"

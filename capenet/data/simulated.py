@@ -43,6 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cape_addon.core.body import Body, forward_kinematics, pose_features, skin
+from cape_addon.core.conditioning import sample_at
 from cape_addon.core.npzio import load_npz, save_npz
 from cape_addon.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
@@ -72,8 +73,13 @@ TEST_MOTIONS = ("jumping_jack", "punch", "lunge", "reach")
 TRAIN_MOTIONS = tuple(g for g in M.GENERATORS if g not in TEST_MOTIONS)
 #: sequences per phase and motion frames per sequence (recorded: the last rest frame, the
 #: TRANSITION and the motion less DROP frames at its end)
-DEFAULTS = {"train": (72, 40), "val": (8, 40), "test": (16, 60)}
+#: a third number is the phase's **speed replays**: replay j plays the motion of sequence j (its
+#: motion, outfit and style) at the speed SPEEDS[j % 3], so that the same poses come with other
+#: velocities and accelerations and the speed, not the motion type, explains what differs
+DEFAULTS = {"train": (72, 40, 36), "val": (8, 40, 8), "test": (16, 60, 8)}
 PHASE_ID = {"train": 0, "val": 2, "test": 1}
+SPEEDS = (2.0, 0.5, 1.5)
+REPLAY_K0 = 1000  # replay j is sequence REPLAY_K0 + j of its phase (its plan never depends on the counts)
 
 
 # ================================================================================ the plan
@@ -87,39 +93,73 @@ class Plan:
     frames: int
     outfit: int
     seed: int
+    speed: float = 1.0  # a speed replay plays the motion of sequence ``base`` this many times as fast
+    base: int | None = None
+
+    @property
+    def source_k(self) -> int:
+        """The sequence whose motion streams and style this one draws (itself unless a replay)."""
+        return self.k if self.base is None else self.base
 
     @property
     def name(self) -> str:
-        return f"{self.phase}{self.k:04d}_{self.generator}_{OUTFITS[self.outfit]}"
+        tail = "" if self.base is None else f"_x{self.speed:g}"
+        return f"{self.phase}{self.k:04d}_{self.generator}_{OUTFITS[self.outfit]}{tail}"
 
     def key(self) -> str:
         """Changes whenever the sequence would come out differently (resume re-simulates it)."""
-        s = json.dumps([SIM_VERSION, self.phase, self.k, self.generator, self.frames, self.outfit, self.seed])
-        return hashlib.sha256(s.encode()).hexdigest()[:16]
+        fields = [SIM_VERSION, self.phase, self.k, self.generator, self.frames, self.outfit, self.seed]
+        if self.base is not None:
+            # (the marker: the first replays of clip-spread motions spread their cycles over their own
+            # longer clip, which undid the speed; they are re-simulated)
+            fields += [self.base, self.speed] + (["cycles over the base clip"] if self.generator in M.CLIP_SPREAD else [])
+        return hashlib.sha256(json.dumps(fields).encode()).hexdigest()[:16]
 
     def motion(self) -> M.Motion:
+        """The motion at its own speed: (frames − 1)·speed + 1 frames at 30 fps, which
+        :meth:`retime` plays back in ``frames`` frames."""
         # validation draws training-type motions from its own streams, in the training ranges
-        rng = np.random.default_rng([self.seed, PHASE_ID[self.phase], self.k])
-        return M.make_motion(self.generator, rng, "test" if self.phase == "test" else "train", self.frames)
+        rng = np.random.default_rng([self.seed, PHASE_ID[self.phase], self.source_k])
+        n = int(np.ceil((self.frames - 1) * self.speed - 1e-9)) + 1
+        return M.make_motion(self.generator, rng, "test" if self.phase == "test" else "train", n,
+                             None if self.base is None else self.frames)
+
+    def retime(self, poses: np.ndarray, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Poses (n, 72) and root translations (n, 3) metres of :meth:`motion` played at
+        ``speed``: frame i shows the motion at its frame i·speed (rotations interpolated along
+        the shortest arc, translations linearly): ((frames, 72), (frames, 3))."""
+        if self.base is None:
+            return poses, trans
+        u = np.arange(self.frames) * self.speed
+        R, t = sample_at(axis_angle_to_matrix(poses.reshape(-1, 24, 3)), trans, u)
+        return matrix_to_axis_angle(R).reshape(self.frames, 72), t
 
     def style(self):
-        return sample_cloth_style(np.random.default_rng([self.seed, PHASE_ID[self.phase], self.k, 1]), self.outfit)
+        return sample_cloth_style(np.random.default_rng([self.seed, PHASE_ID[self.phase], self.source_k, 1]), self.outfit)
 
 
 def plan(seed: int = 0, counts: dict | None = None) -> list[Plan]:
     """Every sequence of the dataset: generators cycle through the phase's motion types in a
-    shuffled order per round, outfits through the four types in a shuffled order per block of 4."""
+    shuffled order per round, outfits through the four types in a shuffled order per block of 4.
+    ``counts[phase]`` is (sequences, frames) or (sequences, frames, speed replays); replay j
+    (j < sequences) replays sequence j at SPEEDS[j % 3] as sequence REPLAY_K0 + j."""
     counts = counts or DEFAULTS
     out = []
-    for phase, (n, frames) in counts.items():
+    for phase, (n, frames, *more) in counts.items():
         mix = TEST_MOTIONS if phase == "test" else TRAIN_MOTIONS
         order: list[str] = []
+        own = []
         for k in range(n):
             rnd, pos = divmod(k, len(mix))
             if pos == 0:
                 order = list(np.random.default_rng([seed, PHASE_ID[phase], 10_000 + rnd]).permutation(mix))
             outfit = int(np.random.default_rng([seed, PHASE_ID[phase], 20_000 + k // 4]).permutation(4)[k % 4])
-            out.append(Plan(phase, k, order[pos], frames, outfit, seed))
+            own.append(Plan(phase, k, order[pos], frames, outfit, seed))
+        replays = int(more[0]) if more else 0
+        if replays > n:
+            raise ValueError(f"{phase}: {replays} speed replays of only {n} sequences")
+        out += own + [Plan(phase, REPLAY_K0 + j, own[j].generator, frames, own[j].outfit, seed,
+                           SPEEDS[j % len(SPEEDS)], j) for j in range(replays)]
     return out
 
 
@@ -336,7 +376,7 @@ class Simulator:
         style = p.style()
         top, bottom = self.base.garments(style)
         motion = p.motion()
-        poses, trans = full_poses(motion.poses, root_translation(body, p.generator, motion.poses, motion.params))
+        poses, trans = full_poses(*p.retime(motion.poses, root_translation(body, p.generator, motion.poses, motion.params)))
         nF = len(poses)
         settings = cloth_settings(style)
         scn, objs = self._scene(top, bottom, settings, poses, trans)
@@ -575,11 +615,12 @@ def run_parallel(out_dir: str, plans: list[Plan], jobs: int, body_path: str, log
 
 
 def _counts_of(plans: list[Plan]) -> dict:
+    """The ``counts`` of :func:`plan` that gave ``plans``."""
     out: dict = {}
     for p in plans:
-        n, f = out.get(p.phase, (0, p.frames))
-        out[p.phase] = (n + 1, f)
-    return out
+        n, f, r = out.get(p.phase, (0, p.frames, 0))
+        out[p.phase] = (n + (p.base is None), f, r + (p.base is not None))
+    return {ph: c if c[2] else c[:2] for ph, c in out.items()}
 
 
 # ================================================================================ packing
@@ -663,11 +704,12 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
         if q:
             qs.setdefault(p.phase, []).append(q)
         n = len(d["pose"])
+        replay_of = None if p.base is None else next(b.name for b in plans if b.phase == p.phase and b.k == p.base)
         phases.setdefault(p.phase, []).append(SequenceSource(
             p.name, n, p.outfit,
             (lambda path=path: iter([(lambda d: (d["pose"], d["rot"], despike(d["disp"]), d["trans"]))(load_npz(path))])),
-            {k: info[k] for k in ("motion", "motion_params", "style", "cloth", "phase", "index", "max_disp_m",
-                                  "holes_max", "sim_s", "map_s")}))
+            {**{k: info[k] for k in ("motion", "motion_params", "style", "cloth", "phase", "index", "max_disp_m",
+                                     "holes_max", "sim_s", "map_s")}, "speed": p.speed, "replay_of": replay_of}))
     order = [ph for ph in ("train", "val", "test") if ph in phases]
     quasi = {}
     for ph, rows in qs.items():
@@ -745,14 +787,16 @@ def main(argv=None) -> int:
                     + ",".join(f"{k}={v[0]}" for k, v in DEFAULTS.items()) + ")")
     ap.add_argument("--frames", help="phase=N,... motion frames per sequence (default "
                     + ",".join(f"{k}={v[1]}" for k, v in DEFAULTS.items()) + ")")
+    ap.add_argument("--replays", help="phase=N,... speed replays per phase (default "
+                    + ",".join(f"{k}={v[2] if len(v) > 2 else 0}" for k, v in DEFAULTS.items()) + ")")
     a = ap.parse_args(argv)
     counts = {k: tuple(v) for k, v in json.loads(a.plan_json).items()} if a.plan_json else dict(DEFAULTS)
-    for opt, slot in ((a.sequences, 0), (a.frames, 1)):
+    for opt, slot in ((a.sequences, 0), (a.frames, 1), (a.replays, 2)):
         for item in (opt.split(",") if opt else []):
             ph, _, v = item.partition("=")
             if ph not in counts or not v.isdigit():
                 ap.error(f"bad phase count {item!r} (phases: {', '.join(counts)})")
-            c = list(counts[ph])
+            c = list(counts[ph]) + [0] * (3 - len(counts[ph]))
             c[slot] = int(v)
             counts[ph] = tuple(c)
     plans = plan(a.seed, counts)
