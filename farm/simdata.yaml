@@ -36,7 +36,7 @@ parameterDefinitions:
   description: Motion frames per sequence, per phase.
 - name: Replays
   type: STRING
-  default: train=36,val=8,test=8
+  default: train=0,val=8,test=8
   description: Speed replays per phase (replay j plays sequence j's motion and garment at another speed).
 - name: Seed
   type: INT

@@ -75,8 +75,10 @@ TRAIN_MOTIONS = tuple(g for g in M.GENERATORS if g not in TEST_MOTIONS)
 #: TRANSITION and the motion less DROP frames at its end)
 #: a third number is the phase's **speed replays**: replay j plays the motion of sequence j (its
 #: motion, outfit and style) at the speed SPEEDS[j % 3], so that the same poses come with other
-#: velocities and accelerations and the speed, not the motion type, explains what differs
-DEFAULTS = {"train": (72, 40, 36), "val": (8, 40, 8), "test": (16, 60, 8)}
+#: velocities and accelerations and the speed, not the motion type, explains what differs (make
+#: eval's speed pairs); training has none by default: 36 were tried and taught the model no speed
+#: response that carries to unseen motions (docs/evaluation.md, History), ``--replays train=36``
+DEFAULTS = {"train": (72, 40), "val": (8, 40, 8), "test": (16, 60, 8)}
 PHASE_ID = {"train": 0, "val": 2, "test": 1}
 SPEEDS = (2.0, 0.5, 1.5)
 REPLAY_K0 = 1000  # replay j is sequence REPLAY_K0 + j of its phase (its plan never depends on the counts)
