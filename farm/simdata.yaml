@@ -28,11 +28,11 @@ parameterDefinitions:
   description: Tasks of the Simulate step (chunk k of Chunks takes every Chunks-th sequence).
 - name: Sequences
   type: STRING
-  default: train=200,val=20,test=32
-  description: Sequences per phase.
+  default: train=72,val=8,test=16
+  description: Sequences per phase (the defaults are make simdata's, capenet.data.simulated.DEFAULTS).
 - name: Frames
   type: STRING
-  default: train=36,val=36,test=60
+  default: train=40,val=40,test=60
   description: Motion frames per sequence, per phase.
 - name: Replays
   type: STRING

@@ -300,6 +300,18 @@ def test_simulated_source_serves_the_data_source_interface(tmp_path, body):
     np.testing.assert_array_equal(seq.rot, body.smpl_pose_to_rotmats(seq.pose))
 
 
+def test_the_farm_templates_defaults_are_make_simdatas():
+    """`make farm-simdata` (the template with its defaults) makes the dataset `make simdata` makes."""
+    import yaml
+
+    from capenet.data.simulated import DEFAULTS
+
+    params = {p["name"]: p.get("default") for p in yaml.safe_load(open(os.path.join(ROOT, "farm", "simdata.yaml")))["parameterDefinitions"]}
+    for name, slot in (("Sequences", 0), ("Frames", 1), ("Replays", 2)):
+        got = dict(item.split("=") for item in params[name].split(","))
+        assert got == {ph: str(c[slot] if len(c) > slot else 0) for ph, c in DEFAULTS.items()}, name
+
+
 def test_the_farm_template_simulates_in_chunks_and_packs_the_same_dataset(simdata, tmp_path):
     """farm/simdata.yaml passes `openjd check`; `openjd run` runs the two chunks as separate
     Simulate tasks and packs them (all sequences but one of chunk 1 are already there, from the
