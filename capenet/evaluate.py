@@ -361,7 +361,7 @@ def speed_pair_frames(t: TestSplit) -> list[tuple[float, np.ndarray, np.ndarray]
         rr, rb = np.flatnonzero(seqs == j), np.flatnonzero(seqs == names.index(info["replay_of"]))
         u = np.arange(max(len(rr) - m0, 0)) * float(info["speed"])
         keep = (np.abs(u - np.round(u)) < 1e-6) & (m0 + np.round(u) < len(rb))
-        if keep.any() and len(rb):
+        if keep.any():
             out.append((float(info["speed"]), rr[m0 + np.flatnonzero(keep)], rb[m0 + np.round(u[keep]).astype(int)]))
     return out
 

@@ -1,6 +1,7 @@
 """The cloth-simulation data source (capenet.data.cloth, capenet.data.simulated): garments cut
 from the body, the plan and its splits, the mapping back to the body, and a tiny `make simdata`
 run end to end (Blender's cloth solver through bpy, in subprocesses)."""
+import hashlib
 import json
 import os
 import subprocess
@@ -117,8 +118,8 @@ def test_speed_replays_play_their_sequences_motion_and_garment_at_another_speed(
     rep = [p for p in plans if p.base is not None]
     assert [(p.k, p.base, p.speed) for p in rep] == [(S.REPLAY_K0 + j, j, S.SPEEDS[j]) for j in range(3)]
     p0 = own[0]
-    assert p0.key() == __import__("hashlib").sha256(__import__("json").dumps(
-        [S.SIM_VERSION, "train", 0, p0.generator, 10, p0.outfit, 0]).encode()).hexdigest()[:16]
+    assert p0.key() == hashlib.sha256(json.dumps([S.SIM_VERSION, "train", 0, p0.generator, 10, p0.outfit, 0])
+                                      .encode()).hexdigest()[:16]
     with pytest.raises(ValueError, match="replays"):
         S.plan(0, {"train": (2, 10, 3)})
     for r in rep:

@@ -150,7 +150,7 @@ class Params:
         self.split = split
         self.drawn: dict = {}
         self.units: dict = {}  # the unit variable behind each continuous parameter
-        #: seconds the clip-spread cycles (:data:`CLIP_SPREAD`) are spread over (None: the clip's own length)
+        #: seconds the cycles of a motion spread over its clip (a squat, an arm raise) take (None: the clip's length)
         self.clip_s: float | None = None
 
     def span(self, t: np.ndarray) -> float:
@@ -624,14 +624,11 @@ class Motion:
     units: dict = field(default_factory=dict)  # unit variables of the continuous parameters
 
 
-#: generators whose cycles are spread over the clip's length (the others are functions of time)
-CLIP_SPREAD = ("squat", "lunge", "arm_raise_front", "arm_raise_side", "arm_raise_overhead", "torso_bend")
-
-
 def make_motion(generator: str, rng: np.random.Generator, split: str, frames: int, clip_frames: int | None = None) -> Motion:
     """One motion of ``frames`` frames from a named generator with parameters drawn from ``rng``.
-    ``clip_frames``: the clip length the cycles of a :data:`CLIP_SPREAD` motion are spread over
-    (default ``frames``), so a longer motion continues the same cycles at the same speed."""
+    ``clip_frames``: the clip length the cycles of a motion spread over its clip (squats, lunges,
+    arm raises, torso bends; the others are functions of time) take (default ``frames``), so a
+    longer motion continues the same cycles at the same speed."""
     p = Params(rng, split)
     if clip_frames is not None:
         p.clip_s = (clip_frames - 1) / FPS

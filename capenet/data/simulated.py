@@ -112,9 +112,7 @@ class Plan:
         """Changes whenever the sequence would come out differently (resume re-simulates it)."""
         fields = [SIM_VERSION, self.phase, self.k, self.generator, self.frames, self.outfit, self.seed]
         if self.base is not None:
-            # (the marker: the first replays of clip-spread motions spread their cycles over their own
-            # longer clip, which undid the speed; they are re-simulated)
-            fields += [self.base, self.speed] + (["cycles over the base clip"] if self.generator in M.CLIP_SPREAD else [])
+            fields += [self.base, self.speed]
         return hashlib.sha256(json.dumps(fields).encode()).hexdigest()[:16]
 
     def motion(self) -> M.Motion:
