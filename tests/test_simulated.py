@@ -105,7 +105,7 @@ def test_plan_splits_motions_by_type_and_balances_outfits():
     np.testing.assert_allclose(poses[S.SETTLE + S.TRANSITION - 1], poses[S.SETTLE + S.TRANSITION], atol=1e-9)
 
 
-def test_speed_replays_play_their_sequences_motion_and_garment_at_another_speed(body):
+def test_speed_replays_play_their_sequences_motion_and_garment_at_another_speed(body, tmp_path, capsys):
     """Replay j plays sequence j's motion (same outfit, same style) at SPEEDS[j % 3]: its frame i
     is the motion at frame i·speed, root travel included; the sequences without replays keep
     the keys they had (so adding replays re-simulates nothing that exists)."""
@@ -122,6 +122,12 @@ def test_speed_replays_play_their_sequences_motion_and_garment_at_another_speed(
                                       .encode()).hexdigest()[:16]
     with pytest.raises(ValueError, match="replays"):
         S.plan(0, {"train": (2, 10, 3)})
+    # on the command line: a usage error naming the count, and nothing simulated or packed
+    out = tmp_path / "none"
+    with pytest.raises(SystemExit) as e:
+        S.main(["--out", str(out), "--sequences", "train=2,val=1,test=1", "--replays", "train=3"])
+    assert e.value.code == 2 and "train: 3 speed replays of only 2 sequences" in capsys.readouterr().err
+    assert not out.exists()
     for r in rep:
         b = own[r.base]
         assert (r.generator, r.outfit, r.style()) == (b.generator, b.outfit, b.style()) and r.key() != b.key()

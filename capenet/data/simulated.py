@@ -799,7 +799,10 @@ def main(argv=None) -> int:
             c = list(counts[ph]) + [0] * (3 - len(counts[ph]))
             c[slot] = int(v)
             counts[ph] = tuple(c)
-    plans = plan(a.seed, counts)
+    try:
+        plans = plan(a.seed, counts)
+    except ValueError as exc:  # more replays than sequences
+        ap.error(str(exc))
     if a.grid:
         render_grid(a.out, a.grid, plans, a.body)
         print(f"wrote {a.grid}")
