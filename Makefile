@@ -104,9 +104,11 @@ train: $(STAMP)
 dynfit: $(STAMP)
 	$(PY) -m capenet.dynfit --checkpoint $(RUN)/best.pt --data $(DATA) --out $(RUN)/dynfit.pt --threads $(THREADS)
 
-# The unconditioned CoMA-style autoencoder baseline of the evaluation, same data and schedule.
+# The unconditioned CoMA-style autoencoder baseline of the evaluation: the default network and
+# data, trained from scratch (configs/coma.toml; the default config fine-tunes from v3's weights).
+BASELINE_CONFIG ?= configs/coma.toml
 train-baseline: $(STAMP)
-	$(PY) -m capenet.train --model coma --config $(CONFIG) --data $(DATA) --run runs/coma --resume --max-hours $(HOURS) --threads $(THREADS)
+	$(PY) -m capenet.train --model coma --config $(BASELINE_CONFIG) --data $(DATA) --run runs/coma --resume --max-hours $(HOURS) --threads $(THREADS)
 
 # Export the best checkpoint of RUN as the default bundle, keeping its network weights in
 # WEIGHTS (in git: checkpoints live in runs/, which a new machine does not have); without a

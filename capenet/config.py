@@ -1,7 +1,12 @@
 """Training configuration files (TOML): ``[network]`` → :class:`CapeConfig`, ``[loss]``,
-``[optim]``, and optional ``[data]`` / ``[run]`` tables."""
+``[optim]``, and optional ``[data]`` / ``[run]`` tables.
+
+A file may start with ``base = "other.toml"`` (relative to the file): it is then that file with
+the keys it gives replaced, table by table (``configs/coma.toml`` is the default configuration
+trained from scratch, for the baseline)."""
 from __future__ import annotations
 
+import os
 import tomllib
 from dataclasses import dataclass, field, fields
 
@@ -87,10 +92,29 @@ def _build(cls, table: dict, where: str):
     return cls(**table)
 
 
-def load_config(path: str) -> Config:
+def _read(path: str, seen: tuple = ()) -> dict:
+    """The tables of a config file, its ``base`` file's merged under them."""
+    real = os.path.realpath(path)
+    if real in seen:
+        raise ValueError(f"{path}: 'base' files form a cycle")
     with open(path, "rb") as fh:
         d = tomllib.load(fh)
-    return config_from_dict(d, path)
+    base = d.pop("base", None)
+    if base is None:
+        return d
+    if not isinstance(base, str):
+        raise ValueError(f"{path}: 'base' must be a file name, got {base!r}")
+    merged = _read(os.path.join(os.path.dirname(path), base), seen + (real,))
+    for name, table in d.items():
+        if isinstance(table, dict) and isinstance(merged.get(name), dict):
+            merged[name] = {**merged[name], **table}
+        else:
+            merged[name] = table
+    return merged
+
+
+def load_config(path: str) -> Config:
+    return config_from_dict(_read(path), path)
 
 
 def config_from_dict(d: dict, path: str = "<dict>") -> Config:

@@ -163,7 +163,7 @@ def setup(args) -> Run:
     hier = cached_hierarchy(r.body.vertices, r.body.faces, HIERARCHY_CACHE)
     if args.model == "coma":  # the unconditioned baseline: reconstruction and edge losses only
         r.model = MeshAutoencoder(hier, cfg.network).to(r.device)
-        cfg.loss.kl, cfg.loss.gan, cfg.loss.adv = 0.0, 0.0, 0.0  # (the inside penalty applies to both)
+        cfg.loss.kl, cfg.loss.gan, cfg.loss.adv, cfg.loss.fold = 0.0, 0.0, 0.0, 0.0  # (the inside penalty applies to both)
     else:
         r.model = CAPE(hier, cfg.network).to(r.device)
     if cfg.optim.init_weights:

@@ -211,12 +211,33 @@ def test_coma_baseline_trains_without_conditions(tiny_data, tmp_path):
     from capenet.nn.model import MeshAutoencoder
 
     data, cfg = tiny_data
-    run_train(data, cfg, tmp_path / "coma", "--model", "coma", "--epochs", "2")
+    own = tmp_path / "coma.toml"  # as configs/coma.toml: the CAPE config as its base, with a fold loss
+    own.write_text(f'base = "{cfg}"\n[loss]\nfold = 3.0\n')
+    run_train(data, own, tmp_path / "coma", "--model", "coma", "--epochs", "2")
     rows = [json.loads(l) for l in open(tmp_path / "coma" / "metrics.jsonl")]
-    assert "gan_g" not in rows[0] and rows[-1]["kind"] == "val"
+    assert "gan_g" not in rows[0] and "fold" not in rows[0] and rows[-1]["kind"] == "val"
     body = Body.load(data / "body.npz")
     model, _ = load_checkpoint(str(tmp_path / "coma" / "best.pt"), build_hierarchy(body.vertices, body.faces))
     assert isinstance(model, MeshAutoencoder) and model.decoder.cond is None
+
+
+def test_config_base_file_is_merged_table_by_table(tmp_path):
+    """``base = "x.toml"``: the base file's tables with the keys the file gives replaced; a cycle
+    is refused; configs/coma.toml is the default configuration trained from scratch."""
+    from capenet.config import load_config
+
+    (tmp_path / "a.toml").write_text('[loss]\nkl = 0.5\nedge = 2.0\n[optim]\nlr = 0.1\nepochs = 7\n')
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "b.toml").write_text('base = "../a.toml"\n[optim]\nlr = 0.2\n')
+    c = load_config(str(tmp_path / "sub" / "b.toml"))
+    assert (c.optim.lr, c.optim.epochs, c.loss.kl, c.loss.edge) == (0.2, 7, 0.5, 2.0)
+    (tmp_path / "a.toml").write_text('base = "sub/b.toml"\n')
+    with pytest.raises(ValueError, match="cycle"):
+        load_config(str(tmp_path / "a.toml"))
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
+    coma, default = load_config(os.path.join(root, "coma.toml")), load_config(os.path.join(root, "default.toml"))
+    assert coma.network == default.network and coma.loss == default.loss
+    assert default.optim.init_weights and not coma.optim.init_weights and coma.optim.lr > default.optim.lr
 
 
 def test_learning_rate_schedule():
