@@ -366,18 +366,112 @@ def speed_pair_frames(t: TestSplit) -> list[tuple[float, np.ndarray, np.ndarray]
     return out
 
 
+#: low-pass time constants (s) of :func:`vertex_kinematics` (0: the finite difference as it is)
+KIN_TAUS = (0.0, 0.1, 0.3)
+
+
+def vertex_kinematics(body: Body, rot: np.ndarray, trans: np.ndarray, fps: float, vertices: np.ndarray,
+                      taus: tuple = KIN_TAUS) -> np.ndarray:
+    """What a motion model could know of how each vertex moves: (T, n, 6·len(taus)) float32, per
+    frame of a sequence and vertex of ``vertices`` (n indices), the vertex's velocity (m/s) and
+    acceleration (m/s²) on the bare posed body (``rot`` (T, 24, 3, 3) local rotations, ``trans``
+    (T, 3) root translation, metres), from the frame and the ones before it (the first pose held
+    before the first frame, as the motion window does), in the vertex's own skinning frame (the
+    frame its displacements are in), low-passed causally at each time constant of ``taus`` (s)."""
+    from cape_addon.core.body import forward_kinematics
+
+    T = len(rot)
+    G = forward_kinematics(body.joints, body.parents, np.asarray(rot, np.float64).reshape(T, 24, 3, 3))
+    A = np.einsum("vj,tjik->tvik", body.weights[vertices], G[..., :3, :])  # (T, n, 3, 4)
+    p = np.einsum("tvik,vk->tvi", A[..., :3], body.vertices[vertices]) + A[..., 3] + np.asarray(trans)[:, None]
+    p = np.concatenate([p[:1], p[:1], p])  # the first pose held before the first frame
+    vel, acc = (p[2:] - p[1:-1]) * fps, (p[2:] - 2 * p[1:-1] + p[:-2]) * fps ** 2
+    out = []
+    for x in (vel, acc):
+        x = np.einsum("tvji,tvj->tvi", A[..., :3], x)  # Aᵀ x: into the vertex's frame
+        for tau in taus:
+            if tau <= 0:
+                out.append(x)
+                continue
+            a, f, acc_ = np.exp(-1.0 / (tau * fps)), np.empty_like(x), np.zeros_like(x[0])
+            for i in range(T):
+                acc_ = a * acc_ + (1 - a) * x[i]
+                f[i] = acc_
+            out.append(f)
+    return np.concatenate(out, axis=-1).astype(np.float32)
+
+
+#: ridges :func:`kinematic_r2` tries: how strongly each vertex's map is pulled towards its body
+#: part's, and that towards zero (relative to one vertex's mean diagonal of the normal
+#: equations; inf: no map)
+KIN_RIDGES = (1e-2, 1e-1, 1.0, 10.0, 100.0, np.inf)
+
+
+def kinematic_r2(folds: list, groups: np.ndarray, ridges: tuple = KIN_RIDGES) -> tuple[float, float]:
+    """How much of per-vertex targets a per-vertex linear map of the vertex's kinematics explains
+    on data it was not fitted to. ``folds`` is a list of (X (P, n, F), Y (P, n, 3)) of the same n
+    vertices (rows of a vertex a pair does not cover: zero in both); ``groups`` (n,) the body part
+    of each vertex. Each fold is predicted by the maps fitted on the others: per body part one
+    ridge least-squares map of all its vertices (pulled towards zero as strongly as one vertex's
+    map), and per vertex its own, pulled towards the part's by the ridge. The share of the targets' sum of squares removed, 1 − Σ‖Y − XW‖² / Σ‖Y‖², is taken
+    at the best of ``ridges``. Returns (share, ridge): at most about 0 where the kinematics
+    predict nothing that holds beyond the frames they were fitted on."""
+    groups = np.asarray(groups)
+    XtX = [np.einsum("pvi,pvj->vij", X, X, dtype=np.float64) for X, _ in folds]
+    XtY = [np.einsum("pvi,pvj->vij", X, Y, dtype=np.float64) for X, Y in folds]
+    tot = sum(float((np.asarray(Y, np.float64) ** 2).sum()) for _, Y in folds)
+    if tot <= 0:
+        return 0.0, float(ridges[0])
+    F = XtX[0].shape[1]
+    best = (-np.inf, float(ridges[0]))
+    for ridge in ridges:
+        res = 0.0
+        for k, (X, Y) in enumerate(folds):
+            a = sum(m for i, m in enumerate(XtX) if i != k)
+            b = sum(m for i, m in enumerate(XtY) if i != k)
+            if np.isinf(ridge):  # no map at all
+                res += float((np.asarray(Y, np.float64) ** 2).sum())
+                continue
+            Wg = np.zeros((groups.max() + 1, F, 3))
+            for g in np.unique(groups):  # the part's map: the same ridge as one of its vertices'
+                m = groups == g
+                ag, bg = a[m].sum(0), b[m].sum(0)
+                Wg[g] = np.linalg.solve(ag + (ridge * np.trace(ag) / (F * m.sum()) + 1e-12) * np.eye(F), bg)
+            lam = ridge * np.trace(a, axis1=1, axis2=2)[:, None, None] / F + 1e-12
+            W = np.linalg.solve(a + lam * np.eye(F), b + lam * Wg[groups])  # (n, F, 3)
+            res += float(((Y - np.einsum("pvi,vij->pvj", X, W)) ** 2).sum())
+        best = max(best, (1.0 - res / tot, float(ridge)))
+    return best
+
+
 def speed_pairs(t: TestSplit) -> dict | None:
     """What the speed alone changes: over the frame pairs of :func:`speed_pair_frames` (the same
     pose at two speeds), the simulator's difference between the two frames against the model's
     (both decoded from the code of the sequence's middle frame, each with its own motion
     window): mean norms per garment vertex (mm) of the simulator's difference, the model's, and
     the error of the model's (at Dynamics 0 the model's difference is nothing: its error is the
-    simulator's difference). None without replays or a motion input."""
+    simulator's difference). ``kinematic_r2``: how much of the simulator's difference is a
+    function of what each vertex's own recent motion did, measured as the share per-vertex linear
+    maps of the difference in :func:`vertex_kinematics` (pulled towards one map per body part)
+    explain, fitted on the first half of every replay's pairs and scored on the second, and the
+    reverse (:func:`kinematic_r2`; about 0: the kinematics predict nothing of it beyond the
+    frames they were fitted on). None without replays or a motion input."""
     pairs = speed_pair_frames(t)
     if not pairs or t.motion is None:
         return None
     rows: dict[str, list] = {"simulator": [], "cape": [], "cape_error": [], "dynamics_zero_error": []}
     by_speed: dict[float, list] = {}
+    seqs, fps = np.asarray(t.test.seq[:t.n]), float(t.test.meta.get("fps", 30.0))
+    cover = np.zeros(t.body.n_vertices, bool)
+    for _, rr, rb in pairs:
+        cover |= (np.abs(np.asarray(t.test.disp[rr])).max(axis=(0, 2)) > 1e-4) | (np.abs(np.asarray(t.test.disp[rb])).max(axis=(0, 2)) > 1e-4)
+    verts = np.flatnonzero(cover)
+
+    def kin(r):
+        s = np.flatnonzero(seqs == seqs[r[0]])
+        return vertex_kinematics(t.body, t.test.rot[s], t.test.trans[s], fps, verts)[r - s[0]]
+
+    halves = [([], []), ([], [])]
     for speed, rr, rb in pairs:
         gr, gb = (np.asarray(t.test.disp[r], np.float32) for r in (rr, rb))
         mid = rb[len(rb) // 2]
@@ -394,8 +488,17 @@ def speed_pairs(t: TestSplit) -> dict | None:
         for k, v in got.items():
             rows[k].append(v)
         by_speed.setdefault(speed, []).append(got)
+        on = cloth[verts][None, :, None]
+        x, y = (kin(rr) - kin(rb)) * on, sim[:, verts] * on
+        h = len(rr) // 2
+        for i, part in enumerate((slice(0, h), slice(h, None))):
+            halves[i][0].append(x[part])
+            halves[i][1].append(y[part])
     out = {f"{k}_mm": float(np.concatenate(v).mean()) for k, v in rows.items()}
     out["explained"] = 1.0 - out["cape_error_mm"] / out["dynamics_zero_error_mm"]
+    r2, ridge = kinematic_r2([(np.concatenate(X), np.concatenate(Y)) for X, Y in halves], t.body.weights[verts].argmax(1))
+    out["kinematic_r2"], out["kinematic_ridge"] = r2, None if np.isinf(ridge) else ridge  # None: no map was best
+    out["kinematic_taus_s"] = list(KIN_TAUS)
     out.update(pairs=int(sum(len(rr) for _, rr, _ in pairs)), replays=len(pairs),
                by_speed={f"{s:g}": {k: float(np.concatenate([g[k] for g in v]).mean()) for k in rows}
                          for s, v in sorted(by_speed.items())})

@@ -208,7 +208,14 @@ def motion_style_folds_lines(report: dict) -> list[str]:
                   f"cloth differs between the two by {sp['simulator_mm']:.2f} mm per garment vertex, the model's by "
                   f"{sp['cape_mm']:.2f} mm; the model's difference misses the simulator's by {sp['cape_error_mm']:.2f} mm, "
                   f"against {sp['dynamics_zero_error_mm']:.2f} mm at Dynamics 0 (no difference): "
-                  f"{100 * sp['explained']:.1f} % of it explained.", ""]
+                  f"{100 * sp['explained']:.1f} % of it explained."
+                  + (f" Is that difference a function of the motion at all? Per-vertex linear maps of each vertex's own "
+                     f"difference in velocity and acceleration (the bare body's, in the vertex's frame, low-passed at "
+                     f"{', '.join(f'{x:g}' for x in sp['kinematic_taus_s'])} s; pulled towards one map per body part), fitted on "
+                     f"half of every replay's pairs, explain {100 * sp['kinematic_r2']:.1f} % of the simulator's difference on the "
+                     f"other half" + (f" (best ridge {sp['kinematic_ridge']:g})." if sp.get("kinematic_ridge") is not None
+                                      else ": at no ridge strength does a map predict it better than none.")
+                     if "kinematic_r2" in sp else ""), ""]
     fo, st = report.get("folds"), report.get("style")
     if fo:
         lines += [f"Folds ({fo['measure']}): simulator {fo['simulator']:.3f}, reconstructions {fo['reconstruction']:.3f} "

@@ -649,6 +649,8 @@ def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
     assert sp["replays"] == 1 and sp["pairs"] == 15 and sp["simulator_mm"] > 0.5, sp
     assert abs(sp["dynamics_zero_error_mm"] - sp["simulator_mm"]) < 0.01 * sp["simulator_mm"], sp
     assert sp["explained"] > 0.2 and sp["by_speed"]["2"]["cape_error"] == pytest.approx(sp["cape_error_mm"]), sp
+    # and that difference is a function of the motion: the vertices' own kinematics predict it
+    assert sp["kinematic_r2"] > 0.5, sp
     # stage two (capenet.dynfit): the head alone, from zero, fitted to the frozen pose-only
     # network's residuals finds the lag again; the rest of the network is bit for bit unchanged
     from capenet.dynfit import main as dynfit_main
@@ -671,6 +673,60 @@ def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
             pose[:, -1] = a_
             e[a_] = float((fitted.decoder(z, pose, outfit) - x).norm(dim=-1).mean()) * 1000
     assert e[1.0] < 0.6 * e[0.0], e
+
+
+def test_vertex_kinematics_are_the_past_motion_in_each_vertex_frame(body):
+    """make eval's vertex kinematics: a body turned about the vertical and travelling at a
+    constant velocity moves every vertex at that velocity seen in its own (turned) frame, without
+    acceleration once under way; the first frame is at rest (the first pose held before it), and
+    a frame reads no later frame."""
+    from capenet.evaluate import KIN_TAUS, vertex_kinematics
+    from cape_addon.core.rotations import axis_angle_to_matrix
+
+    small = small_body(body)
+    T, fps, v = 12, 30.0, np.array([0.6, 0.0, -0.3])
+    rot = np.broadcast_to(np.eye(3), (T, 24, 3, 3)).copy()
+    R = axis_angle_to_matrix(np.array([0.0, 0.7, 0.0]))
+    rot[:, 0] = R
+    trans = np.arange(T)[:, None] * v / fps
+    verts = np.arange(0, small.n_vertices, 7)
+    k = vertex_kinematics(small, rot, trans, fps, verts)
+    n = len(KIN_TAUS)
+    assert k.shape == (T, len(verts), 6 * n)
+    vel, acc = k[..., :3], k[..., 3 * n:3 * n + 3]  # the unfiltered velocity and acceleration
+    np.testing.assert_allclose(vel[1:], np.broadcast_to(R.T @ v, vel[1:].shape), atol=1e-5)
+    np.testing.assert_allclose(acc[2:], 0.0, atol=1e-3)
+    assert np.abs(k[0]).max() < 1e-6 and np.abs(acc[1]).max() > 1.0
+    later = trans.copy()
+    later[6:] += 0.2  # a jump at frame 6 changes nothing before it
+    k2 = vertex_kinematics(small, rot, later, fps, verts)
+    np.testing.assert_array_equal(k2[:6], k[:6])
+    assert np.abs(k2[6] - k[6]).max() > 1.0
+
+
+def test_kinematic_r2_finds_a_linear_response_and_nothing_in_noise():
+    """The cross-validated share of per-vertex targets per-vertex linear maps of the kinematics
+    explain: near 1 for a response linear in them, vertex by vertex (small pull towards the body
+    part's map) or shared by a part's vertices and buried in noise (the part's map alone: only
+    pooling the vertices finds it); about 0 for noise unrelated to them (fitted and scored on
+    the same frames, noise would seem explained)."""
+    from capenet.evaluate import kinematic_r2
+
+    rng = np.random.default_rng(0)
+    P, n, F = 40, 30, 6
+    groups = np.arange(n) % 3
+    X = [rng.normal(size=(P, n, F)) for _ in range(2)]
+    W = rng.normal(size=(n, F, 3))
+    lin = [(x, np.einsum("pvi,vij->pvj", x, W) + 0.05 * rng.normal(size=(P, n, 3))) for x in X]
+    r2, ridge = kinematic_r2(lin, groups)
+    assert r2 > 0.95 and ridge <= 0.1, (r2, ridge)
+    shared = rng.normal(size=(3, F, 3))[groups] * 0.3  # one map per part, 1.5 times weaker than the noise
+    weak = [(x, np.einsum("pvi,vij->pvj", x, shared) + rng.normal(size=(P, n, 3))) for x in X]
+    r2, ridge = kinematic_r2(weak, groups)
+    assert 0.25 < r2 < 0.4 and ridge >= 1, (r2, ridge)
+    noise = [(x, rng.normal(size=(P, n, 3))) for x in X]
+    r2, ridge = kinematic_r2(noise, groups)
+    assert -0.02 < r2 < 0.005, (r2, ridge)
 
 
 def test_tensorboard_events_hold_the_losses_validation_lr_and_pictures(tiny_data, tmp_path):
