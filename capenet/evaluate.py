@@ -413,9 +413,10 @@ def kinematic_r2(folds: list, groups: np.ndarray, ridges: tuple = KIN_RIDGES) ->
     vertices (rows of a vertex a pair does not cover: zero in both); ``groups`` (n,) the body part
     of each vertex. Each fold is predicted by the maps fitted on the others: per body part one
     ridge least-squares map of all its vertices (pulled towards zero as strongly as one vertex's
-    map), and per vertex its own, pulled towards the part's by the ridge. The share of the targets' sum of squares removed, 1 − Σ‖Y − XW‖² / Σ‖Y‖², is taken
-    at the best of ``ridges``. Returns (share, ridge): at most about 0 where the kinematics
-    predict nothing that holds beyond the frames they were fitted on."""
+    map), and per vertex its own, pulled towards the part's by the ridge. The share of the
+    targets' sum of squares removed, 1 − Σ‖Y − XW‖² / Σ‖Y‖², is taken at the best of
+    ``ridges``. Returns (share, ridge): 0 at ridge inf (no map) where the kinematics predict
+    nothing that holds beyond the frames they were fitted on."""
     groups = np.asarray(groups)
     XtX = [np.einsum("pvi,pvj->vij", X, X, dtype=np.float64) for X, _ in folds]
     XtY = [np.einsum("pvi,pvj->vij", X, Y, dtype=np.float64) for X, Y in folds]
