@@ -105,8 +105,8 @@ dynfit: $(STAMP)
 	$(PY) -m capenet.dynfit --checkpoint $(RUN)/best.pt --data $(DATA) --out $(RUN)/dynfit.pt --threads $(THREADS)
 
 # The unconditioned CoMA-style autoencoder baseline of the evaluation: the default network and
-# data, trained from scratch (configs/coma.toml; the default config fine-tunes from v3's weights).
-BASELINE_CONFIG ?= configs/coma.toml
+# data, trained from scratch (configs/scratch.toml; the default config fine-tunes from v3's weights).
+BASELINE_CONFIG ?= configs/scratch.toml
 train-baseline: $(STAMP)
 	$(PY) -m capenet.train --model coma --config $(BASELINE_CONFIG) --data $(DATA) --run runs/coma --resume --max-hours $(HOURS) --threads $(THREADS)
 

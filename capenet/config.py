@@ -2,7 +2,7 @@
 ``[optim]``, and optional ``[data]`` / ``[run]`` tables.
 
 A file may start with ``base = "other.toml"`` (relative to the file): it is then that file with
-the keys it gives replaced, table by table (``configs/coma.toml`` is the default configuration
+the keys it gives replaced, table by table (``configs/scratch.toml`` is the default configuration
 trained from scratch, for the baseline)."""
 from __future__ import annotations
 

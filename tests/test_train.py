@@ -211,7 +211,7 @@ def test_coma_baseline_trains_without_conditions(tiny_data, tmp_path):
     from capenet.nn.model import MeshAutoencoder
 
     data, cfg = tiny_data
-    own = tmp_path / "coma.toml"  # as configs/coma.toml: the CAPE config as its base, with a fold loss
+    own = tmp_path / "coma.toml"  # the CAPE config as its base, with a fold loss
     own.write_text(f'base = "{cfg}"\n[loss]\nfold = 3.0\n')
     run_train(data, own, tmp_path / "coma", "--model", "coma", "--epochs", "2")
     rows = [json.loads(l) for l in open(tmp_path / "coma" / "metrics.jsonl")]
@@ -223,7 +223,7 @@ def test_coma_baseline_trains_without_conditions(tiny_data, tmp_path):
 
 def test_config_base_file_is_merged_table_by_table(tmp_path):
     """``base = "x.toml"``: the base file's tables with the keys the file gives replaced; a cycle
-    is refused; configs/coma.toml is the default configuration trained from scratch."""
+    is refused; configs/scratch.toml is the default configuration trained from scratch."""
     from capenet.config import load_config
 
     (tmp_path / "a.toml").write_text('[loss]\nkl = 0.5\nedge = 2.0\n[optim]\nlr = 0.1\nepochs = 7\n')
@@ -235,7 +235,7 @@ def test_config_base_file_is_merged_table_by_table(tmp_path):
     with pytest.raises(ValueError, match="cycle"):
         load_config(str(tmp_path / "a.toml"))
     root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
-    coma, default = load_config(os.path.join(root, "coma.toml")), load_config(os.path.join(root, "default.toml"))
+    coma, default = load_config(os.path.join(root, "scratch.toml")), load_config(os.path.join(root, "default.toml"))
     assert coma.network == default.network and coma.loss == default.loss
     assert default.optim.init_weights and not coma.optim.init_weights and coma.optim.lr > default.optim.lr
 
