@@ -167,7 +167,7 @@ def setup(args) -> Run:
     else:
         r.model = CAPE(hier, cfg.network).to(r.device)
     if cfg.optim.init_weights:
-        init_from_weights(r.model, os.path.join(ROOT, cfg.optim.init_weights))
+        init_from_weights(r.model, os.path.join(ROOT, cfg.optim.init_weights), r.body.faces)
     cover = r.train_split.coverage()
     named = recorded_clothing(args.data, cover.shape[1])
     # the clothing vertices validation measures: the set the dataset names (the official CAPE
@@ -199,17 +199,24 @@ def setup(args) -> Run:
     return r
 
 
-def init_from_weights(model, path: str) -> list[str]:
+def init_from_weights(model, path: str, faces=None) -> list[str]:
     """Load the parameters of a weights file (:func:`capenet.checkpoint.save_weights`) whose name
     and shape match ``model``'s (a motion model started from the shipped pose-only one: its new
     dynamic head keeps its initialisation; buffers such as the output mask come from the data).
-    Returns the names loaded; SystemExit when nothing matches."""
+    With the data's body ``faces`` (F, 3), weights trained on another mesh are refused (their
+    mesh convolutions would load, shapes agreeing, onto other vertices). Returns the names
+    loaded; SystemExit when nothing matches."""
     from cape_addon.core.npzio import load_npz
 
     try:
         d = load_npz(path)
     except Exception as exc:
         raise SystemExit(f"optim.init_weights: {path} is not a readable weights file ({exc})") from None
+    own_faces = d.get("hierarchy/faces_0")
+    if faces is not None and own_faces is not None and not np.array_equal(np.asarray(own_faces), np.asarray(faces)):
+        raise SystemExit(f"optim.init_weights: {path} was trained on another mesh ({len(own_faces)} triangles, "
+                         f"this data's body {len(faces)}); train this data from scratch (configs/scratch.toml, "
+                         f"or configs/paper.toml for CAPE data)")
     own = dict(model.named_parameters())
     got = [k[len("param/"):] for k in d if k.startswith("param/")]
     loaded = [k for k in got if k in own and tuple(own[k].shape) == tuple(d["param/" + k].shape)]

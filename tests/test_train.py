@@ -221,6 +221,20 @@ def test_coma_baseline_trains_without_conditions(tiny_data, tmp_path):
     assert isinstance(model, MeshAutoencoder) and model.decoder.cond is None
 
 
+def test_init_weights_of_another_mesh_are_refused(tiny_data, tmp_path):
+    """optim.init_weights trained on another body mesh (the shipped weights, 13,718 vertices, for
+    the tiny 600-vertex set) stop the run with a message naming the way out, before a step, where
+    the mesh convolutions would otherwise load onto other vertices (their shapes agree)."""
+    data, cfg = tiny_data
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    own = tmp_path / "from_shipped.toml"
+    own.write_text(cfg.read_text().replace("[optim]", '[optim]\ninit_weights = "models/weights/cape-anny-v3.npz"'))
+    assert os.path.isfile(os.path.join(root, "models", "weights", "cape-anny-v3.npz"))
+    with pytest.raises(SystemExit, match="trained on another mesh.*configs/scratch.toml"):
+        run_train(data, own, tmp_path / "run")
+    assert not (tmp_path / "run" / "last.pt").exists()
+
+
 def test_config_base_file_is_merged_table_by_table(tmp_path):
     """``base = "x.toml"``: the base file's tables with the keys the file gives replaced; a cycle
     is refused; configs/scratch.toml is the default configuration trained from scratch."""
