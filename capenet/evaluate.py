@@ -378,26 +378,20 @@ def vertex_kinematics(body: Body, rot: np.ndarray, trans: np.ndarray, fps: float
     (T, 3) root translation, metres), from the frame and the ones before it (the first pose held
     before the first frame, as the motion window does), in the vertex's own skinning frame (the
     frame its displacements are in), low-passed causally at each time constant of ``taus`` (s)."""
-    from cape_addon.core.body import forward_kinematics
+    from cape_addon.core.body import blend_transforms, forward_kinematics
+
+    from .data.motions import lowpass
 
     T = len(rot)
     G = forward_kinematics(body.joints, body.parents, np.asarray(rot, np.float64).reshape(T, 24, 3, 3))
-    A = np.einsum("vj,tjik->tvik", body.weights[vertices], G[..., :3, :])  # (T, n, 3, 4)
+    A = blend_transforms(body.weights[vertices], G)  # (T, n, 3, 4)
     p = np.einsum("tvik,vk->tvi", A[..., :3], body.vertices[vertices]) + A[..., 3] + np.asarray(trans)[:, None]
     p = np.concatenate([p[:1], p[:1], p])  # the first pose held before the first frame
-    vel, acc = (p[2:] - p[1:-1]) * fps, (p[2:] - 2 * p[1:-1] + p[:-2]) * fps ** 2
+    vel, acc = (p[2:] - p[1:-1]) * fps, (p[2:] - 2 * p[1:-1] + p[:-2]) * fps ** 2  # both 0 at the first frame
     out = []
     for x in (vel, acc):
         x = np.einsum("tvji,tvj->tvi", A[..., :3], x)  # Aᵀ x: into the vertex's frame
-        for tau in taus:
-            if tau <= 0:
-                out.append(x)
-                continue
-            a, f, acc_ = np.exp(-1.0 / (tau * fps)), np.empty_like(x), np.zeros_like(x[0])
-            for i in range(T):
-                acc_ = a * acc_ + (1 - a) * x[i]
-                f[i] = acc_
-            out.append(f)
+        out += [x if tau <= 0 else lowpass(x, tau, fps) for tau in taus]
     return np.concatenate(out, axis=-1).astype(np.float32)
 
 
@@ -445,7 +439,7 @@ def kinematic_r2(folds: list, groups: np.ndarray, ridges: tuple = KIN_RIDGES) ->
     return best
 
 
-def speed_pairs(t: TestSplit) -> dict | None:
+def speed_pairs(t: TestSplit, covered: np.ndarray) -> dict | None:
     """What the speed alone changes: over the frame pairs of :func:`speed_pair_frames` (the same
     pose at two speeds), the simulator's difference between the two frames against the model's
     (both decoded from the code of the sequence's middle frame, each with its own motion
@@ -456,17 +450,15 @@ def speed_pairs(t: TestSplit) -> dict | None:
     maps of the difference in :func:`vertex_kinematics` (pulled towards one map per body part)
     explain, fitted on the first half of every replay's pairs and scored on the second, and the
     reverse (:func:`kinematic_r2`; about 0: the kinematics predict nothing of it beyond the
-    frames they were fitted on). None without replays or a motion input."""
+    frames they were fitted on), over the ``covered`` (V,) vertices (some test garment covers them).
+    None without replays or a motion input."""
     pairs = speed_pair_frames(t)
     if not pairs or t.motion is None:
         return None
     rows: dict[str, list] = {"simulator": [], "cape": [], "cape_error": [], "dynamics_zero_error": []}
     by_speed: dict[float, list] = {}
     seqs, fps = np.asarray(t.test.seq[:t.n]), float(t.test.meta.get("fps", 30.0))
-    cover = np.zeros(t.body.n_vertices, bool)
-    for _, rr, rb in pairs:
-        cover |= (np.abs(np.asarray(t.test.disp[rr])).max(axis=(0, 2)) > 1e-4) | (np.abs(np.asarray(t.test.disp[rb])).max(axis=(0, 2)) > 1e-4)
-    verts = np.flatnonzero(cover)
+    verts = np.flatnonzero(covered)
 
     def kin(r):
         s = np.flatnonzero(seqs == seqs[r[0]])
@@ -571,7 +563,7 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
     report["clothing_vertices"] = int(clothing.sum())
     report["covered_vertices"] = int(covered.sum())
     pose_dependence(t, report)
-    sp = speed_pairs(t)
+    sp = speed_pairs(t, covered)
     if sp:
         report["speed_pairs"] = sp
     # samples: validity and diversity, at 8 test frames

@@ -236,6 +236,12 @@ def posed_joint_positions(joints: np.ndarray, transforms: np.ndarray) -> np.ndar
     return np.einsum("bjik,jk->bji", transforms[..., :3, :3], joints) + transforms[..., :3, 3]
 
 
+def blend_transforms(weights: np.ndarray, transforms: np.ndarray) -> np.ndarray:
+    """(V, J) skinning weights and (B, J, 4, 4) rest → posed joint transforms → (B, V, 3, 4)
+    per-vertex blended affine maps (rest → posed; the 3 × 3 part is the vertex's frame)."""
+    return np.einsum("vj,bjik->bvik", weights, transforms[..., :3, :])
+
+
 def skin(vertices: np.ndarray, weights: np.ndarray, transforms: np.ndarray) -> np.ndarray:
     """Linear blend skinning.
 
@@ -247,7 +253,7 @@ def skin(vertices: np.ndarray, weights: np.ndarray, transforms: np.ndarray) -> n
         (B, V, 3) posed vertices, metres.
     """
     v = np.asarray(vertices, dtype=np.float64)
-    A = np.einsum("vj,bjik->bvik", weights, transforms[..., :3, :])  # (B, V, 3, 4)
+    A = blend_transforms(weights, transforms)  # (B, V, 3, 4)
     if v.ndim == 2:
         return np.einsum("bvik,vk->bvi", A[..., :3], v) + A[..., 3]
     return np.einsum("bvik,bvk->bvi", A[..., :3], v) + A[..., 3]

@@ -91,6 +91,7 @@ from cape_addon.core.geometry import closest_point_barycentric, vertex_normals
 from cape_addon.core.rotations import matrix_to_quaternion
 
 from .layout import OUTFITS
+from .motions import lowpass
 
 J = {n: i for i, n in enumerate(SMPL_JOINT_NAMES)}
 CLEARANCE = 0.002  # metres: minimum normal offset of every garment vertex
@@ -1116,13 +1117,7 @@ class GarmentInstance:
         if T > 1:
             vel[1:] = (mid[1:] - mid[:-1]) * fps
             vel[0] = vel[1]
-        alpha = 1.0 - np.exp(-1.0 / (fps * 0.15))
-        filt = np.zeros_like(vel)
-        acc = vel[0].copy()
-        for t in range(T):
-            acc = acc + alpha * (vel[t] - acc)
-            filt[t] = acc
-        lag = -self.style.swing * filt
+        lag = -self.style.swing * lowpass(vel, 0.15, fps)
         norm = np.linalg.norm(lag, axis=-1, keepdims=True)
         lag = lag * np.minimum(1.0, 0.006 / np.maximum(norm, 1e-12))
         return self.displacements(rotmats, lag=lag, dtype=dtype)

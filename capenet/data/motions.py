@@ -670,3 +670,15 @@ def motion_library(split: str, seed: int, n_sequences: int, frames: int = 54) ->
     """``[(name, poses (frames, 72))]`` for ``split`` ∈ {train, test}; see the module docstring
     for how test motions differ from training ones."""
     return [(m.name, m.poses) for m in sample_motions(split, seed, n_sequences, frames)]
+
+
+def lowpass(x: np.ndarray, tau_s: float, fps: float) -> np.ndarray:
+    """Causal exponential low-pass of ``x`` (T, ...) over its frames at ``fps`` frames/s, time
+    constant ``tau_s`` seconds, starting at ``x[0]``: each frame reads only itself and earlier ones."""
+    alpha = 1.0 - np.exp(-1.0 / (fps * tau_s))
+    out = np.empty_like(x)
+    acc = x[0].copy()
+    for t in range(len(x)):
+        acc = acc + alpha * (x[t] - acc)
+        out[t] = acc
+    return out
