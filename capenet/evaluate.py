@@ -39,7 +39,7 @@ from cape_addon.core.geometry import vertex_normals
 from cape_addon.core.runtime import Decoder, encode, sample_z
 
 from .data.layout import coverage, read_dataset, recorded_clothing
-from .data.simulated import SAME_POSE_GAP, SAME_POSE_TOL, same_pose_pairs
+from .data.simulated import REPEAT_MASS, SAME_POSE_GAP, SAME_POSE_TOL, same_pose_pairs
 from .evaluate_report import checks
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -200,7 +200,8 @@ class TestSplit:
         self.body = Body.load(os.path.join(data_dir, "body.npz"))
         if self.body.topology_hash != self.bundle.manifest["topology_hash"]:
             raise SystemExit(f"{data_dir}: its body's topology differs from the bundle's; evaluate on the bundle's own data")
-        self.n = len(self.test) if not n_frames else min(n_frames, len(self.test))
+        self.repeats, own = repeat_rows(self.test)
+        self.n = own if not n_frames else min(n_frames, own)
         self.batch, self.threads = batch, threads
         self.pose = _pose126(self.test.rot[:self.n])
         self.outfit = np.asarray(self.test.clo_label[:self.n], np.float32)
@@ -214,6 +215,22 @@ class TestSplit:
     def encode(self, disp: np.ndarray) -> np.ndarray:
         """The posterior means of displacements (B, V, 3), through the bundle's encoder."""
         return encode(self.bundle, disp, threads=self.threads)[0]
+
+
+def repeat_rows(test) -> tuple[dict, int]:
+    """The test split's repeats (a sequence simulated again with its cloth 0.1 % heavier,
+    docs/training-data.md): ({sequence id: rows of its repeat}, the number of rows before them).
+    Every measure but the noise floor reads only those first rows; the repeats come last."""
+    ph = test.meta.get("phases", {}).get("test", {})
+    names, infos = ph.get("sequences", []), ph.get("info", [])
+    seqs = np.asarray(test.seq)
+    rep = {names.index(i["repeat_of"]): j for j, i in enumerate(infos) if i.get("repeat_of") in names}
+    if not rep:
+        return {}, len(seqs)
+    first = int(np.flatnonzero(np.isin(seqs, list(rep.values())))[0])
+    if not np.isin(seqs[first:], list(rep.values())).all():
+        raise SystemExit("the test split's repeats are not its last sequences: pack it again with make simdata")
+    return {b: np.flatnonzero(seqs == j) for b, j in rep.items()}, first
 
 
 def covered_vertices(disp, n: int) -> np.ndarray:
@@ -275,13 +292,16 @@ def error_summary(err: dict, clothing: np.ndarray, covered: np.ndarray) -> dict:
     return out
 
 
-def posedep_sequence(t: TestSplit, rows: np.ndarray) -> tuple[np.ndarray, dict, dict]:
+def posedep_sequence(t: TestSplit, rows: np.ndarray, repeat: np.ndarray | None = None) -> tuple[np.ndarray, dict, dict]:
     """One test sequence (frames ``rows``): its middle frame encoded, every frame decoded from
     that code with its own pose (and motion), against reusing that frame's displacements
     (rigid); *anchored*: the encoded frame's true garment plus CAPE's pose-dependent change.
+    With the rows of the sequence's ``repeat`` (the same motion and garment simulated again)
+    also the simulator as a predictor of itself: the repeat's frames (``simulator_repeat``) and,
+    anchored like CAPE's, the encoded frame plus the repeat's change from it.
     Returns each frame's distance from the encoded one, {prediction: (per-frame error over all
     vertices, over the garment's)} (m) and, where frames revisit a pose of the sequence, their
-    garment errors for CAPE (and Dynamics 0)."""
+    garment errors for CAPE (and Dynamics 0, and the repeat)."""
     k0 = rows[len(rows) // 2]
     g0 = np.asarray(t.test.disp[k0:k0 + 1], np.float32)
     mu = t.encode(g0)
@@ -292,11 +312,16 @@ def posedep_sequence(t: TestSplit, rows: np.ndarray) -> tuple[np.ndarray, dict, 
     preds = [("cape", rec), ("cape_anchored", anchored), ("rigid", np.broadcast_to(g0, gt.shape))]
     if t.motion is not None:
         preds.append(("dynamics_zero", t.dec.decode(mu, t.pose[rows], t.outfit[rows], motion=t.mo(rows), dynamics=0.0)))
+    if repeat is not None:
+        if len(repeat) != len(rows) or not np.allclose(t.test.rot[repeat], t.test.rot[rows], atol=1e-5):
+            raise SystemExit("a repeat in the test split does not play its sequence's motion: simulate it again")
+        rep = np.asarray(t.test.disp[repeat[0]:repeat[-1] + 1], np.float32)
+        preds += [("simulator_repeat", rep), ("simulator_repeat_anchored", g0 + (rep - rep[rows == k0]))]
     # the frames that revisit a pose of their sequence (quasi_static's pairs): what a pose-only
     # model must get wrong on one of the two, and motion can tell apart
     same = same_pose_frames(t.pose[rows])
     same_err = {key: np.linalg.norm(pred[same] - gt[same], axis=-1)[:, cloth].mean(1)
-                for key, pred in preds if key in ("cape", "dynamics_zero")} if same.any() else {}
+                for key, pred in preds if key in ("cape", "dynamics_zero", "simulator_repeat")} if same.any() else {}
     errs = {}
     for key, pred in preds:
         e = np.linalg.norm(pred - gt, axis=-1)
@@ -313,18 +338,28 @@ def pose_dependence(t: TestSplit, report: dict) -> None:
     pd, pd_cloth = {k: [] for k in keys}, {k: [] for k in keys}
     offsets = []  # frames between each decoded frame and its sequence's encoded frame
     same_pose: dict[str, list] = {}
+    noise: dict[str, list] = {"offsets": [], "same_pose": []}  # the sequences with a repeat
     for sid in np.unique(seqs):
         rows = np.flatnonzero(seqs == sid)
         if len(rows) < 3:
             continue
-        off, errs, same_err = posedep_sequence(t, rows)
+        off, errs, same_err = posedep_sequence(t, rows, t.repeats.get(int(sid)))
         offsets.append(off)
+        if "simulator_repeat" in errs:
+            noise["offsets"].append(off)
+            for key, (_, e_cloth) in errs.items():
+                noise.setdefault(key, []).append(e_cloth)
+            noise["same_pose"].append(same_err)
         for key, (e_all, e_cloth) in errs.items():
-            pd[key].append(e_all)
-            pd_cloth[key].append(e_cloth)
+            if key in pd:
+                pd[key].append(e_all)
+                pd_cloth[key].append(e_cloth)
         for key, e in same_err.items():
-            same_pose.setdefault(key, []).append(e)
+            if key != "simulator_repeat":
+                same_pose.setdefault(key, []).append(e)
     mm = lambda v: float(np.concatenate(v).mean() * 1000)  # noqa: E731
+    if noise["offsets"]:
+        report["noise_floor"] = noise_floor(noise, len(offsets))
     report["cape"].update(posedep_mean_mm=mm(pd["cape"]), posedep_garment_mm=mm(pd_cloth["cape"]),
                           posedep_anchored_mean_mm=mm(pd["cape_anchored"]), posedep_anchored_garment_mm=mm(pd_cloth["cape_anchored"]))
     report["rigid"] = {"posedep_mean_mm": mm(pd["rigid"]), "posedep_garment_mm": mm(pd_cloth["rigid"])}
@@ -342,6 +377,27 @@ def pose_dependence(t: TestSplit, report: dict) -> None:
         e = np.concatenate(v) * 1000 if v else np.zeros(0)
         by[key] = [float(e[off == o].mean()) for o in by["offset_frames"]]
     report["posedep_garment_by_offset_mm"] = by
+
+
+def noise_floor(noise: dict, n_sequences: int) -> dict:
+    """The simulator against itself (:func:`posedep_sequence` with a repeat), over the test
+    sequences that have a repeat: mean garment errors (mm) of CAPE, rigid and the repeat, plain
+    and anchored, overall and by distance from the encoded frame, and on the frames that revisit a
+    pose. What the repeat misses of its sequence is the solver's own path (contact, fold choice):
+    no prediction from the motion can be expected to come closer to one simulation than another
+    simulation of the same motion does (the mean of many would, by about 1/√2 in rms)."""
+    off = np.concatenate(noise["offsets"])
+    keys = [k for k in noise if k not in ("offsets", "same_pose")]
+    offsets = sorted(int(o) for o in np.unique(off) if (off == o).sum() >= len(noise["offsets"]))
+    out = {"sequences": len(noise["offsets"]), "of_sequences": n_sequences, "mass_change": REPEAT_MASS,
+           "garment_mm": {k: float(np.concatenate(noise[k]).mean() * 1000) for k in keys},
+           "by_offset_mm": {"offset_frames": offsets, **{k: [float(np.concatenate(noise[k])[off == o].mean() * 1000)
+                                                            for o in offsets] for k in keys}}}
+    same = [s for s in noise["same_pose"] if s]
+    if same:
+        out["same_pose_garment_mm"] = {k: float(np.concatenate([s[k] for s in same]).mean() * 1000) for k in same[0]}
+        out["same_pose_frames"] = int(sum(len(s["cape"]) for s in same))
+    return out
 
 
 def speed_pair_frames(t: TestSplit) -> list[tuple[float, np.ndarray, np.ndarray]]:
@@ -594,6 +650,11 @@ def splits_of(data_dir: str) -> dict:
         frames = info.get("frames", len(np.load(os.path.join(data_dir, f"{ph}_pose.npy"), mmap_mode="r")))
         out[ph] = {"frames": int(frames), "sequences": len(info["sequences"]) if "sequences" in info else
                    (int(len(np.unique(seq))) if seq is not None else None)}
+        rep = [j for j, i in enumerate(info.get("info", [])) if i.get("repeat_of")]
+        if rep and seq is not None:  # the repeats (make eval's noise floor) apart from the phase's own sequences
+            n_rep = int(np.isin(seq, rep).sum())
+            out[ph].update(frames=int(frames) - n_rep, sequences=out[ph]["sequences"] - len(rep),
+                           repeats={"sequences": len(rep), "frames": n_rep})
     return out
 
 

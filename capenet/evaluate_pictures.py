@@ -17,7 +17,7 @@ from cape_addon.core.bundle import load_bundle
 from cape_addon.core.runtime import Decoder, encode, sample_z
 
 from .data.layout import read_dataset
-from .evaluate import _pose126, motion_inputs
+from .evaluate import _pose126, motion_inputs, repeat_rows
 from .pictures import garment_colours, posed, render_coloured
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -45,7 +45,7 @@ def render_pictures(bundle_dir: str, data_dir: str, out_png: str, frames=(0, 1, 
     test = read_dataset(data_dir, "test")
     body = bundle.body
     dec = Decoder(bundle)
-    seqs = np.asarray(test.seq)
+    seqs = np.asarray(test.seq)[:repeat_rows(test)[1]]  # not the repeats (make eval's noise floor)
     starts = [int(np.flatnonzero(seqs == s)[len(np.flatnonzero(seqs == s)) // 2]) for s in np.unique(seqs)[: len(frames) * 3: 3]]
     meshes, labels, colors = [], [], []
     for k in starts[: len(frames)]:
@@ -81,7 +81,7 @@ def render_side_by_side(bundle_dir: str, data_dir: str, out_png: str, n_sequence
     bundle = load_bundle(bundle_dir)
     test = read_dataset(data_dir, "test")
     body, dec = bundle.body, Decoder(bundle)
-    seqs = np.asarray(test.seq)
+    seqs = np.asarray(test.seq)[:repeat_rows(test)[1]]  # not the repeats (make eval's noise floor)
     ids = np.unique(seqs)
     motion = motion_inputs(bundle, test, len(seqs))
     meshes, colours, labels = [], [], []
@@ -111,7 +111,7 @@ def render_samples(bundle_dir: str, data_dir: str, out_png: str, n_seeds: int = 
     bundle = load_bundle(bundle_dir)
     test = read_dataset(data_dir, "test")
     body, dec = bundle.body, Decoder(bundle)
-    k = len(test.pose) // 3
+    k = repeat_rows(test)[1] // 3  # a frame of the split's own sequences (not of the repeats after them)
     motion = motion_inputs(bundle, test, k + 1)
     Z = np.stack([sample_z(3000 + j, bundle.latent_size) for j in range(n_draw)])
     meshes, colours, labels = [], [], []
@@ -139,7 +139,7 @@ def render_dynamics(bundle_dir: str, data_dir: str, out_png: str, n_frames: int 
         raise SystemExit(f"{bundle_dir}: the bundle has no motion input")
     test = read_dataset(data_dir, "test")
     body, dec = bundle.body, Decoder(bundle)
-    seqs = np.asarray(test.seq)
+    seqs = np.asarray(test.seq)[:repeat_rows(test)[1]]  # not the repeats (make eval's noise floor)
     motion = motion_inputs(bundle, test, len(seqs))
     best, pick_sid = -1.0, None
     for sid in np.unique(seqs):  # the sequence with the most frame-to-frame cloth motion

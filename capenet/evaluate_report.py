@@ -127,15 +127,20 @@ def plot_posedep(report: dict, out_png: str) -> None:
     import matplotlib.pyplot as plt
 
     by = report["posedep_garment_by_offset_mm"]
-    fig, ax = plt.subplots(figsize=(7, 3.6))
+    fig, ax = plt.subplots(figsize=(9.5, 3.6))
     for key, label, style in (("rigid", "rigid: encoded frame reused", "k--"), ("cape", "CAPE: decoded with each pose", "C0-"),
                               ("cape_anchored", "CAPE anchored", "C1-")):
         ax.plot(by["offset_frames"], by[key], style, label=label)
+    nf = report.get("noise_floor")
+    if nf:
+        b = nf["by_offset_mm"]
+        ax.plot(b["offset_frames"], b["simulator_repeat"], "C2:", label=f"simulator run again ({nf['sequences']} sequences)")
+        ax.plot(b["offset_frames"], b["simulator_repeat_anchored"], "C2-.", label="simulator run again, anchored")
     ax.set_xlabel("frames from the encoded frame (30 fps)")
     ax.set_ylabel("garment-vertex error (mm)")
     ax.set_title(f"pose dependence on {report['posedep_sequences']} test sequences")
     ax.set_ylim(bottom=0)
-    ax.legend()
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
     fig.tight_layout()
     os.makedirs(os.path.dirname(out_png), exist_ok=True)
     fig.savefig(out_png, dpi=90)
@@ -155,6 +160,7 @@ def autoencoding_lines(report: dict) -> list[str]:
     """What was evaluated, and the auto-encoding table (PCA, CoMA-style, CAPE, CAPE at Dynamics 0)."""
     sp = report.get("splits", {})  # in the order of the dataset's phases (the JSON's keys are sorted)
     split_txt = ", ".join(f"{ph} {sp[ph]['frames']:,} frames / {sp[ph]['sequences']} sequences"
+                          + (f" and {sp[ph]['repeats']['sequences']} repeats" if sp[ph].get("repeats") else "")
                           for ph in ("train", "val", "test") if ph in sp)
     lines = [f"`make eval` on `{report['data']}` ({split_txt or str(report['test_frames']) + ' test frames'}), "
              f"bundle `{report['bundle']}`; only the test split is evaluated. Per-vertex Euclidean error in millimetres.", "",
@@ -191,6 +197,54 @@ def posedep_lines(report: dict) -> list[str]:
         lines.append(f"| CAPE at Dynamics 0: decoded with each frame's pose, no motion | {z0['posedep_mean_mm']:.2f} | "
                      f"{z0['posedep_garment_mm']:.2f} | {_num(far0)} |")
     return lines + [""]
+
+
+def noise_floor_lines(report: dict) -> list[str]:
+    """The simulator against itself (``noise_floor``): what the pose-dependence targets ask of a
+    model, asked of another simulation of the same motion and garment."""
+    nf = report.get("noise_floor")
+    if not nf:
+        return []
+    g, b = nf["garment_mm"], nf["by_offset_mm"]
+    off = np.asarray(b["offset_frames"])
+    far = lambda k: float(np.mean(np.asarray(b[k])[off >= TARGETS["posedep_from_frames"]]))  # noqa: E731
+    at = lambda k, o: b[k][int(np.flatnonzero(off == o)[0])] if (off == o).any() else None  # noqa: E731
+    below = lambda k: 1 - far(k) / far("rigid")  # noqa: E731
+    near = off >= TARGETS["posedep_below_rigid_from"]
+    ten = off >= TARGETS["posedep_from_frames"]
+    every = lambda k, share, sel: all(b[k][i] <= (1 - share) * b["rigid"][i] for i in np.flatnonzero(sel))  # noqa: E731
+    lines = [f"The simulator against itself (the noise floor): each of {nf['sequences']} of the {nf['of_sequences']} test "
+             f"sequences was simulated a second time, the same motion and garment with the cloth {100 * nf['mass_change']:g} % "
+             "heavier (docs/training-data.md), and that second run is scored as a prediction of the first, like CAPE: "
+             "as it is, and anchored (the encoded frame plus the second run's change from it). What it misses is the "
+             "solver's own path (contact, fold choice), which no prediction from the motion can know. Garment vertices, "
+             "these sequences only:", "",
+             "| prediction | all frames (mm) | 3 frames away | 10 frames away | ≥ 10 frames away | below rigid from 10 frames |",
+             "|---|---|---|---|---|---|"]
+    names = {"rigid": "rigid", "cape": "CAPE", "cape_anchored": "CAPE anchored", "dynamics_zero": "CAPE at Dynamics 0",
+             "simulator_repeat": "the simulator run again", "simulator_repeat_anchored": "the simulator run again, anchored"}
+    for k, name in names.items():
+        if k in g:
+            lines.append(f"| {name} | {g[k]:.2f} | {_num(at(k, 3))} | {_num(at(k, 10))} | {far(k):.2f} | "
+                         + ("–" if k == "rigid" else f"{100 * below(k):.0f} %") + " |")
+    sp = nf.get("same_pose_garment_mm")
+
+    def below_from(k):  # the distance from which k is below rigid at every distance
+        under = [b[k][i] < b["rigid"][i] for i in range(len(off))]
+        i = len(under)
+        while i > 0 and under[i - 1]:
+            i -= 1
+        return f"from {off[i]} frames on" if i < len(off) else "at no distance"
+
+    lines += ["", f"So another simulation of the same motion is {100 * below('simulator_repeat'):.0f} % below rigid from 10 "
+              f"frames on ({'at least' if every('simulator_repeat', TARGETS['posedep_below_rigid'], ten) else 'not at least'} "
+              f"30 % at every distance ≥ 10) and {'below' if every('simulator_repeat', 0.0, near) else 'not below'} it at every "
+              f"distance ≥ 3 (below it {below_from('simulator_repeat')}); anchored, {100 * below('simulator_repeat_anchored'):.0f} % "
+              f"(below rigid {below_from('simulator_repeat_anchored')}). CAPE: {100 * below('cape'):.0f} % "
+              f"(below rigid {below_from('cape')})."
+              + (f" On the {nf['same_pose_frames']} frames that revisit a pose: CAPE {sp['cape']:.2f} mm, the simulator run "
+                 f"again {sp['simulator_repeat']:.2f} mm." if sp else ""), ""]
+    return lines
 
 
 def motion_style_folds_lines(report: dict) -> list[str]:
@@ -274,7 +328,9 @@ def posedep_picture_lines(posedep_png: str | None, doc_path: str) -> list[str]:
     return [f"![pose dependence]({_link(posedep_png, doc_path)})", "",
             "*Error on the garment vertices against the distance in frames from the encoded frame: the rigid copy is "
             "exact at the encoded frame and drifts as the pose moves away; CAPE pays its auto-encoding error there "
-            "and follows the pose.*", ""]
+            "and follows the pose. Green (where the test split has repeats): the same motion simulated again, as a "
+            "prediction of the first run, and anchored like CAPE: the solver's own path noise, the floor under any "
+            "prediction from the motion.*", ""]
 
 
 def mesh_picture_lines(report: dict, doc_path: str) -> list[str]:
@@ -294,7 +350,8 @@ def mesh_picture_lines(report: dict, doc_path: str) -> list[str]:
 
 def results_block(report: dict, doc_path: str, posedep_png: str | None = None, mesh_pictures: bool = True) -> str:
     """The results block of ``docs/evaluation.md`` (the markers included), from ``report``."""
-    lines = [BEGIN, ""] + autoencoding_lines(report) + posedep_lines(report) + motion_style_folds_lines(report)
+    lines = [BEGIN, ""] + autoencoding_lines(report) + posedep_lines(report) + noise_floor_lines(report)
+    lines += motion_style_folds_lines(report)
     lines += posedep_picture_lines(posedep_png, doc_path) + samples_lines(report) + adherence_lines(report)
     lines += checks_lines(report) + (mesh_picture_lines(report, doc_path) if mesh_pictures else []) + [END]
     return "\n".join(lines)

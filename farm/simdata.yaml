@@ -38,6 +38,10 @@ parameterDefinitions:
   type: STRING
   default: train=0,val=8,test=8
   description: Speed replays per phase (replay j plays sequence j's motion and garment at another speed).
+- name: Repeats
+  type: STRING
+  default: train=0,val=0,test=16
+  description: Repeats per phase (repeat j simulates sequence j again with the cloth 0.1 % heavier; make eval's noise floor).
 - name: Seed
   type: INT
   default: 0
@@ -58,7 +62,7 @@ steps:
       onRun:
         command: "{{Param.Python}}"
         args: ["-u", "-m", "capenet.data.simulated", "--out", "{{Param.OutDir}}", "--chunk", "{{Task.Param.Chunk}}/{{Param.Chunks}}",
-               "--sequences", "{{Param.Sequences}}", "--frames", "{{Param.Frames}}", "--replays", "{{Param.Replays}}", "--seed", "{{Param.Seed}}"]
+               "--sequences", "{{Param.Sequences}}", "--frames", "{{Param.Frames}}", "--replays", "{{Param.Replays}}", "--repeats", "{{Param.Repeats}}", "--seed", "{{Param.Seed}}"]
 - name: Pack
   dependencies:
   - dependsOn: Simulate
@@ -67,4 +71,4 @@ steps:
       onRun:
         command: "{{Param.Python}}"
         args: ["-u", "-m", "capenet.data.simulated", "--out", "{{Param.OutDir}}", "--pack",
-               "--sequences", "{{Param.Sequences}}", "--frames", "{{Param.Frames}}", "--replays", "{{Param.Replays}}", "--seed", "{{Param.Seed}}"]
+               "--sequences", "{{Param.Sequences}}", "--frames", "{{Param.Frames}}", "--replays", "{{Param.Replays}}", "--repeats", "{{Param.Repeats}}", "--seed", "{{Param.Seed}}"]

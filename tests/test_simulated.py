@@ -157,6 +157,32 @@ def test_speed_replays_play_their_sequences_motion_and_garment_at_another_speed(
             assert np.abs(got - R(seq)).max() > 0.01, f"{gen} x{speed}: the replay is its sequence at the same speed"
 
 
+def test_repeats_simulate_their_sequence_again_and_change_no_other_plan(capsys, tmp_path):
+    """Repeat j (the fourth count) is sequence j again: its motion, outfit and style, at speed 1,
+    as sequence REPEAT_K0 + j after the replays; adding repeats changes no other plan or key."""
+    from capenet.data import simulated as S
+
+    plans = S.plan(0, {"test": (3, 10, 1, 2)})
+    assert plans == S.plan(0, S._counts_of(plans)) and S._counts_of(plans) == {"test": (3, 10, 1, 2)}
+    assert plans[:4] == S.plan(0, {"test": (3, 10, 1)})
+    rep = plans[4:]
+    assert [(p.k, p.base, p.speed, p.repeat) for p in rep] == [(S.REPEAT_K0 + j, j, 1.0, True) for j in range(2)]
+    for r in rep:
+        b = plans[r.base]
+        assert r.name == b.name.replace(f"test{b.k:04d}", f"test{r.k:04d}") + "_repeat" and r.key() != b.key()
+        assert (r.generator, r.outfit, r.style()) == (b.generator, b.outfit, b.style())
+        mr, mb = r.motion(), b.motion()
+        np.testing.assert_array_equal(mr.poses, mb.poses)
+        assert mr.params == mb.params
+    with pytest.raises(ValueError, match="3 repeats of only 2"):
+        S.plan(0, {"test": (2, 10, 0, 3)})
+    out = tmp_path / "none"
+    with pytest.raises(SystemExit) as e:
+        S.main(["--out", str(out), "--sequences", "train=2,val=1,test=1", "--replays", "val=0,test=0", "--repeats", "test=2"])
+    assert e.value.code == 2 and "test: 2 repeats of only 1 sequences" in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_holes_are_filled_only_where_the_garment_surrounds_them(body, base):
     """Skin poking through the cloth (a patch without cloth inside the rest coverage) gets the
     offsets around it; a bare patch open to uncovered skin (a hem that rode up) stays bare."""
@@ -221,9 +247,10 @@ def test_the_solver_run_maps_cloth_back_onto_the_body():
     assert "SIMULATE OK" in out
 
 
-#: the tiny dataset of the end-to-end tests: 5 sequences (one a speed replay), 6 to 8 motion frames each
-SIM_ARGS = ["--sequences", "train=2,val=1,test=1", "--frames", "train=6,val=6,test=8", "--replays", "train=1,val=0,test=0"]
-SIM_COUNTS = {"train": (2, 6, 1), "val": (1, 6), "test": (1, 8)}
+#: the tiny dataset of the end-to-end tests: 6 sequences (one a speed replay, one a repeat), 6 to 8 motion frames each
+SIM_ARGS = ["--sequences", "train=2,val=1,test=1", "--frames", "train=6,val=6,test=8", "--replays", "train=1,val=0,test=0",
+            "--repeats", "train=0,val=0,test=1"]
+SIM_COUNTS = {"train": (2, 6, 1), "val": (1, 6), "test": (1, 8, 0, 1)}
 
 
 @pytest.fixture(scope="module")
@@ -247,7 +274,7 @@ def test_make_simdata_end_to_end_resumes_and_packs(simdata, tmp_path):
     from capenet.data.layout import read_dataset
 
     src, log = simdata
-    assert "5 to go" in log and "5/5 sequences" in log and "eta" in log
+    assert "6 to go" in log and "6/6 sequences" in log and "eta" in log
     out = tmp_path / "sim"
     shutil.copytree(src, out)
     meta = json.load(open(out / "meta.json"))
@@ -255,7 +282,7 @@ def test_make_simdata_end_to_end_resumes_and_packs(simdata, tmp_path):
     from capenet.data import simulated as S
 
     recorded = lambda m: 1 + S.TRANSITION + m - S.DROP  # noqa: E731  (the settled rest, the transition, the motion)
-    for ph, frames in (("train", 3 * recorded(6)), ("val", recorded(6)), ("test", recorded(8))):
+    for ph, frames in (("train", 3 * recorded(6)), ("val", recorded(6)), ("test", 2 * recorded(8))):
         d = read_dataset(str(out), ph)
         assert len(d.pose) == frames and d.disp.shape[1:] == (13718, 3), ph
         assert np.isfinite(d.disp).all() and np.abs(d.disp).max() < 0.15
@@ -263,6 +290,19 @@ def test_make_simdata_end_to_end_resumes_and_packs(simdata, tmp_path):
         # each sequence starts in the settled rest pose at the origin (what the window's hold pads with)
         first = np.flatnonzero(np.diff(np.concatenate([[-1], d.seq])) != 0)
         assert np.all(d.trans[first] == 0) and np.allclose(d.rot[first].reshape(-1, 24, 3, 3), np.eye(3), atol=1e-6)
+    # the repeat: its sequence's motion and garment again, the cloth REPEAT_MASS heavier, packed
+    # last and kept out of the dataset's statistics
+    d = read_dataset(str(out), "test")
+    info = meta["phases"]["test"]["info"]
+    assert meta["phases"]["test"]["sequences"][1] == "test2000_" + meta["phases"]["test"]["sequences"][0][9:] + "_repeat"
+    assert info[1]["repeat_of"] == meta["phases"]["test"]["sequences"][0] and info[1]["replay_of"] is None
+    assert info[1]["style"] == info[0]["style"] and info[1]["motion_params"] == info[0]["motion_params"]
+    assert info[1]["cloth"]["mass"] == info[0]["cloth"]["mass"] * (1 + S.REPEAT_MASS)
+    a, b = (np.flatnonzero(np.asarray(d.seq) == j) for j in (0, 1))
+    np.testing.assert_allclose(d.rot[a], d.rot[b], atol=1e-6)  # the same motion (to rounding: another process)
+    np.testing.assert_allclose(d.trans[a], d.trans[b], atol=1e-9)
+    assert np.abs(d.disp[a] - d.disp[b]).max() > 1e-4  # and another path of the solver
+    assert meta["quasi_static"].get("test", {}).get("sequences", 0) <= 1
     assert (out / "body.npz").is_file() and "quasi_static" in meta
     assert 0 <= meta["jitter"]["train"]["despiked_fraction"] <= meta["jitter"]["train"]["raw_fraction"] <= 1
     first = {f: (out / f).read_bytes() for f in os.listdir(out) if f.endswith(".npy")}
@@ -314,7 +354,7 @@ def test_the_farm_templates_defaults_are_make_simdatas():
     from capenet.data.simulated import DEFAULTS
 
     params = {p["name"]: p.get("default") for p in yaml.safe_load(open(os.path.join(ROOT, "farm", "simdata.yaml")))["parameterDefinitions"]}
-    for name, slot in (("Sequences", 0), ("Frames", 1), ("Replays", 2)):
+    for name, slot in (("Sequences", 0), ("Frames", 1), ("Replays", 2), ("Repeats", 3)):
         got = dict(item.split("=") for item in params[name].split(","))
         assert got == {ph: str(c[slot] if len(c) > slot else 0) for ph, c in DEFAULTS.items()}, name
 
@@ -339,14 +379,15 @@ def test_the_farm_template_simulates_in_chunks_and_packs_the_same_dataset(simdat
         dst.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(f, dst)
     params = ["-p", f"ProjectDir={ROOT}", "-p", f"OutDir={out}", "-p", f"Python={sys.executable}", "-p", "Chunks=2",
-              "-p", "Sequences=train=2,val=1,test=1", "-p", "Frames=train=6,val=6,test=8", "-p", "Replays=train=1,val=0,test=0"]
+              "-p", "Sequences=train=2,val=1,test=1", "-p", "Frames=train=6,val=6,test=8", "-p", "Replays=train=1,val=0,test=0",
+              "-p", "Repeats=train=0,val=0,test=1"]
     p = subprocess.run([openjd, "run", template, *params, "--step", "Pack", "--run-dependencies"], capture_output=True,
                        text=True, timeout=1200, env=dict(os.environ, PYTHONPATH=ROOT))
     assert p.returncode == 0, p.stdout[-4000:] + p.stderr[-2000:]
     assert "Chunks run: 3" in p.stdout  # two Simulate tasks and the Pack
     assert p.stdout.count("frames simulated in") == 1, p.stdout[-4000:]  # chunk 1's missing sequence
     meta = json.load(open(out / "meta.json"))
-    assert {ph: c["sequences"] for ph, c in meta["counts"].items()} == {"train": 3, "val": 1, "test": 1}
+    assert {ph: c["sequences"] for ph, c in meta["counts"].items()} == {"train": 3, "val": 1, "test": 2}
     other = tmp_path / "one_machine"
     shutil.copytree(out / "sequences", other / "sequences")
     _run(["-m", "capenet.data.simulated", "--out", str(other), "--pack", *SIM_ARGS])

@@ -610,8 +610,15 @@ def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
 
     data = tmp_path / "data"
     data.mkdir()
+    # the last test sequence repeats sequence m16 (its motion) with its cloth moved by 1 mm at every
+    # vertex, the same way on every frame: as a prediction of m16 it is 1 mm off, anchored 0
+    shift = rng.normal(size=(len(V), 3))
+    shift *= 0.001 / np.linalg.norm(shift, axis=1, keepdims=True)
+    m16 = seq(16)
+    repeat = Sequence("m16_repeat", m16.pose, m16.rot, (m16.disp + shift).astype(np.float32), m16.outfit,
+                      {"repeat_of": "m16"}, trans=m16.trans)
     write_tiny(data, small, {"train": [seq(k) for k in range(12)], "val": [seq(k) for k in range(12, 15)],
-                             "test": [seq(k) for k in range(15, 19)] + [seq(15, speed=2.0)]})
+                             "test": [seq(k) for k in range(15, 19)] + [seq(15, speed=2.0), repeat]})
     cfg = tmp_path / "motion.toml"
     # the encoder sees another frame of the sequence: the code cannot carry this frame's lag; the
     # decoder works in centimetres as the shipped config's (an untrained one starts near zero)
@@ -650,6 +657,21 @@ def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
     from capenet.evaluate import evaluate
 
     rep = evaluate(str(tmp_path / "bundle"), str(data), coma_ckpt=None, n_samples=4, log=lambda s: None)
+    # the repeat is measured against its sequence alone and kept out of every other measure
+    assert rep["test_frames"] == 5 * 30 and rep["posedep_sequences"] == 5
+    nf = rep["noise_floor"]
+    assert (nf["sequences"], nf["of_sequences"]) == (1, 5)
+    assert rep["splits"]["test"] == {"frames": 150, "sequences": 5, "repeats": {"sequences": 1, "frames": 30}}
+    assert nf["garment_mm"]["simulator_repeat"] == pytest.approx(1.0, abs=1e-3), nf
+    assert nf["garment_mm"]["simulator_repeat_anchored"] < 1e-3, nf
+    assert set(nf["by_offset_mm"]) >= {"offset_frames", "rigid", "cape", "simulator_repeat"}
+    assert len(nf["by_offset_mm"]["simulator_repeat"]) == len(nf["by_offset_mm"]["offset_frames"]) > 10
+    from capenet.evaluate_report import plot_posedep, results_block
+
+    page = results_block(dict(rep, latent_size=6), str(tmp_path / "evaluation.md"), mesh_pictures=False)
+    assert "| the simulator run again | 1.00 |" in page and "| the simulator run again, anchored | 0.00 |" in page, page
+    plot_posedep(rep, str(tmp_path / "posedep.png"))
+    assert (tmp_path / "posedep.png").stat().st_size > 1000
     assert rep["cape"]["ae_mean_mm"] < 0.8 * rep["dynamics_zero"]["ae_mean_mm"], (rep["cape"], rep["dynamics_zero"])
     assert rep["cape"]["posedep_garment_mm"] < rep["dynamics_zero"]["posedep_garment_mm"]
     by = rep["posedep_garment_by_offset_mm"]

@@ -77,11 +77,19 @@ TRAIN_MOTIONS = tuple(g for g in M.GENERATORS if g not in TEST_MOTIONS)
 #: motion, outfit and style) at the speed SPEEDS[j % 3], so that the same poses come with other
 #: velocities and accelerations and the speed, not the motion type, explains what differs (make
 #: eval's speed pairs); training has none by default: 36 were tried and taught the model no speed
-#: response that carries to unseen motions (docs/evaluation.md, History), ``--replays train=36``
-DEFAULTS = {"train": (72, 40), "val": (8, 40, 8), "test": (16, 60, 8)}
+#: response that carries to unseen motions (docs/evaluation.md, History), ``--replays train=36``;
+#: a fourth number the phase's **repeats**: repeat j simulates sequence j again, the cloth
+#: REPEAT_MASS heavier, so make eval measures the solver's own path noise (the test split only;
+#: make eval keeps them out of every other measure)
+DEFAULTS = {"train": (72, 40), "val": (8, 40, 8), "test": (16, 60, 8, 16)}
 PHASE_ID = {"train": 0, "val": 2, "test": 1}
 SPEEDS = (2.0, 0.5, 1.5)
 REPLAY_K0 = 1000  # replay j is sequence REPLAY_K0 + j of its phase (its plan never depends on the counts)
+REPEAT_K0 = 2000  # repeat j is sequence REPEAT_K0 + j of its phase
+#: a repeat simulates its sequence again with the cloth's mass per vertex this much heavier (relative):
+#: far below any difference of style (the styles' masses span 0.15–0.4 kg), so what differs between
+#: the two is the solver's own path (make eval's noise floor, docs/evaluation.md)
+REPEAT_MASS = 1e-3
 
 
 # ================================================================================ the plan
@@ -97,6 +105,7 @@ class Plan:
     seed: int
     speed: float = 1.0  # a speed replay plays the motion of sequence ``base`` this many times as fast
     base: int | None = None
+    repeat: bool = False  # a repeat of sequence ``base``: its motion and garment, mass × (1 + REPEAT_MASS)
 
     @property
     def source_k(self) -> int:
@@ -105,7 +114,7 @@ class Plan:
 
     @property
     def name(self) -> str:
-        tail = "" if self.base is None else f"_x{self.speed:g}"
+        tail = "" if self.base is None else "_repeat" if self.repeat else f"_x{self.speed:g}"
         return f"{self.phase}{self.k:04d}_{self.generator}_{OUTFITS[self.outfit]}{tail}"
 
     def key(self) -> str:
@@ -113,6 +122,8 @@ class Plan:
         fields = [SIM_VERSION, self.phase, self.k, self.generator, self.frames, self.outfit, self.seed]
         if self.base is not None:
             fields += [self.base, self.speed]
+        if self.repeat:
+            fields += ["repeat", REPEAT_MASS]
         return hashlib.sha256(json.dumps(fields).encode()).hexdigest()[:16]
 
     def motion(self) -> M.Motion:
@@ -122,7 +133,7 @@ class Plan:
         rng = np.random.default_rng([self.seed, PHASE_ID[self.phase], self.source_k])
         n = int(np.ceil((self.frames - 1) * self.speed - 1e-9)) + 1
         return M.make_motion(self.generator, rng, "test" if self.phase == "test" else "train", n,
-                             None if self.base is None else self.frames)
+                             None if self.base is None or self.repeat else self.frames)
 
     def retime(self, poses: np.ndarray, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Poses (n, 72) and root translations (n, 3) metres of :meth:`motion` played at
@@ -141,8 +152,11 @@ class Plan:
 def plan(seed: int = 0, counts: dict | None = None) -> list[Plan]:
     """Every sequence of the dataset: generators cycle through the phase's motion types in a
     shuffled order per round, outfits through the four types in a shuffled order per block of 4.
-    ``counts[phase]`` is (sequences, frames) or (sequences, frames, speed replays); replay j
-    (j < sequences) replays sequence j at SPEEDS[j % 3] as sequence REPLAY_K0 + j."""
+    ``counts[phase]`` is (sequences, frames), (sequences, frames, speed replays) or (sequences,
+    frames, speed replays, repeats); replay j (j < sequences) replays sequence j at
+    SPEEDS[j % 3] as sequence REPLAY_K0 + j, repeat j simulates sequence j again (its motion and
+    garment, the cloth :data:`REPEAT_MASS` heavier) as sequence REPEAT_K0 + j. Order: the
+    sequences, their replays, their repeats."""
     counts = counts or DEFAULTS
     out = []
     for phase, (n, frames, *more) in counts.items():
@@ -155,11 +169,14 @@ def plan(seed: int = 0, counts: dict | None = None) -> list[Plan]:
                 order = list(np.random.default_rng([seed, PHASE_ID[phase], 10_000 + rnd]).permutation(mix))
             outfit = int(np.random.default_rng([seed, PHASE_ID[phase], 20_000 + k // 4]).permutation(4)[k % 4])
             own.append(Plan(phase, k, order[pos], frames, outfit, seed))
-        replays = int(more[0]) if more else 0
-        if replays > n:
-            raise ValueError(f"{phase}: {replays} speed replays of only {n} sequences")
+        replays, repeats = (int(more[i]) if len(more) > i else 0 for i in (0, 1))
+        for count, what in ((replays, "speed replays"), (repeats, "repeats")):
+            if count > n:
+                raise ValueError(f"{phase}: {count} {what} of only {n} sequences")
         out += own + [Plan(phase, REPLAY_K0 + j, own[j].generator, frames, own[j].outfit, seed,
                            SPEEDS[j % len(SPEEDS)], j) for j in range(replays)]
+        out += [Plan(phase, REPEAT_K0 + j, own[j].generator, frames, own[j].outfit, seed, 1.0, j, True)
+                for j in range(repeats)]
     return out
 
 
@@ -379,6 +396,8 @@ class Simulator:
         poses, trans = full_poses(*p.retime(motion.poses, root_translation(body, p.generator, motion.poses, motion.params)))
         nF = len(poses)
         settings = cloth_settings(style)
+        if p.repeat:
+            settings["mass"] *= 1 + REPEAT_MASS
         scn, objs = self._scene(top, bottom, settings, poses, trans)
         rot_all = body.smpl_pose_to_rotmats(poses)
         cu, cl = self.base.coverage(style)
@@ -618,9 +637,9 @@ def _counts_of(plans: list[Plan]) -> dict:
     """The ``counts`` of :func:`plan` that gave ``plans``."""
     out: dict = {}
     for p in plans:
-        n, f, r = out.get(p.phase, (0, p.frames, 0))
-        out[p.phase] = (n + (p.base is None), f, r + (p.base is not None))
-    return {ph: c if c[2] else c[:2] for ph, c in out.items()}
+        n, f, r, q = out.get(p.phase, (0, p.frames, 0, 0))
+        out[p.phase] = (n + (p.base is None), f, r + (p.base is not None and not p.repeat), q + p.repeat)
+    return {ph: c if c[3] else c[:3] if c[2] else c[:2] for ph, c in out.items()}
 
 
 # ================================================================================ packing
@@ -697,19 +716,22 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
             rejected.append({"name": p.name, "why": why})
             log(f"  left out {p.name}: {why}")
             continue
-        clean = despike(d["disp"])
-        j = jit.setdefault(p.phase, np.zeros(3, np.int64))
-        j += (*jumps(d["disp"])[:1], *jumps(clean))
-        q = quasi_static(clean, d["rot"])
-        if q:
-            qs.setdefault(p.phase, []).append(q)
+        if not p.repeat:  # the dataset's own statistics; a repeat is a measuring device of make eval's
+            clean = despike(d["disp"])
+            j = jit.setdefault(p.phase, np.zeros(3, np.int64))
+            j += (*jumps(d["disp"])[:1], *jumps(clean))
+            q = quasi_static(clean, d["rot"])
+            if q:
+                qs.setdefault(p.phase, []).append(q)
         n = len(d["pose"])
-        replay_of = None if p.base is None else next(b.name for b in plans if b.phase == p.phase and b.k == p.base)
+        of = None if p.base is None else next(b.name for b in plans if b.phase == p.phase and b.k == p.base and b.base is None)
+        replay_of, repeat_of = (None, of) if p.repeat else (of, None)
         phases.setdefault(p.phase, []).append(SequenceSource(
             p.name, n, p.outfit,
             (lambda path=path: iter([(lambda d: (d["pose"], d["rot"], despike(d["disp"]), d["trans"]))(load_npz(path))])),
             {**{k: info[k] for k in ("motion", "motion_params", "style", "cloth", "phase", "index", "max_disp_m",
-                                     "holes_max", "sim_s", "map_s")}, "speed": p.speed, "replay_of": replay_of}))
+                                     "holes_max", "sim_s", "map_s")}, "speed": p.speed, "replay_of": replay_of,
+               "repeat_of": repeat_of}))
     order = [ph for ph in ("train", "val", "test") if ph in phases]
     quasi = {}
     for ph, rows in qs.items():
@@ -789,19 +811,21 @@ def main(argv=None) -> int:
                     + ",".join(f"{k}={v[1]}" for k, v in DEFAULTS.items()) + ")")
     ap.add_argument("--replays", help="phase=N,... speed replays per phase (default "
                     + ",".join(f"{k}={v[2] if len(v) > 2 else 0}" for k, v in DEFAULTS.items()) + ")")
+    ap.add_argument("--repeats", help="phase=N,... repeats per phase (each sequence j < N simulated again with "
+                    "the cloth 0.1 %% heavier; default " + ",".join(f"{k}={v[3] if len(v) > 3 else 0}" for k, v in DEFAULTS.items()) + ")")
     a = ap.parse_args(argv)
     counts = {k: tuple(v) for k, v in json.loads(a.plan_json).items()} if a.plan_json else dict(DEFAULTS)
-    for opt, slot in ((a.sequences, 0), (a.frames, 1), (a.replays, 2)):
+    for opt, slot in ((a.sequences, 0), (a.frames, 1), (a.replays, 2), (a.repeats, 3)):
         for item in (opt.split(",") if opt else []):
             ph, _, v = item.partition("=")
             if ph not in counts or not v.isdigit():
                 ap.error(f"bad phase count {item!r} (phases: {', '.join(counts)})")
-            c = list(counts[ph]) + [0] * (3 - len(counts[ph]))
+            c = list(counts[ph]) + [0] * (4 - len(counts[ph]))
             c[slot] = int(v)
             counts[ph] = tuple(c)
     try:
         plans = plan(a.seed, counts)
-    except ValueError as exc:  # more replays than sequences
+    except ValueError as exc:  # more replays or repeats than sequences
         ap.error(str(exc))
     if a.grid:
         render_grid(a.out, a.grid, plans, a.body)
