@@ -23,6 +23,15 @@ data/simulated --out runs/default/dynfit.pt``) writes ``dynfit.pt``, a checkpoin
 ``make bundle`` keeps exporting best.pt), ``dynfit.json`` (its curve and numbers) and, beside
 them, the residuals (``dynfit_residuals.npz``, reused while the checkpoint is unchanged).
 What it measured on the v3 simulation: docs/evaluation.md, "Where this model stands".
+
+``--inertia W`` adds a physics term to the fit (SNUG's inertia, with a spring in place of the
+cloth's own energies): per garment vertex, the squared second difference in time of its world
+position (the frozen pose-only clothing skinned with the body and its root travel, plus the
+head's output), and ``(2π · spring / fps)² ‖h‖²``, a spring of ``--spring`` Hz holding the head's
+output to the pose-only clothing; every frame decoded from its sequence's middle frame's code
+(:func:`inertia_set`, cached beside the output as ``dynfit_inertia.npz``). The epoch is then
+picked by the validation objective (residual + W · that term). Measured: docs/evaluation.md,
+History 12.
 """
 from __future__ import annotations
 
@@ -160,6 +169,82 @@ def _residual_sets(args, model, spec, log):
     return Xt, Tt, Xv, Tv
 
 
+def inertia_set(model, split, body, garment: np.ndarray, batch: int = 32, log=print) -> dict:
+    """What the inertia term (``--inertia``) needs of ``split``, every frame decoded from its
+    sequence's middle frame's code (one code per sequence, as make eval decodes): the head's
+    inputs ``X`` (N, n_in); per garment vertex (``garment`` (V,) bool) its blended skinning
+    rotation ``R`` (N, G, 3, 3) and the world position of the frozen pose-only clothing
+    ``known`` = LBS(rest + static) + root translation (N, G, 3) mm; the outfit's output mask
+    ``mask`` (N, G); and ``triplets`` (M,): the frames t whose t − 1 and t − 2 are of its sequence.
+    World, body frame, millimetres."""
+    from cape_addon.core.body import blend_transforms, forward_kinematics
+
+    dec = model.decoder
+    P, D = dec.cfg.pose_dim, dec.cfg.motion_size
+    N = len(split)
+    idx = np.arange(N)
+    mid = np.empty(N, np.int64)
+    for s_ in np.unique(split.seq):
+        rows = idx[split.seq == s_]
+        mid[rows] = rows[len(rows) // 2]
+    codes = _codes(model, split)[mid]
+    g = np.flatnonzero(garment)
+    G = forward_kinematics(body.joints, body.parents, split._rot.reshape(N, 24, 3, 3))
+    A = blend_transforms(body.weights[g], G).astype(np.float32)  # (N, G, 3, 4)
+    known = np.zeros((N, len(g), 3), np.float32)
+    t0 = time.time()
+    with torch.no_grad():
+        for s_ in range(0, N, batch):
+            r = idx[s_:s_ + batch]
+            cond = split.pose[r].copy()
+            cond[:, P + D] = 0.0
+            static = dec(torch.from_numpy(codes[r]), torch.from_numpy(cond), torch.from_numpy(split.outfit[r])).numpy()[:, g]
+            pts = body.vertices[g][None] + static
+            known[r] = (np.einsum("bvik,bvk->bvi", A[r, :, :, :3], pts) + A[r, :, :, 3] + split._trans[r, None]) * 1000
+            if s_ // batch % 20 == 0:
+                log(f"  inertia set {s_ + len(r)}/{N} ({time.time() - t0:.0f} s)")
+    seq = split.seq
+    triplets = np.flatnonzero((idx >= 2) & (seq == np.roll(seq, 1)) & (seq == np.roll(seq, 2)))
+    X = np.concatenate([codes, split.pose[:, :P + D], split.outfit], 1).astype(np.float32)
+    mask = (split.outfit @ dec.out_mask.numpy())[:, g].astype(np.float32)
+    return {"X": X, "R": np.ascontiguousarray(A[..., :3]), "known": known, "mask": mask, "triplets": triplets, "g": g}
+
+
+def inertia_terms(head, ins: dict, t: np.ndarray, kappa: float = 0.0) -> torch.Tensor:
+    """(len(t), G) per garment vertex at frames ``t`` (of :func:`inertia_set`), in mm² per
+    frame²: the squared norm of the second difference in time of its world position, the head's
+    output h added at dynamics 1 (masked like the decoder's), plus ``kappa`` · ‖h‖² at t, a
+    spring holding the cloth to the pose-only clothing. Divided by m / Δt², the two are a mass's
+    inertia and a spring's energy, with kappa = (ω Δt)² for the spring's angular frequency ω."""
+    rows = np.stack([t - 2, t - 1, t], 1).reshape(-1)
+    x = torch.from_numpy(ins["known"][rows])
+    h = None
+    if head is not None:  # None: the frozen pose-only clothing alone
+        h = _head_out(head, torch.from_numpy(ins["X"][rows])).reshape(len(rows), -1, 3)[:, torch.from_numpy(ins["g"])]
+        h = h * torch.from_numpy(ins["mask"][rows])[..., None]
+        x = x + torch.einsum("bvij,bvj->bvi", torch.from_numpy(ins["R"][rows]), h)
+    x = x.reshape(len(t), 3, -1, 3)
+    a = x[:, 2] - 2 * x[:, 1] + x[:, 0]
+    out = (a * a).sum(-1)
+    if h is not None and kappa:
+        out = out + kappa * (h.reshape(len(t), 3, -1, 3)[:, 2] ** 2).sum(-1)
+    return out
+
+
+def inertia_mean(head, ins: dict, kappa: float = 0.0, batch: int = 64) -> float:
+    """The mean over triplets and garment vertices of :func:`inertia_terms`."""
+    tot = 0.0
+    with torch.no_grad():
+        for s in range(0, len(ins["triplets"]), batch):
+            tot += float(inertia_terms(head, ins, ins["triplets"][s:s + batch], kappa).mean(1).sum())
+    return tot / max(len(ins["triplets"]), 1)
+
+
+def _kappa(args, fps: float) -> float:
+    """(ω Δt)² of ``--spring`` (Hz) at the data's frame rate."""
+    return float((2 * np.pi * args.spring / fps) ** 2)
+
+
 def _input_map(cfg, Xt, inputs: str, standardize: bool):
     """(mean, scale) with x' = (x − mean) · scale the head's training input: standardised
     (with ``standardize``) and zero on the groups (z, pose, motion, outfit) not in ``inputs``."""
@@ -185,18 +270,25 @@ def _fold_inputs(head, mean, scale) -> None:
         lin.weight.copy_(w)
 
 
-def _epoch(head, opt, Xt, Tt, gmask, V, args, rng) -> float:
+def _epoch(head, opt, Xt, Tt, gmask, V, args, rng, ins: dict | None = None) -> float:
+    """One pass over the residuals in random batches; with ``ins`` (:func:`inertia_set`) each
+    step adds ``args.inertia`` × the mean inertia term of as many random triplets. Returns the
+    mean data loss."""
     perm, tot = rng.permutation(len(Xt)), 0.0
+    trip = ins["triplets"] if ins is not None else None
     for s in range(0, len(perm), args.batch):
         b = np.sort(perm[s:s + args.batch])
         x = torch.from_numpy(Xt[b])
         t = torch.from_numpy(Tt[b].astype(np.float32)).reshape(len(b), V, 3)[:, gmask]
         d = _head_out(head, x).reshape(len(b), V, 3)[:, gmask] - t
         loss = (d.norm(dim=-1) if args.loss == "l2norm" else d.abs().sum(-1)).mean()
+        tot += float(loss.detach()) * len(b)
+        if trip is not None:
+            loss = loss + args.inertia * inertia_terms(head, ins, trip[rng.integers(0, len(trip), args.batch // 3)],
+                                                       ins["kappa"]).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
-        tot += float(loss.detach()) * len(b)
     return tot / len(Xt)
 
 
@@ -222,21 +314,59 @@ def fit(args) -> dict:
         torch.nn.init.zeros_(head.mlp[-1].bias)
         mean, scale = _input_map(cfg, Xt, args.inputs, bool(args.standardize))
         Xt, Xv = (Xt - mean) * scale, (Xv - mean) * scale
+    ins_t = ins_v = None
+    if args.inertia > 0:
+        from .data.splits import dataset_body, training_splits
+
+        body = dataset_body(args.data)
+        train, val, _ = training_splits(args.data)
+        spec = cfg.network.motion_spec()
+        train.add_motion(spec)
+        val.add_motion(spec)
+        cache = os.path.join(os.path.dirname(os.path.abspath(args.out or args.checkpoint)), "dynfit_inertia.npz")
+        key = f"{os.path.getmtime(args.checkpoint)}:{os.path.abspath(args.data)}:{int(garment.sum())}"
+        if os.path.isfile(cache) and str(np.load(cache)["key"]) == key:
+            with np.load(cache) as d:
+                ins_t, ins_v = ({k[2:]: d[k] for k in d.files if k.startswith(p)} for p in ("t_", "v_"))
+            log(f"inertia sets from {cache}")
+        else:
+            ins_t, ins_v = (inertia_set(model, sp, body, garment, log=log) for sp in (train, val))
+            with replaced(cache, "inertia cache") as tmp, open(tmp, "wb") as fh:
+                np.savez(fh, key=np.array(key), **{f"t_{k}": v for k, v in ins_t.items()},
+                         **{f"v_{k}": v for k, v in ins_v.items()})
+        kappa = _kappa(args, float(train.meta.get("fps", 30.0)))
+        ins_t["kappa"] = ins_v["kappa"] = kappa
+        if args.reinit:
+            for ins in (ins_t, ins_v):
+                ins["X"] = ((ins["X"] - mean) * scale).astype(np.float32)
+        log(f"inertia: {len(ins_t['triplets'])} training triplets; validation {inertia_mean(None, ins_v):.3f} mm² "
+            "per frame² without the head")
     for p in model.parameters():
         p.requires_grad_(False)
     for p in head.parameters():
         p.requires_grad_(True)
     opt = torch.optim.AdamW(head.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    best = {"epoch": 0, "val_mm": evaluate_head(head, Xv, Tv, garment)[0]}
+
+    def scores() -> dict:
+        """Validation: the data error (mm), and with --inertia the inertia term and the objective."""
+        out = {"val_mm": evaluate_head(head, Xv, Tv, garment)[0]}
+        if ins_v is not None:
+            out["val_inertia"] = inertia_mean(head, ins_v, ins_v["kappa"])
+            out["val_objective"] = out["val_mm"] + args.inertia * out["val_inertia"]
+        return out
+
+    key = "val_objective" if ins_v is not None else "val_mm"  # what picks the epoch
+    best = {"epoch": 0, **scores()}
     best_state = {k: v.clone() for k, v in head.state_dict().items()}
     curve, bad, t0, gmask = [], 0, time.time(), torch.from_numpy(garment)
     for epoch in range(1, args.epochs + 1):
-        tr = _epoch(head, opt, Xt, Tt, gmask, V, args, rng)
-        v1 = evaluate_head(head, Xv, Tv, garment)[0]
-        curve.append({"epoch": epoch, "train_mm": tr, "val_mm": v1})
-        log(f"epoch {epoch}: train {tr:.3f}, val {v1:.3f} mm (pose-only {base_val:.3f}) {time.time() - t0:.0f} s")
-        if v1 < best["val_mm"] - 1e-4:
-            best, bad = {"epoch": epoch, "val_mm": v1}, 0
+        tr = _epoch(head, opt, Xt, Tt, gmask, V, args, rng, ins_t)
+        sc = scores()
+        curve.append({"epoch": epoch, "train_mm": tr, **sc})
+        log(f"epoch {epoch}: train {tr:.3f}, " + ", ".join(f"{k} {v:.3f}" for k, v in sc.items())
+            + f" (pose-only {base_val:.3f} mm) {time.time() - t0:.0f} s")
+        if sc[key] < best[key] - 1e-4:
+            best, bad = {"epoch": epoch, **sc}, 0
             best_state = {k: v.clone() for k, v in head.state_dict().items()}
         else:
             bad += 1
@@ -247,7 +377,8 @@ def fit(args) -> dict:
         _fold_inputs(head, mean, scale)
     report = {"checkpoint": os.path.relpath(args.checkpoint), "epochs_run": len(curve), "best": best,
               "val_pose_only_mm": base_val, "val_checkpoint_head_mm": before, "curve": curve, "lr": args.lr,
-              "loss": args.loss, "inputs": args.inputs, "standardize": bool(args.standardize),
+              "loss": args.loss, "inputs": args.inputs, "standardize": bool(args.standardize), "inertia": args.inertia,
+              **({"val_inertia_pose_only": inertia_mean(None, ins_v), "spring_hz": args.spring} if ins_v is not None else {}),
               "anchors": "the frame's own code and another random frame's (train); the sequence's middle frame's (val)",
               "seconds": round(time.time() - t0, 1)}
     if args.out:
@@ -273,6 +404,12 @@ def main(argv=None) -> int:
     ap.add_argument("--standardize", type=int, default=1, help="standardise the head's inputs (folded into its first layer)")
     ap.add_argument("--reinit", type=int, default=1, help="start the head afresh (1) or from the checkpoint's (0)")
     ap.add_argument("--weight-decay", type=float, default=0.0)
+    ap.add_argument("--inertia", type=float, default=0.0,
+                    help="weight (per mm² per frame²) of the inertia term: the squared second difference in time of every "
+                         "garment vertex's world position, the head's output included (0: none)")
+    ap.add_argument("--spring", type=float, default=3.0,
+                    help="with --inertia: the frequency (Hz) of the spring that holds the head's output to zero "
+                         "(adds (2π·spring/fps)² · ‖h‖² to the inertia term)")
     ap.add_argument("--quiet", dest="verbose", action="store_false")
     ap.add_argument("--threads", type=int, default=0)
     args = ap.parse_args(argv)

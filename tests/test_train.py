@@ -709,6 +709,22 @@ def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
             pose[:, -1] = a_
             e[a_] = float((fitted.decoder(z, pose, outfit) - x).norm(dim=-1).mean()) * 1000
     assert e[1.0] < 0.6 * e[0.0], e
+    # with the inertia term the head trades fit for a clothing that accelerates less in the world:
+    # measured on the validation frames for both heads, the same way, it is well below the fit's
+    from capenet.data.splits import dataset_body
+    from capenet.dynfit import inertia_mean, inertia_set
+
+    out_i = tmp_path / "run" / "dynfit_i.pt"
+    assert dynfit_main(["--checkpoint", str(tmp_path / "run" / "best.pt"), "--data", str(data), "--out", str(out_i),
+                        "--epochs", "20", "--patience", "5", "--lr", "3e-3", "--threads", "1", "--inertia", "10", "--spring", "0"]) == 0
+    rep3 = json.loads(out_i.with_suffix(".json").read_text())
+    assert rep3["inertia"] == 10.0 and rep3["spring_hz"] == 0.0 and "val_objective" in rep3["best"], rep3["best"]
+    body_ = dataset_body(str(data))
+    acc = {}
+    for name, path in (("fit", out), ("inertia", out_i)):
+        m, _ = load_checkpoint(str(path), hier)
+        acc[name] = inertia_mean(m.decoder.dynamic, inertia_set(m.eval(), val, body_, np.ones(len(V), bool), log=lambda s: None))
+    assert acc["inertia"] < 0.9 * acc["fit"], acc
 
 
 def test_vertex_kinematics_are_the_past_motion_in_each_vertex_frame(body):
@@ -738,6 +754,43 @@ def test_vertex_kinematics_are_the_past_motion_in_each_vertex_frame(body):
     k2 = vertex_kinematics(small, rot, later, fps, verts)
     np.testing.assert_array_equal(k2[:6], k[:6])
     assert np.abs(k2[6] - k[6]).max() > 1.0
+
+
+def test_the_inertia_term_is_the_squared_world_acceleration_of_the_clothing():
+    """dynfit's inertia term: per garment vertex, the squared second difference in time of its
+    world position, the pose-only clothing's (given) plus the head's output (mm) turned by the
+    vertex's skinning rotation and cut by the outfit's mask; a head that cancels the clothing's
+    acceleration brings it to zero."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from capenet.dynfit import inertia_terms
+    from cape_addon.core.rotations import axis_angle_to_matrix
+
+    rng = np.random.default_rng(0)
+    T, G, V = 4, 3, 5
+    g = np.array([0, 2, 4])
+    known = rng.normal(size=(T, G, 3)).astype(np.float32)
+    R = axis_angle_to_matrix(rng.normal(size=(T * G, 3))).reshape(T, G, 3, 3).astype(np.float32)
+    mask = np.ones((T, G), np.float32)
+    mask[:, 1] = 0.0  # vertex 2 is off this outfit's mask
+    H = rng.normal(size=(T, V, 3)).astype(np.float32)  # the head's output per frame (mm)
+    # a "head" whose output is row t of H: inputs one-hot in the frame, basis H / 10
+    head = SimpleNamespace(mlp=torch.nn.Identity(), basis=torch.from_numpy(H.reshape(T, -1) / 10.0))
+    ins = {"X": np.eye(T, dtype=np.float32), "known": known, "R": R, "mask": mask, "g": g}
+    got = inertia_terms(head, ins, np.array([2, 3])).numpy()
+    x = known + np.einsum("tvij,tvj->tvi", R, H[:, g] * mask[..., None])
+    want = ((x[2:] - 2 * x[1:-1] + x[:-2]) ** 2).sum(-1)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    bare = inertia_terms(None, ins, np.array([2, 3])).numpy()
+    np.testing.assert_allclose(bare, ((known[2:] - 2 * known[1:-1] + known[:-2]) ** 2).sum(-1), rtol=1e-5, atol=1e-5)
+    # the head that undoes the clothing's motion (world positions held still) has none
+    still = np.zeros_like(H)
+    still[:, g] = np.einsum("tvji,tvj->tvi", R, known[0] - known)
+    head.basis = torch.from_numpy(still.reshape(T, -1) / 10.0)
+    ins["mask"] = np.ones_like(mask)
+    assert inertia_terms(head, ins, np.array([2, 3])).abs().max() < 1e-8 + 1e-5
 
 
 def test_kinematic_r2_finds_a_linear_response_and_nothing_in_noise():
