@@ -183,11 +183,7 @@ def inertia_set(model, split, body, garment: np.ndarray, batch: int = 32, log=pr
     P, D = dec.cfg.pose_dim, dec.cfg.motion_size
     N = len(split)
     idx = np.arange(N)
-    mid = np.empty(N, np.int64)
-    for s_ in np.unique(split.seq):
-        rows = idx[split.seq == s_]
-        mid[rows] = rows[len(rows) // 2]
-    codes = _codes(model, split)[mid]
+    codes = _codes(model, split)[anchors(split, None, middle=True)[:, 1]]
     g = np.flatnonzero(garment)
     G = forward_kinematics(body.joints, body.parents, split._rot.reshape(N, 24, 3, 3))
     A = blend_transforms(body.weights[g], G).astype(np.float32)  # (N, G, 3, 4)
@@ -208,6 +204,29 @@ def inertia_set(model, split, body, garment: np.ndarray, batch: int = 32, log=pr
     X = np.concatenate([codes, split.pose[:, :P + D], split.outfit], 1).astype(np.float32)
     mask = (split.outfit @ dec.out_mask.numpy())[:, g].astype(np.float32)
     return {"X": X, "R": np.ascontiguousarray(A[..., :3]), "known": known, "mask": mask, "triplets": triplets, "g": g}
+
+
+def _inertia_sets(args, model, spec, garment: np.ndarray, log) -> tuple[dict, dict]:
+    """(training, validation) :func:`inertia_set` with the data's frame rate (``fps``), computed
+    once per checkpoint, dataset and garment and kept beside the output (``dynfit_inertia.npz``),
+    like the residuals."""
+    cache = os.path.join(os.path.dirname(os.path.abspath(args.out or args.checkpoint)), "dynfit_inertia.npz")
+    key = f"{os.path.getmtime(args.checkpoint)}:{os.path.abspath(args.data)}:{int(garment.sum())}:with-fps"
+    if os.path.isfile(cache) and str(np.load(cache)["key"]) == key:
+        log(f"inertia sets from {cache}")
+        with np.load(cache) as d:
+            return tuple({k[2:]: d[k] for k in d.files if k.startswith(p)} for p in ("t_", "v_"))
+    from .data.splits import dataset_body, training_splits
+
+    body = dataset_body(args.data)
+    train, val, _ = training_splits(args.data)
+    sets = []
+    for sp in (train, val):
+        sp.add_motion(spec)
+        sets.append(dict(inertia_set(model, sp, body, garment, log=log), fps=np.array(float(sp.meta.get("fps", 30.0)))))
+    with replaced(cache, "inertia cache") as tmp, open(tmp, "wb") as fh:  # a kill leaves no half cache
+        np.savez(fh, key=np.array(key), **{f"t_{k}": v for k, v in sets[0].items()}, **{f"v_{k}": v for k, v in sets[1].items()})
+    return sets[0], sets[1]
 
 
 def inertia_terms(head, ins: dict, t: np.ndarray, kappa: float = 0.0) -> torch.Tensor:
@@ -316,26 +335,9 @@ def fit(args) -> dict:
         Xt, Xv = (Xt - mean) * scale, (Xv - mean) * scale
     ins_t = ins_v = None
     if args.inertia > 0:
-        from .data.splits import dataset_body, training_splits
-
-        body = dataset_body(args.data)
-        train, val, _ = training_splits(args.data)
-        spec = cfg.network.motion_spec()
-        train.add_motion(spec)
-        val.add_motion(spec)
-        cache = os.path.join(os.path.dirname(os.path.abspath(args.out or args.checkpoint)), "dynfit_inertia.npz")
-        key = f"{os.path.getmtime(args.checkpoint)}:{os.path.abspath(args.data)}:{int(garment.sum())}"
-        if os.path.isfile(cache) and str(np.load(cache)["key"]) == key:
-            with np.load(cache) as d:
-                ins_t, ins_v = ({k[2:]: d[k] for k in d.files if k.startswith(p)} for p in ("t_", "v_"))
-            log(f"inertia sets from {cache}")
-        else:
-            ins_t, ins_v = (inertia_set(model, sp, body, garment, log=log) for sp in (train, val))
-            with replaced(cache, "inertia cache") as tmp, open(tmp, "wb") as fh:
-                np.savez(fh, key=np.array(key), **{f"t_{k}": v for k, v in ins_t.items()},
-                         **{f"v_{k}": v for k, v in ins_v.items()})
-        kappa = _kappa(args, float(train.meta.get("fps", 30.0)))
-        ins_t["kappa"] = ins_v["kappa"] = kappa
+        ins_t, ins_v = _inertia_sets(args, model, cfg.network.motion_spec(), garment, log)
+        ins_t["kappa"] = ins_v["kappa"] = _kappa(args, float(ins_t.pop("fps")))
+        ins_v.pop("fps")
         if args.reinit:
             for ins in (ins_t, ins_v):
                 ins["X"] = ((ins["X"] - mean) * scale).astype(np.float32)

@@ -217,20 +217,31 @@ class TestSplit:
         return encode(self.bundle, disp, threads=self.threads)[0]
 
 
+def repeats_of(phase_meta: dict) -> dict[int, int]:
+    """{sequence index: index of its repeat} of a phase's meta (``meta["phases"][phase]``)."""
+    names, infos = phase_meta.get("sequences", []), phase_meta.get("info", [])
+    return {names.index(i["repeat_of"]): j for j, i in enumerate(infos) if i.get("repeat_of") in names}
+
+
 def repeat_rows(test) -> tuple[dict, int]:
     """The test split's repeats (a sequence simulated again with its cloth 0.1 % heavier,
     docs/training-data.md): ({sequence id: rows of its repeat}, the number of rows before them).
-    Every measure but the noise floor reads only those first rows; the repeats come last."""
-    ph = test.meta.get("phases", {}).get("test", {})
-    names, infos = ph.get("sequences", []), ph.get("info", [])
+    Every measure but the noise floor reads only those first rows; the repeats come last, each
+    with its sequence's frames and motion (else SystemExit)."""
     seqs = np.asarray(test.seq)
-    rep = {names.index(i["repeat_of"]): j for j, i in enumerate(infos) if i.get("repeat_of") in names}
+    rep = repeats_of(test.meta.get("phases", {}).get("test", {}))
     if not rep:
         return {}, len(seqs)
     first = int(np.flatnonzero(np.isin(seqs, list(rep.values())))[0])
     if not np.isin(seqs[first:], list(rep.values())).all():
         raise SystemExit("the test split's repeats are not its last sequences: pack it again with make simdata")
-    return {b: np.flatnonzero(seqs == j) for b, j in rep.items()}, first
+    out = {}
+    for b, j in rep.items():
+        rows, own = np.flatnonzero(seqs == j), np.flatnonzero(seqs == b)
+        if len(rows) != len(own) or not np.allclose(test.rot[rows], test.rot[own], atol=1e-5):
+            raise SystemExit(f"the test split's repeat {j} does not play the motion of its sequence {b}: simulate it again")
+        out[b] = rows
+    return out, first
 
 
 def covered_vertices(disp, n: int) -> np.ndarray:
@@ -312,9 +323,7 @@ def posedep_sequence(t: TestSplit, rows: np.ndarray, repeat: np.ndarray | None =
     preds = [("cape", rec), ("cape_anchored", anchored), ("rigid", np.broadcast_to(g0, gt.shape))]
     if t.motion is not None:
         preds.append(("dynamics_zero", t.dec.decode(mu, t.pose[rows], t.outfit[rows], motion=t.mo(rows), dynamics=0.0)))
-    if repeat is not None:
-        if len(repeat) != len(rows) or not np.allclose(t.test.rot[repeat], t.test.rot[rows], atol=1e-5):
-            raise SystemExit("a repeat in the test split does not play its sequence's motion: simulate it again")
+    if repeat is not None:  # its frames and motion are its sequence's (checked by repeat_rows)
         rep = np.asarray(t.test.disp[repeat[0]:repeat[-1] + 1], np.float32)
         preds += [("simulator_repeat", rep), ("simulator_repeat_anchored", g0 + (rep - rep[rows == k0]))]
     # the frames that revisit a pose of their sequence (quasi_static's pairs): what a pose-only
@@ -338,7 +347,7 @@ def pose_dependence(t: TestSplit, report: dict) -> None:
     pd, pd_cloth = {k: [] for k in keys}, {k: [] for k in keys}
     offsets = []  # frames between each decoded frame and its sequence's encoded frame
     same_pose: dict[str, list] = {}
-    noise: dict[str, list] = {"offsets": [], "same_pose": []}  # the sequences with a repeat
+    noise_off, noise_err, noise_same = [], {}, []  # the sequences with a repeat
     for sid in np.unique(seqs):
         rows = np.flatnonzero(seqs == sid)
         if len(rows) < 3:
@@ -346,10 +355,10 @@ def pose_dependence(t: TestSplit, report: dict) -> None:
         off, errs, same_err = posedep_sequence(t, rows, t.repeats.get(int(sid)))
         offsets.append(off)
         if "simulator_repeat" in errs:
-            noise["offsets"].append(off)
+            noise_off.append(off)
             for key, (_, e_cloth) in errs.items():
-                noise.setdefault(key, []).append(e_cloth)
-            noise["same_pose"].append(same_err)
+                noise_err.setdefault(key, []).append(e_cloth)
+            noise_same.append(same_err)
         for key, (e_all, e_cloth) in errs.items():
             if key in pd:
                 pd[key].append(e_all)
@@ -358,8 +367,8 @@ def pose_dependence(t: TestSplit, report: dict) -> None:
             if key != "simulator_repeat":
                 same_pose.setdefault(key, []).append(e)
     mm = lambda v: float(np.concatenate(v).mean() * 1000)  # noqa: E731
-    if noise["offsets"]:
-        report["noise_floor"] = noise_floor(noise, len(offsets))
+    if noise_off:
+        report["noise_floor"] = noise_floor(noise_off, noise_err, noise_same, len(offsets))
     report["cape"].update(posedep_mean_mm=mm(pd["cape"]), posedep_garment_mm=mm(pd_cloth["cape"]),
                           posedep_anchored_mean_mm=mm(pd["cape_anchored"]), posedep_anchored_garment_mm=mm(pd_cloth["cape_anchored"]))
     report["rigid"] = {"posedep_mean_mm": mm(pd["rigid"]), "posedep_garment_mm": mm(pd_cloth["rigid"])}
@@ -379,21 +388,22 @@ def pose_dependence(t: TestSplit, report: dict) -> None:
     report["posedep_garment_by_offset_mm"] = by
 
 
-def noise_floor(noise: dict, n_sequences: int) -> dict:
+def noise_floor(offsets: list, errs: dict, same_pose: list, n_sequences: int) -> dict:
     """The simulator against itself (:func:`posedep_sequence` with a repeat), over the test
-    sequences that have a repeat: mean garment errors (mm) of CAPE, rigid and the repeat, plain
-    and anchored, overall and by distance from the encoded frame, and on the frames that revisit a
-    pose. What the repeat misses of its sequence is the solver's own path (contact, fold choice):
-    no prediction from the motion can be expected to come closer to one simulation than another
-    simulation of the same motion does (the mean of many would, by about 1/√2 in rms)."""
-    off = np.concatenate(noise["offsets"])
-    keys = [k for k in noise if k not in ("offsets", "same_pose")]
-    offsets = sorted(int(o) for o in np.unique(off) if (off == o).sum() >= len(noise["offsets"]))
-    out = {"sequences": len(noise["offsets"]), "of_sequences": n_sequences, "mass_change": REPEAT_MASS,
-           "garment_mm": {k: float(np.concatenate(noise[k]).mean() * 1000) for k in keys},
-           "by_offset_mm": {"offset_frames": offsets, **{k: [float(np.concatenate(noise[k])[off == o].mean() * 1000)
-                                                            for o in offsets] for k in keys}}}
-    same = [s for s in noise["same_pose"] if s]
+    sequences that have a repeat (per sequence: its frames' distances from the encoded frame
+    ``offsets``, {prediction: garment errors (m)} ``errs`` and the same-pose errors): mean garment
+    errors (mm) of CAPE, rigid and the repeat, plain and anchored, overall and by distance from
+    the encoded frame, and on the frames that revisit a pose. What the repeat misses of its
+    sequence is the solver's own path (contact, fold choice): no prediction from the motion can be
+    expected to come closer to one simulation than another simulation of the same motion does
+    (the mean of many would, by about 1/√2 in rms)."""
+    off = np.concatenate(offsets)
+    at = sorted(int(o) for o in np.unique(off) if (off == o).sum() >= len(offsets))
+    out = {"sequences": len(offsets), "of_sequences": n_sequences, "mass_change": REPEAT_MASS,
+           "garment_mm": {k: float(np.concatenate(v).mean() * 1000) for k, v in errs.items()},
+           "by_offset_mm": {"offset_frames": at, **{k: [float(np.concatenate(v)[off == o].mean() * 1000) for o in at]
+                                                    for k, v in errs.items()}}}
+    same = [s for s in same_pose if s]
     if same:
         out["same_pose_garment_mm"] = {k: float(np.concatenate([s[k] for s in same]).mean() * 1000) for k in same[0]}
         out["same_pose_frames"] = int(sum(len(s["cape"]) for s in same))
@@ -650,7 +660,7 @@ def splits_of(data_dir: str) -> dict:
         frames = info.get("frames", len(np.load(os.path.join(data_dir, f"{ph}_pose.npy"), mmap_mode="r")))
         out[ph] = {"frames": int(frames), "sequences": len(info["sequences"]) if "sequences" in info else
                    (int(len(np.unique(seq))) if seq is not None else None)}
-        rep = [j for j, i in enumerate(info.get("info", [])) if i.get("repeat_of")]
+        rep = list(repeats_of(info).values())
         if rep and seq is not None:  # the repeats (make eval's noise floor) apart from the phase's own sequences
             n_rep = int(np.isin(seq, rep).sum())
             out[ph].update(frames=int(frames) - n_rep, sequences=out[ph]["sequences"] - len(rep),

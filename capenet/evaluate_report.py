@@ -33,11 +33,27 @@ def posedep_from(report: dict, frames: int = TARGETS["posedep_from_frames"],
                  keys=("cape", "rigid", "cape_anchored")) -> dict | None:
     """Mean garment-vertex pose-dependence error (mm) over offsets ≥ ``frames`` from the encoded
     frame, for ``keys`` (CAPE, rigid, CAPE anchored); None where the sequences are too short."""
-    by = report["posedep_garment_by_offset_mm"]
+    return mean_from(report["posedep_garment_by_offset_mm"], frames, keys)
+
+
+def mean_from(by: dict, frames: int, keys) -> dict | None:
+    """{key: the mean of ``by[key]`` over the offsets ``by["offset_frames"]`` ≥ ``frames``}; None
+    where there are none."""
     sel = [i for i, o in enumerate(by["offset_frames"]) if o >= frames]
     if not sel:
         return None
     return {k: float(np.mean([by[k][i] for i in sel])) for k in keys}
+
+
+def below_rigid_at_every(by: dict, key: str, share: float, frames: int) -> bool | None:
+    """Whether ``by[key]`` is at most (1 − ``share``) × rigid at every offset ≥ ``frames`` (strictly
+    below it for ``share`` 0); None where there are no such offsets."""
+    sel = [i for i, o in enumerate(by["offset_frames"]) if o >= frames]
+    if not sel:
+        return None
+    if share == 0:
+        return all(by[key][i] < by["rigid"][i] for i in sel)
+    return all(by[key][i] <= (1 - share) * by["rigid"][i] for i in sel)
 
 
 def checks(report: dict) -> dict:
@@ -59,13 +75,12 @@ def checks(report: dict) -> dict:
         out["inside_raw_at_most_1pct"] = report["samples"]["inside_raw_fraction"] <= TARGETS["inside_raw"]
     by = report.get("posedep_garment_by_offset_mm")
     if by:
-        near = [i for i, o in enumerate(by["offset_frames"]) if o >= TARGETS["posedep_below_rigid_from"]]
-        if near:
-            out["posedep_below_rigid_at_every_offset_from_3"] = all(by["cape"][i] < by["rigid"][i] for i in near)
-        ten = [i for i, o in enumerate(by["offset_frames"]) if o >= TARGETS["posedep_from_frames"]]
-        if ten:
-            out["posedep_30pct_below_rigid_at_every_offset_from_10"] = all(
-                by["cape"][i] <= (1 - TARGETS["posedep_below_rigid"]) * by["rigid"][i] for i in ten)
+        near = below_rigid_at_every(by, "cape", 0.0, TARGETS["posedep_below_rigid_from"])
+        if near is not None:
+            out["posedep_below_rigid_at_every_offset_from_3"] = near
+        ten = below_rigid_at_every(by, "cape", TARGETS["posedep_below_rigid"], TARGETS["posedep_from_frames"])
+        if ten is not None:
+            out["posedep_30pct_below_rigid_at_every_offset_from_10"] = ten
     if "style" in report:
         out["style_samples_70pct_of_data_spread"] = report["style"]["ratio"] >= TARGETS["style_share"]
     if "folds" in report:
@@ -207,12 +222,9 @@ def noise_floor_lines(report: dict) -> list[str]:
         return []
     g, b = nf["garment_mm"], nf["by_offset_mm"]
     off = np.asarray(b["offset_frames"])
-    far = lambda k: float(np.mean(np.asarray(b[k])[off >= TARGETS["posedep_from_frames"]]))  # noqa: E731
+    far = mean_from(b, TARGETS["posedep_from_frames"], g)
     at = lambda k, o: b[k][int(np.flatnonzero(off == o)[0])] if (off == o).any() else None  # noqa: E731
-    below = lambda k: 1 - far(k) / far("rigid")  # noqa: E731
-    near = off >= TARGETS["posedep_below_rigid_from"]
-    ten = off >= TARGETS["posedep_from_frames"]
-    every = lambda k, share, sel: all(b[k][i] <= (1 - share) * b["rigid"][i] for i in np.flatnonzero(sel))  # noqa: E731
+    below = lambda k: 1 - far[k] / far["rigid"]  # noqa: E731
     lines = [f"The simulator against itself (the noise floor): each of {nf['sequences']} of the {nf['of_sequences']} test "
              f"sequences was simulated a second time, the same motion and garment with the cloth {100 * nf['mass_change']:g} % "
              "heavier (docs/training-data.md), and that second run is scored as a prediction of the first, like CAPE: "
@@ -225,7 +237,7 @@ def noise_floor_lines(report: dict) -> list[str]:
              "simulator_repeat": "the simulator run again", "simulator_repeat_anchored": "the simulator run again, anchored"}
     for k, name in names.items():
         if k in g:
-            lines.append(f"| {name} | {g[k]:.2f} | {_num(at(k, 3))} | {_num(at(k, 10))} | {far(k):.2f} | "
+            lines.append(f"| {name} | {g[k]:.2f} | {_num(at(k, 3))} | {_num(at(k, 10))} | {far[k]:.2f} | "
                          + ("–" if k == "rigid" else f"{100 * below(k):.0f} %") + " |")
     sp = nf.get("same_pose_garment_mm")
 
@@ -236,9 +248,11 @@ def noise_floor_lines(report: dict) -> list[str]:
             i -= 1
         return f"from {off[i]} frames on" if i < len(off) else "at no distance"
 
+    ten = below_rigid_at_every(b, "simulator_repeat", TARGETS["posedep_below_rigid"], TARGETS["posedep_from_frames"])
+    near = below_rigid_at_every(b, "simulator_repeat", 0.0, TARGETS["posedep_below_rigid_from"])
     lines += ["", f"So another simulation of the same motion is {100 * below('simulator_repeat'):.0f} % below rigid from 10 "
-              f"frames on ({'at least' if every('simulator_repeat', TARGETS['posedep_below_rigid'], ten) else 'not at least'} "
-              f"30 % at every distance ≥ 10) and {'below' if every('simulator_repeat', 0.0, near) else 'not below'} it at every "
+              f"frames on ({'at least' if ten else 'not at least'} "
+              f"30 % at every distance ≥ 10) and {'below' if near else 'not below'} it at every "
               f"distance ≥ 3 (below it {below_from('simulator_repeat')}); anchored, {100 * below('simulator_repeat_anchored'):.0f} % "
               f"(below rigid {below_from('simulator_repeat_anchored')}). CAPE: {100 * below('cape'):.0f} % "
               f"(below rigid {below_from('cape')})."

@@ -718,6 +718,11 @@ def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
     assert dynfit_main(["--checkpoint", str(tmp_path / "run" / "best.pt"), "--data", str(data), "--out", str(out_i),
                         "--epochs", "20", "--patience", "5", "--lr", "3e-3", "--threads", "1", "--inertia", "10", "--spring", "0"]) == 0
     rep3 = json.loads(out_i.with_suffix(".json").read_text())
+    # again: the inertia sets come from their cache beside the output, and the fit is the same
+    assert (tmp_path / "run" / "dynfit_inertia.npz").is_file()
+    assert dynfit_main(["--checkpoint", str(tmp_path / "run" / "best.pt"), "--data", str(data), "--out", str(out_i),
+                        "--epochs", "20", "--patience", "5", "--lr", "3e-3", "--threads", "1", "--inertia", "10", "--spring", "0"]) == 0
+    assert json.loads(out_i.with_suffix(".json").read_text())["best"] == rep3["best"]
     assert rep3["inertia"] == 10.0 and rep3["spring_hz"] == 0.0 and "val_objective" in rep3["best"], rep3["best"]
     body_ = dataset_body(str(data))
     acc = {}
@@ -754,6 +759,30 @@ def test_vertex_kinematics_are_the_past_motion_in_each_vertex_frame(body):
     k2 = vertex_kinematics(small, rot, later, fps, verts)
     np.testing.assert_array_equal(k2[:6], k[:6])
     assert np.abs(k2[6] - k[6]).max() > 1.0
+
+
+def test_repeats_that_are_not_last_or_not_their_sequences_motion_are_refused():
+    """make eval reads the repeats after the split's own sequences, each with its sequence's
+    frames and motion; a split packed otherwise stops with a message before any measure."""
+    from types import SimpleNamespace
+
+    from capenet.evaluate import repeat_rows
+
+    rot = np.tile(np.eye(3, dtype=np.float32).reshape(1, 9), (9, 24))
+    rot[:3] += np.linspace(0, 0.3, 3)[:, None]  # sequence 0's motion, repeated by sequence 2
+    rot[6:] = rot[:3]
+    meta = {"phases": {"test": {"sequences": ["a", "b", "a_repeat"], "info": [{}, {}, {"repeat_of": "a"}]}}}
+    split = lambda seq, r=rot: SimpleNamespace(meta=meta, seq=np.array(seq), rot=r)  # noqa: E731
+    rep, own = repeat_rows(split([0, 0, 0, 1, 1, 1, 2, 2, 2]))
+    assert own == 6 and list(rep) == [0] and list(rep[0]) == [6, 7, 8]
+    with pytest.raises(SystemExit, match="repeats are not its last sequences"):
+        repeat_rows(split([0, 0, 0, 2, 2, 2, 1, 1, 1]))
+    other = rot.copy()
+    other[7] += 0.1
+    with pytest.raises(SystemExit, match="repeat 2 does not play the motion of its sequence 0"):
+        repeat_rows(split([0, 0, 0, 1, 1, 1, 2, 2, 2], other))
+    with pytest.raises(SystemExit, match="repeat 2 does not play the motion of its sequence 0"):
+        repeat_rows(split([0, 0, 0, 1, 1, 1, 1, 2, 2]))
 
 
 def test_the_inertia_term_is_the_squared_world_acceleration_of_the_clothing():
