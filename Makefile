@@ -102,8 +102,12 @@ train: $(STAMP)
 
 # Stage two of a motion model: the dynamic head alone fitted to the frozen pose-only network's
 # residuals (capenet.dynfit); writes $(RUN)/dynfit.pt and dynfit.json (make bundle does not use it).
+# Without $(RUN)/best.pt it starts from the shipped network's kept weights ($(WEIGHTS)).
+# DYNFIT_ARGS: more options, e.g. DYNFIT_ARGS="--reinit 0 --fold 7" (python -m capenet.dynfit -h).
+DYNFIT_ARGS ?=
 dynfit: $(STAMP)
-	$(PY) -m capenet.dynfit --checkpoint $(RUN)/best.pt --data $(DATA) --out $(RUN)/dynfit.pt --threads $(THREADS)
+	$(PY) -m capenet.dynfit --checkpoint $(if $(wildcard $(RUN)/best.pt),$(RUN)/best.pt,$(WEIGHTS)) --data $(DATA) \
+	  --out $(RUN)/dynfit.pt --threads $(THREADS) $(DYNFIT_ARGS)
 
 # The unconditioned CoMA-style autoencoder baseline of the evaluation: the default network and
 # data, trained from scratch (configs/scratch.toml; the default config fine-tunes from v3's weights).

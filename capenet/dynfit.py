@@ -32,6 +32,15 @@ output to the pose-only clothing; every frame decoded from its sequence's middle
 (:func:`inertia_set`, cached beside the output as ``dynfit_inertia.npz``). The epoch is then
 picked by the validation objective (residual + W · that term). Measured: docs/evaluation.md,
 History 12.
+
+``--fold W`` adds the training's fold loss (:func:`capenet.losses.fold_loss`, in millimetres): per
+garment vertex, | ‖L(static + h)‖ − ‖L(simulator)‖ |, L the uniform mesh Laplacian. L is linear, so
+L(static) = L(simulator) − L(target) and the term needs, besides the residuals, only the
+simulator's Laplacian per frame (:func:`laplacian_set`, cached as ``dynfit_laplacian.npz``: it
+depends on the data alone). The epoch is then picked by residual + W · the term on validation.
+
+``--checkpoint`` also takes the shipped network's weights (``models/weights/*.npz``, what
+``make bundle`` keeps in git), so a fresh clone can fit the head without the training run.
 """
 from __future__ import annotations
 
@@ -132,17 +141,36 @@ def evaluate_head(head, X, T, vmask, batch: int = 256) -> tuple[float, float]:
 
 
 def _load(args):
-    """(checkpoint state, config, model in eval mode) of a motion model's checkpoint."""
+    """(checkpoint state, config, model in eval mode) of a motion model's checkpoint, or of the
+    network weights :func:`capenet.checkpoint.save_weights` kept (``.npz``: the state then holds
+    their config, metadata and encoder and decoder, the discriminator at its initialisation)."""
     from .mesh import HIERARCHY_CACHE, cached_hierarchy
     from .data.splits import dataset_body
 
-    st = load_state(args.checkpoint)
-    cfg = config_from_dict(st["config"], st.get("config_path", args.checkpoint))
+    body = dataset_body(args.data)
+    if args.checkpoint.endswith(".npz"):
+        import json
+
+        from cape_addon.core.npzio import load_npz
+
+        from .checkpoint import load_weights
+
+        model, meta = load_weights(args.checkpoint)
+        if model.graph.sizes[0] != body.n_vertices:
+            raise SystemExit(f"{args.checkpoint}: a network for {model.graph.sizes[0]} vertices, the data's body has "
+                             f"{body.n_vertices}")
+        st = {"config": json.loads(str(load_npz(args.checkpoint)["config.json"][0])), "meta": meta,
+              "config_path": args.checkpoint}
+        cfg = config_from_dict(st["config"], args.checkpoint)
+    else:
+        st = load_state(args.checkpoint)
+        cfg = config_from_dict(st["config"], st.get("config_path", args.checkpoint))
+        model = None
     if cfg.network.motion_spec() is None:
         raise SystemExit(f"{args.checkpoint}: a pose-only network (no motion input): nothing to fit")
-    body = dataset_body(args.data)
-    model = CAPE(cached_hierarchy(body.vertices, body.faces, HIERARCHY_CACHE), cfg.network)
-    model.load_state_dict(st["model"])
+    if model is None:
+        model = CAPE(cached_hierarchy(body.vertices, body.faces, HIERARCHY_CACHE), cfg.network)
+        model.load_state_dict(st["model"])
     return st, cfg, model.eval()
 
 
@@ -229,6 +257,79 @@ def _inertia_sets(args, model, spec, garment: np.ndarray, log) -> tuple[dict, di
     return sets[0], sets[1]
 
 
+def laplacian_set(split, out_mask: np.ndarray, edges: np.ndarray, batch: int = 64) -> np.ndarray:
+    """(N, V, 3) float16 mm: the uniform mesh Laplacian (:func:`capenet.losses.uniform_laplacian`
+    over ``edges`` (E, 2)) of every frame's simulated displacements on the outfit's output mask
+    (``out_mask`` (n_outfits, V)), what :func:`residuals` takes its targets from."""
+    from .losses import uniform_laplacian
+
+    N, V = len(split), split.disp.shape[1]
+    out = np.zeros((N, V, 3), np.float16)
+    e = torch.from_numpy(np.asarray(edges, np.int64))
+    for s in range(0, N, batch):
+        m = (split.outfit[s:s + batch] @ out_mask)[..., None]
+        d = torch.from_numpy((np.asarray(split.disp[s:s + batch], np.float32) * m * 1000).astype(np.float32))
+        out[s:s + batch] = uniform_laplacian(d, e).numpy()
+    return out
+
+
+def _laplacian_sets(args, out_mask: np.ndarray, log) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(training, validation) :func:`laplacian_set` and the mesh edges (E, 2), computed once per
+    dataset and kept beside the output (``dynfit_laplacian.npz``)."""
+    from cape_addon.core.geometry import mesh_edges
+
+    from .data.splits import dataset_body, training_splits
+
+    edges = mesh_edges(dataset_body(args.data).faces)
+    cache = os.path.join(os.path.dirname(os.path.abspath(args.out or args.checkpoint)), "dynfit_laplacian.npz")
+    key = f"{os.path.abspath(args.data)}:{os.path.getmtime(os.path.join(args.data, 'train_disp.npy'))}:{len(edges)}"
+    if os.path.isfile(cache) and str(np.load(cache)["key"]) == key:
+        log(f"simulator Laplacians from {cache}")
+        with np.load(cache) as d:
+            return d["t"], d["v"], edges
+    train, val, _ = training_splits(args.data)
+    t, v = laplacian_set(train, out_mask, edges), laplacian_set(val, out_mask, edges)
+    with replaced(cache, "Laplacian cache") as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, key=np.array(key), t=t, v=v)
+    return t, v, edges
+
+
+def fold_terms(h: torch.Tensor, target: torch.Tensor, lap_sim: torch.Tensor, edges: torch.Tensor,
+               vmask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The fold loss of static + head against the simulator, from the head's output ``h`` and its
+    target ``target`` (the residual; both (B, V, 3) mm) and the simulator's Laplacian ``lap_sim``
+    (B, V, 3) mm: L(static + h) = lap_sim − L(target) + L(h). The head's output is zeroed where
+    the target is (off the outfit's output mask, as the decoder zeroes it). Returns ((B, G) the
+    per-vertex | ‖L(static + h)‖ − ‖L(simulator)‖ |, (B, G) ‖L(static + h)‖) on the ``vmask``
+    (V,) vertices, mm."""
+    from .losses import uniform_laplacian
+
+    h = h * (target.abs().amax(-1, keepdim=True) > 0)
+    lp = lap_sim + uniform_laplacian(h - target, edges)
+    lp = (lp.pow(2).sum(-1) + 1e-12).sqrt()[:, vmask]
+    return (lp - lap_sim.norm(dim=-1)[:, vmask]).abs(), lp
+
+
+def fold_scores(head, X, T, lap, edges, vmask, batch: int = 128) -> dict:
+    """Validation of the fold term: ``val_fold_mm`` its mean (mm) and ``val_folds`` the mean
+    ‖L(static + h)‖ over the simulator's on the ``vmask`` vertices (make eval's fold ratio);
+    ``lap`` (N, V, 3) the simulator's Laplacian per frame, the rows of ``X``/``T`` ANCHORS per frame."""
+    V = vmask.shape[0]
+    e = torch.from_numpy(np.asarray(edges, np.int64))
+    vm = torch.from_numpy(vmask)
+    gap = pred = sim = 0.0
+    with torch.no_grad():
+        for s in range(0, len(X), batch):
+            t = torch.from_numpy(T[s:s + batch].astype(np.float32)).reshape(-1, V, 3)
+            h = torch.zeros_like(t) if head is None else _head_out(head, torch.from_numpy(X[s:s + batch])).reshape(-1, V, 3)
+            ls = torch.from_numpy(lap[np.arange(s, s + len(t)) // ANCHORS].astype(np.float32))
+            g, lp = fold_terms(h, t, ls, e, vm)
+            gap += float(g.mean(1).sum())
+            pred += float(lp.mean(1).sum())
+            sim += float(ls.norm(dim=-1)[:, vm].mean(1).sum())
+    return {"val_fold_mm": gap / len(X), "val_folds": pred / max(sim, 1e-12)}
+
+
 def inertia_terms(head, ins: dict, t: np.ndarray, kappa: float = 0.0) -> torch.Tensor:
     """(len(t), G) per garment vertex at frames ``t`` (of :func:`inertia_set`), in mm² per
     frame²: the squared norm of the second difference in time of its world position, the head's
@@ -289,19 +390,25 @@ def _fold_inputs(head, mean, scale) -> None:
         lin.weight.copy_(w)
 
 
-def _epoch(head, opt, Xt, Tt, gmask, V, args, rng, ins: dict | None = None) -> float:
+def _epoch(head, opt, Xt, Tt, gmask, V, args, rng, ins: dict | None = None, lap: tuple | None = None) -> float:
     """One pass over the residuals in random batches; with ``ins`` (:func:`inertia_set`) each
-    step adds ``args.inertia`` × the mean inertia term of as many random triplets. Returns the
-    mean data loss."""
+    step adds ``args.inertia`` × the mean inertia term of as many random triplets, with ``lap``
+    (the simulator's Laplacian per frame (N, V, 3) and the edges, :func:`laplacian_set`)
+    ``args.fold`` × the batch's fold loss (:func:`fold_terms`). Returns the mean data loss."""
     perm, tot = rng.permutation(len(Xt)), 0.0
     trip = ins["triplets"] if ins is not None else None
     for s in range(0, len(perm), args.batch):
         b = np.sort(perm[s:s + args.batch])
         x = torch.from_numpy(Xt[b])
         t = torch.from_numpy(Tt[b].astype(np.float32)).reshape(len(b), V, 3)[:, gmask]
-        d = _head_out(head, x).reshape(len(b), V, 3)[:, gmask] - t
+        h = _head_out(head, x).reshape(len(b), V, 3)
+        d = h[:, gmask] - t
         loss = (d.norm(dim=-1) if args.loss == "l2norm" else d.abs().sum(-1)).mean()
         tot += float(loss.detach()) * len(b)
+        if lap is not None:  # rows are (frame, anchor) pairs, ANCHORS per frame
+            tt = torch.from_numpy(Tt[b].astype(np.float32)).reshape(len(b), V, 3)
+            ls = torch.from_numpy(lap[0][b // ANCHORS].astype(np.float32))
+            loss = loss + args.fold * fold_terms(h, tt, ls, lap[1], gmask)[0].mean()
         if trip is not None:
             loss = loss + args.inertia * inertia_terms(head, ins, trip[rng.integers(0, len(trip), args.batch // 3)],
                                                        ins["kappa"]).mean()
@@ -319,6 +426,8 @@ def fit(args) -> dict:
         torch.set_num_threads(args.threads)
     log = print if args.verbose else (lambda *_: None)
     st, cfg, model = _load(args)
+    if args.out:  # the caches go beside it, before it is written
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     Xt, Tt, Xv, Tv = _residual_sets(args, model, cfg.network.motion_spec(), log)
     V = Tt.shape[1] // 3
     head = model.decoder.dynamic
@@ -343,6 +452,11 @@ def fit(args) -> dict:
                 ins["X"] = ((ins["X"] - mean) * scale).astype(np.float32)
         log(f"inertia: {len(ins_t['triplets'])} training triplets; validation {inertia_mean(None, ins_v):.3f} mm² "
             "per frame² without the head")
+    lap_t = lap_v = edges = None
+    if args.fold > 0:
+        lap_t, lap_v, edges = _laplacian_sets(args, model.decoder.out_mask.numpy(), log)
+        f0 = fold_scores(None, Xv, Tv, lap_v, edges, garment)
+        log(f"folds: validation {f0['val_folds']:.1%} of the simulator's without the head (fold loss {f0['val_fold_mm']:.3f} mm)")
     for p in model.parameters():
         p.requires_grad_(False)
     for p in head.parameters():
@@ -354,15 +468,20 @@ def fit(args) -> dict:
         out = {"val_mm": evaluate_head(head, Xv, Tv, garment)[0]}
         if ins_v is not None:
             out["val_inertia"] = inertia_mean(head, ins_v, ins_v["kappa"])
-            out["val_objective"] = out["val_mm"] + args.inertia * out["val_inertia"]
+        if lap_v is not None:
+            out.update(fold_scores(head, Xv, Tv, lap_v, edges, garment))
+        if ins_v is not None or lap_v is not None:
+            out["val_objective"] = (out["val_mm"] + args.inertia * out.get("val_inertia", 0.0)
+                                    + args.fold * out.get("val_fold_mm", 0.0))
         return out
 
-    key = "val_objective" if ins_v is not None else "val_mm"  # what picks the epoch
+    key = "val_objective" if "val_objective" in scores() else "val_mm"  # what picks the epoch
     best = {"epoch": 0, **scores()}
     best_state = {k: v.clone() for k, v in head.state_dict().items()}
     curve, bad, t0, gmask = [], 0, time.time(), torch.from_numpy(garment)
     for epoch in range(1, args.epochs + 1):
-        tr = _epoch(head, opt, Xt, Tt, gmask, V, args, rng, ins_t)
+        tr = _epoch(head, opt, Xt, Tt, gmask, V, args, rng, ins_t,
+                    None if lap_t is None else (lap_t, torch.from_numpy(edges)))
         sc = scores()
         curve.append({"epoch": epoch, "train_mm": tr, **sc})
         log(f"epoch {epoch}: train {tr:.3f}, " + ", ".join(f"{k} {v:.3f}" for k, v in sc.items())
@@ -380,6 +499,7 @@ def fit(args) -> dict:
     report = {"checkpoint": os.path.relpath(args.checkpoint), "epochs_run": len(curve), "best": best,
               "val_pose_only_mm": base_val, "val_checkpoint_head_mm": before, "curve": curve, "lr": args.lr,
               "loss": args.loss, "inputs": args.inputs, "standardize": bool(args.standardize), "inertia": args.inertia,
+              "fold": args.fold, **({"val_folds_pose_only": f0["val_folds"]} if lap_v is not None else {}),
               **({"val_inertia_pose_only": inertia_mean(None, ins_v), "spring_hz": args.spring} if ins_v is not None else {}),
               "anchors": "the frame's own code and another random frame's (train); the sequence's middle frame's (val)",
               "seconds": round(time.time() - t0, 1)}
@@ -393,7 +513,8 @@ def fit(args) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--checkpoint", required=True, help="the trained motion model (runs/default/best.pt)")
+    ap.add_argument("--checkpoint", required=True,
+                    help="the trained motion model (runs/default/best.pt), or its kept weights (models/weights/*.npz)")
     ap.add_argument("--data", required=True, help="the packed dataset it was trained on")
     ap.add_argument("--out", default="", help="the checkpoint to write, with the fitted head")
     ap.add_argument("--epochs", type=int, default=200)
@@ -412,6 +533,9 @@ def main(argv=None) -> int:
     ap.add_argument("--spring", type=float, default=3.0,
                     help="with --inertia: the frequency (Hz) of the spring that holds the head's output to zero "
                          "(adds (2π·spring/fps)² · ‖h‖² to the inertia term)")
+    ap.add_argument("--fold", type=float, default=0.0,
+                    help="weight of the training's fold loss (capenet.losses.fold_loss, mm) of the pose-only clothing "
+                         "plus the head against the simulator (0: none)")
     ap.add_argument("--quiet", dest="verbose", action="store_false")
     ap.add_argument("--threads", type=int, default=0)
     args = ap.parse_args(argv)

@@ -730,6 +730,33 @@ def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
         m, _ = load_checkpoint(str(path), hier)
         acc[name] = inertia_mean(m.decoder.dynamic, inertia_set(m.eval(), val, body_, np.ones(len(V), bool), log=lambda s: None))
     assert acc["inertia"] < 0.9 * acc["fit"], acc
+    # with the fold term the head keeps more of the simulator's folds than the plain fit's
+    # (fold_scores on the validation residuals of each written head), and it starts from the
+    # network's kept weights (models/weights' npz) as well as from a checkpoint: the same fit
+    from capenet.checkpoint import load_state, save_weights
+    from capenet.dynfit import fold_scores, laplacian_set, residuals
+    from cape_addon.core.geometry import mesh_edges
+
+    kept = tmp_path / "kept.npz"
+    save_weights(str(kept), model, hier, load_state(str(tmp_path / "run" / "best.pt"))["config"], {})
+    out_f, out_k = tmp_path / "run" / "dynfit_f.pt", tmp_path / "kept" / "dynfit_f.pt"
+    for src, dst in ((tmp_path / "run" / "best.pt", out_f), (kept, out_k)):
+        assert dynfit_main(["--checkpoint", str(src), "--data", str(data), "--out", str(dst), "--epochs", "30",
+                            "--patience", "10", "--lr", "3e-3", "--threads", "1", "--fold", "30"]) == 0
+    rep_f = json.loads(out_f.with_suffix(".json").read_text())
+    assert json.loads(out_k.with_suffix(".json").read_text())["best"] == rep_f["best"]
+    assert rep_f["fold"] == 30.0 and {"val_fold_mm", "val_folds", "val_objective"} <= set(rep_f["best"]), rep_f["best"]
+    edges = mesh_edges(small.faces)
+    lap = laplacian_set(val, model.decoder.out_mask.numpy(), edges)
+    mid = np.stack([np.arange(len(val)), mid], 1)
+    folds = {}
+    for name, path in (("fit", out), ("fold", out_f)):
+        m, _ = load_checkpoint(str(path), hier)
+        with torch.no_grad():
+            codes = m.encoder(x)[0].numpy()
+        Xv, Tv = residuals(m.eval(), val, codes, mid, log=lambda s: None)
+        folds[name] = fold_scores(m.decoder.dynamic, Xv, Tv, lap, edges, np.ones(len(V), bool))["val_fold_mm"]
+    assert folds["fold"] < 0.8 * folds["fit"], folds
 
 
 def test_vertex_kinematics_are_the_past_motion_in_each_vertex_frame(body):
@@ -820,6 +847,43 @@ def test_the_inertia_term_is_the_squared_world_acceleration_of_the_clothing():
     head.basis = torch.from_numpy(still.reshape(T, -1) / 10.0)
     ins["mask"] = np.ones_like(mask)
     assert inertia_terms(head, ins, np.array([2, 3])).abs().max() < 1e-8 + 1e-5
+
+
+def test_the_fold_term_is_the_fold_loss_of_the_clothing_with_the_head(body):
+    """dynfit's fold term from the residual alone (L(static) = L(simulator) − L(residual)) is the
+    training's fold loss of the decoded clothing, static + head (the head cut by the outfit's
+    mask, as the decoder cuts it), against the simulator, vertex by vertex; the head that
+    decodes the simulator has none, and fold_scores' ratio is 1 there."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from capenet.dynfit import fold_scores, fold_terms
+    from capenet.losses import uniform_laplacian
+    from cape_addon.core.geometry import mesh_edges
+
+    rng = np.random.default_rng(1)
+    V = body.n_vertices
+    edges = torch.from_numpy(mesh_edges(body.faces))
+    mask = (rng.random(V) < 0.6).astype(np.float32)[None, :, None]  # the outfit's output mask
+    sim = torch.from_numpy(rng.normal(size=(3, V, 3)).astype(np.float32) * mask)  # mm, zero off the mask
+    static = torch.from_numpy(rng.normal(size=(3, V, 3)).astype(np.float32) * mask)  # the decoder zeroes it there too
+    h = torch.from_numpy(rng.normal(size=(3, V, 3)).astype(np.float32))  # the head's raw output, everywhere
+    target = sim - static
+    vm = torch.from_numpy(rng.random(V) < 0.8)
+    got, lp = fold_terms(h, target, uniform_laplacian(sim, edges), edges, vm)
+    dec = static + h * torch.from_numpy(mask)
+    want_lp = uniform_laplacian(dec, edges).norm(dim=-1)[:, vm]
+    torch.testing.assert_close(lp, want_lp, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(got, (want_lp - uniform_laplacian(sim, edges).norm(dim=-1)[:, vm]).abs(), rtol=1e-4, atol=1e-4)
+    # fold_scores: rows two per frame (ANCHORS), the head here one whose output is its row's target
+    T = np.repeat(target.numpy(), 2, 0).reshape(6, -1)
+    head = SimpleNamespace(mlp=torch.nn.Identity(), basis=torch.from_numpy(T / 10.0))
+    sc = fold_scores(head, np.eye(6, dtype=np.float32), T, uniform_laplacian(sim, edges).numpy(), edges.numpy(), vm.numpy())
+    assert sc["val_fold_mm"] < 1e-4 and abs(sc["val_folds"] - 1) < 1e-5, sc
+    bare = fold_scores(None, np.eye(6, dtype=np.float32), T, uniform_laplacian(sim, edges).numpy(), edges.numpy(), vm.numpy())
+    want = uniform_laplacian(static, edges).norm(dim=-1)[:, vm].mean(1).sum() / uniform_laplacian(sim, edges).norm(dim=-1)[:, vm].mean(1).sum()
+    assert bare["val_folds"] == pytest.approx(float(want), rel=1e-5), bare
 
 
 def test_kinematic_r2_finds_a_linear_response_and_nothing_in_noise():
