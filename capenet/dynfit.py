@@ -505,6 +505,11 @@ def fit(args) -> dict:
               "seconds": round(time.time() - t0, 1)}
     if args.out:
         meta = dict(st.get("meta", {}), dynfit={k: v for k, v in report.items() if k != "curve"})
+        # what a bundle exported from it records (the manifest's provenance): the stage and its numbers
+        meta["provenance"] = dict(meta.get("provenance", {}), dynfit={
+            "from": report["checkpoint"], "reinit": bool(args.reinit), "fold": args.fold, "inertia": args.inertia,
+            "epochs_run": report["epochs_run"], "best": best, "val_pose_only_mm": base_val,
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S")})
         save_checkpoint(args.out, dict(st, model=model.state_dict(), meta=meta))
         with replaced(os.path.splitext(args.out)[0] + ".json", "report") as tmp, open(tmp, "w") as f:
             json.dump(report, f, indent=1)

@@ -745,6 +745,8 @@ def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
                             "--patience", "10", "--lr", "3e-3", "--threads", "1", "--fold", "30"]) == 0
     rep_f = json.loads(out_f.with_suffix(".json").read_text())
     assert json.loads(out_k.with_suffix(".json").read_text())["best"] == rep_f["best"]
+    prov = load_state(str(out_k))["meta"]["provenance"]["dynfit"]  # what its bundle's manifest will say
+    assert prov["fold"] == 30.0 and prov["from"].endswith("kept.npz") and prov["best"] == rep_f["best"], prov
     assert rep_f["fold"] == 30.0 and {"val_fold_mm", "val_folds", "val_objective"} <= set(rep_f["best"]), rep_f["best"]
     edges = mesh_edges(small.faces)
     lap = laplacian_set(val, model.decoder.out_mask.numpy(), edges)
