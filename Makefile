@@ -115,15 +115,16 @@ BASELINE_CONFIG ?= configs/scratch.toml
 train-baseline: $(STAMP)
 	$(PY) -m capenet.train --model coma --config $(BASELINE_CONFIG) --data $(DATA) --run runs/coma --resume --max-hours $(HOURS) --threads $(THREADS)
 
-# Export the best checkpoint of RUN as the default bundle, keeping its network weights in
-# WEIGHTS (in git: checkpoints live in runs/, which a new machine does not have); without a
-# checkpoint, re-export the bundle from those kept weights.
+# Export the best checkpoint of RUN (or CKPT, e.g. CKPT=runs/default/dynfit.pt) as the default
+# bundle, keeping its network weights in WEIGHTS (in git: checkpoints live in runs/, which a new
+# machine does not have); without a checkpoint, re-export the bundle from those kept weights.
 WEIGHTS := models/weights/cape-anny-default.npz
+CKPT ?= $(RUN)/best.pt
 bundle: $(STAMP)
-	@if [ -f $(RUN)/best.pt ]; then \
-	  $(PY) -m capenet.export --checkpoint $(RUN)/best.pt --body $(DATA)/body.npz --out $(BUNDLE) --save-weights $(WEIGHTS); \
+	@if [ -f $(CKPT) ]; then \
+	  $(PY) -m capenet.export --checkpoint $(CKPT) --body $(DATA)/body.npz --out $(BUNDLE) --save-weights $(WEIGHTS); \
 	else \
-	  echo "no $(RUN)/best.pt: re-exporting $(BUNDLE) from $(WEIGHTS)"; \
+	  echo "no $(CKPT): re-exporting $(BUNDLE) from $(WEIGHTS)"; \
 	  $(PY) -m capenet.export --weights $(WEIGHTS) --body $(BODY) --out $(BUNDLE); \
 	fi
 
