@@ -103,8 +103,10 @@ train: $(STAMP)
 # Stage two of a motion model: the dynamic head alone fitted to the frozen pose-only network's
 # residuals (capenet.dynfit); writes $(RUN)/dynfit.pt and dynfit.json (make bundle does not use it).
 # Without $(RUN)/best.pt it starts from the shipped network's kept weights ($(WEIGHTS)).
-# DYNFIT_ARGS: more options, e.g. DYNFIT_ARGS="--reinit 0 --fold 7" (python -m capenet.dynfit -h).
-DYNFIT_ARGS ?=
+# DYNFIT_ARGS: its options (python -m capenet.dynfit -h); the default is the shipped v3.4's stage:
+# v3.3's head refitted from itself with the fold loss at weight 2 (make train, make dynfit, then
+# make bundle CKPT=runs/default/dynfit.pt make the shipped bundle; docs/evaluation.md History 14).
+DYNFIT_ARGS ?= --reinit 0 --fold 2 --epochs 12 --patience 4
 dynfit: $(STAMP)
 	$(PY) -m capenet.dynfit --checkpoint $(if $(wildcard $(RUN)/best.pt),$(RUN)/best.pt,$(WEIGHTS)) --data $(DATA) \
 	  --out $(RUN)/dynfit.pt --threads $(THREADS) $(DYNFIT_ARGS)
