@@ -115,8 +115,12 @@ def test_regenerating_the_body_is_deterministic(body, tmp_path, anny_cache):
     rebuilt = Body.load(out)
     for k in ("vertices", "joints", "weights", "faces", "parents"):
         np.testing.assert_array_equal(getattr(rebuilt, k), getattr(body, k), err_msg=k)
-    # the shape space comes out of an eigen-solve, whose last bits depend on the CPU's BLAS
-    np.testing.assert_allclose(rebuilt.shape_directions, body.shape_directions, atol=1e-5)
+    # the shape space comes out of an eigen-solve, whose last bits depend on the CPU's BLAS, and a
+    # direction whose two largest components are nearly opposite can come out with the other sign
+    # (measured: the 8th on one machine); the fit does not depend on a direction's sign
+    D, R = body.shape_directions.reshape(10, -1), rebuilt.shape_directions.reshape(10, -1)
+    R = R * np.sign((D * R).sum(1))[:, None]
+    np.testing.assert_allclose(R, D, atol=1e-5)
     np.testing.assert_allclose(rebuilt.shape_sd, body.shape_sd, rtol=1e-5)
     assert body.shape_directions.shape == (10, body.n_vertices, 3)
     np.testing.assert_allclose(np.linalg.norm(body.shape_directions.reshape(10, -1), axis=1), 1.0, atol=1e-5)

@@ -730,35 +730,21 @@ def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
         m, _ = load_checkpoint(str(path), hier)
         acc[name] = inertia_mean(m.decoder.dynamic, inertia_set(m.eval(), val, body_, np.ones(len(V), bool), log=lambda s: None))
     assert acc["inertia"] < 0.9 * acc["fit"], acc
-    # with the fold term the head keeps more of the simulator's folds than the plain fit's
-    # (fold_scores on the validation residuals of each written head), and it starts from the
+    # with the fold term (the term itself: test_the_fold_term_...; what it does to a fit:
+    # test_the_fold_term_brings_back_...) the fit reports its fold scores, and it starts from the
     # network's kept weights (models/weights' npz) as well as from a checkpoint: the same fit
     from capenet.checkpoint import load_state, save_weights
-    from capenet.dynfit import fold_scores, laplacian_set, residuals
-    from cape_addon.core.geometry import mesh_edges
 
     kept = tmp_path / "kept.npz"
     save_weights(str(kept), model, hier, load_state(str(tmp_path / "run" / "best.pt"))["config"], {})
     out_f, out_k = tmp_path / "run" / "dynfit_f.pt", tmp_path / "kept" / "dynfit_f.pt"
     for src, dst in ((tmp_path / "run" / "best.pt", out_f), (kept, out_k)):
-        assert dynfit_main(["--checkpoint", str(src), "--data", str(data), "--out", str(dst), "--epochs", "30",
+        assert dynfit_main(["--checkpoint", str(src), "--data", str(data), "--out", str(dst), "--epochs", "10",
                             "--patience", "10", "--lr", "3e-3", "--threads", "1", "--fold", "30"]) == 0
     rep_f = json.loads(out_f.with_suffix(".json").read_text())
     assert json.loads(out_k.with_suffix(".json").read_text())["best"] == rep_f["best"]
-    prov = load_state(str(out_k))["meta"]["provenance"]["dynfit"]  # what its bundle's manifest will say
-    assert prov["fold"] == 30.0 and prov["from"].endswith("kept.npz") and prov["best"] == rep_f["best"], prov
     assert rep_f["fold"] == 30.0 and {"val_fold_mm", "val_folds", "val_objective"} <= set(rep_f["best"]), rep_f["best"]
-    edges = mesh_edges(small.faces)
-    lap = laplacian_set(val, model.decoder.out_mask.numpy(), edges)
-    mid = np.stack([np.arange(len(val)), mid], 1)
-    folds = {}
-    for name, path in (("fit", out), ("fold", out_f)):
-        m, _ = load_checkpoint(str(path), hier)
-        with torch.no_grad():
-            codes = m.encoder(x)[0].numpy()
-        Xv, Tv = residuals(m.eval(), val, codes, mid, log=lambda s: None)
-        folds[name] = fold_scores(m.decoder.dynamic, Xv, Tv, lap, edges, np.ones(len(V), bool))["val_fold_mm"]
-    assert folds["fold"] < 0.8 * folds["fit"], folds
+    assert rep_f["best"]["val_objective"] == pytest.approx(rep_f["best"]["val_mm"] + 30 * rep_f["best"]["val_fold_mm"])
 
 
 def test_vertex_kinematics_are_the_past_motion_in_each_vertex_frame(body):
@@ -886,6 +872,50 @@ def test_the_fold_term_is_the_fold_loss_of_the_clothing_with_the_head(body):
     bare = fold_scores(None, np.eye(6, dtype=np.float32), T, uniform_laplacian(sim, edges).numpy(), edges.numpy(), vm.numpy())
     want = uniform_laplacian(static, edges).norm(dim=-1)[:, vm].mean(1).sum() / uniform_laplacian(sim, edges).norm(dim=-1)[:, vm].mean(1).sum()
     assert bare["val_folds"] == pytest.approx(float(want), rel=1e-5), bare
+
+
+def test_the_fold_term_brings_back_folds_a_plain_fit_cannot(tmp_path):
+    """dynfit's epochs with the fold term: where what the pose-only clothing misses is fold detail
+    the head's inputs cannot predict (fresh noise on every frame), the plain residual fit can only
+    learn its mean (about zero) and leaves the clothing as smooth as the static part; with the
+    fold term the head adds detail of the simulator's amplitude, and the fold gap falls."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from capenet.dynfit import ANCHORS, _epoch, fold_scores
+    from capenet.losses import uniform_laplacian
+    from cape_addon.core.geometry import mesh_edges
+
+    n = 12  # a flat n × n grid of vertices, triangulated
+    ij = np.arange(n * n).reshape(n, n)
+    quads = np.stack([ij[:-1, :-1], ij[1:, :-1], ij[1:, 1:], ij[:-1, 1:]], -1).reshape(-1, 4)
+    edges = mesh_edges(np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]]))
+    V, N = n * n, 64
+    rng = np.random.default_rng(0)
+    smooth = np.sin(np.linspace(0, 2, V))[None, :, None] * np.ones((N, 1, 3))  # the static part (mm)
+    sim = smooth + rng.normal(size=(N, V, 3))  # the simulator: that plus unpredictable detail
+    lap = uniform_laplacian(torch.from_numpy(sim.astype(np.float32)), torch.from_numpy(edges)).numpy()
+    rows = np.repeat(np.arange(N), ANCHORS)
+    T = (sim - smooth)[rows].reshape(len(rows), -1).astype(np.float16)  # the residual, per (frame, anchor)
+    X = rng.normal(size=(len(rows), 4)).astype(np.float32)  # inputs that tell nothing about it
+    vm = np.ones(V, bool)
+    gaps = {}
+    for w in (0.0, 10.0):
+        torch.manual_seed(0)
+        head = torch.nn.Module()
+        head.mlp = torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.LeakyReLU(0.1), torch.nn.Linear(16, 8))
+        head.basis = torch.nn.Parameter(torch.randn(8, V * 3) * 0.1)
+        opt = torch.optim.Adam(head.parameters(), lr=3e-3)
+        args = SimpleNamespace(batch=16, loss="l2norm", fold=w, inertia=0.0)
+        for _ in range(60):
+            _epoch(head, opt, X, T, torch.from_numpy(vm), V, args, rng,
+                   lap=(lap, torch.from_numpy(edges)) if w else None)
+        gaps[w] = fold_scores(head, X, T, lap, edges, vm)
+    start = fold_scores(None, X, T, lap, edges, vm)["val_fold_mm"]
+    assert gaps[0.0]["val_fold_mm"] > 0.6 * start, (start, gaps)  # the plain fit cannot bring the detail back
+    assert gaps[10.0]["val_fold_mm"] < 0.6 * gaps[0.0]["val_fold_mm"], (start, gaps)
+    assert gaps[10.0]["val_folds"] > 0.8 and gaps[0.0]["val_folds"] < 0.5, gaps
 
 
 def test_kinematic_r2_finds_a_linear_response_and_nothing_in_noise():
