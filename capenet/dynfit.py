@@ -475,7 +475,7 @@ def fit(args) -> dict:
                                     + args.fold * out.get("val_fold_mm", 0.0))
         return out
 
-    key = "val_objective" if "val_objective" in scores() else "val_mm"  # what picks the epoch
+    key = "val_objective" if (ins_v is not None or lap_v is not None) else "val_mm"  # what picks the epoch
     best = {"epoch": 0, **scores()}
     best_state = {k: v.clone() for k, v in head.state_dict().items()}
     curve, bad, t0, gmask = [], 0, time.time(), torch.from_numpy(garment)
