@@ -61,9 +61,10 @@ def save_weights(path: str, model, hierarchy, config: dict, meta: dict) -> None:
     save_npz(path, arrays)
 
 
-def load_weights(path: str):
-    """(CAPE in eval mode with the stored encoder and decoder, meta) from :func:`save_weights`'
-    file; the discriminator and classifier are left at their initialisation (unused by export)."""
+def read_weights(path: str):
+    """(CAPE in eval mode with the stored encoder and decoder, state) from :func:`save_weights`'
+    file, the state as a checkpoint holds it: ``config`` (dict), ``meta``, ``config_path``; the
+    discriminator and classifier are left at their initialisation (unused by export)."""
     import json
 
     from cape_addon.core.npzio import load_npz
@@ -75,11 +76,24 @@ def load_weights(path: str):
     except Exception as exc:
         raise ValueError(f"{path} is not a readable weights file ({exc})") from exc
     hier = MeshHierarchy.from_arrays({k[len("hierarchy/"):]: v for k, v in d.items() if k.startswith("hierarchy/")})
-    cfg = config_from_dict(json.loads(str(d["config.json"][0])), path)
-    model = CAPE(hier, cfg.network)
+    config = json.loads(str(d["config.json"][0]))
+    model = CAPE(hier, config_from_dict(config, path).network)
     params = {k[len("param/"):]: torch.from_numpy(v) for k, v in d.items() if k.startswith("param/")}
     missing = [k for k in model.state_dict() if k.startswith(WEIGHT_PREFIXES) and ".graph." not in k and k not in params]
     if missing:
         raise ValueError(f"{path} lacks {len(missing)} weights (e.g. {missing[0]})")
     model.load_state_dict(params, strict=False)
-    return model.eval(), json.loads(str(d["meta.json"][0]))
+    return model.eval(), {"config": config, "meta": json.loads(str(d["meta.json"][0])), "config_path": path}
+
+
+def load_weights(path: str):
+    """(CAPE in eval mode, meta) of :func:`read_weights`."""
+    model, state = read_weights(path)
+    return model, state["meta"]
+
+
+def check_network_body(model, body, source: str, body_name: str) -> None:
+    """Stop (SystemExit, naming ``source`` and ``body_name``) unless ``model`` is a network for
+    ``body``'s vertex count."""
+    if model.graph.sizes[0] != body.n_vertices:
+        raise SystemExit(f"{source}: a network for {model.graph.sizes[0]} vertices, {body_name} has {body.n_vertices}")

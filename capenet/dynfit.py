@@ -149,23 +149,13 @@ def _load(args):
 
     body = dataset_body(args.data)
     if args.checkpoint.endswith(".npz"):
-        import json
+        from .checkpoint import check_network_body, read_weights
 
-        from cape_addon.core.npzio import load_npz
-
-        from .checkpoint import load_weights
-
-        model, meta = load_weights(args.checkpoint)
-        if model.graph.sizes[0] != body.n_vertices:
-            raise SystemExit(f"{args.checkpoint}: a network for {model.graph.sizes[0]} vertices, the data's body has "
-                             f"{body.n_vertices}")
-        st = {"config": json.loads(str(load_npz(args.checkpoint)["config.json"][0])), "meta": meta,
-              "config_path": args.checkpoint}
-        cfg = config_from_dict(st["config"], args.checkpoint)
+        model, st = read_weights(args.checkpoint)
+        check_network_body(model, body, args.checkpoint, "the data's body")
     else:
-        st = load_state(args.checkpoint)
-        cfg = config_from_dict(st["config"], st.get("config_path", args.checkpoint))
-        model = None
+        st, model = load_state(args.checkpoint), None
+    cfg = config_from_dict(st["config"], st.get("config_path", args.checkpoint))
     if cfg.network.motion_spec() is None:
         raise SystemExit(f"{args.checkpoint}: a pose-only network (no motion input): nothing to fit")
     if model is None:
@@ -400,13 +390,12 @@ def _epoch(head, opt, Xt, Tt, gmask, V, args, rng, ins: dict | None = None, lap:
     for s in range(0, len(perm), args.batch):
         b = np.sort(perm[s:s + args.batch])
         x = torch.from_numpy(Xt[b])
-        t = torch.from_numpy(Tt[b].astype(np.float32)).reshape(len(b), V, 3)[:, gmask]
+        tt = torch.from_numpy(Tt[b].astype(np.float32)).reshape(len(b), V, 3)
         h = _head_out(head, x).reshape(len(b), V, 3)
-        d = h[:, gmask] - t
+        d = h[:, gmask] - tt[:, gmask]
         loss = (d.norm(dim=-1) if args.loss == "l2norm" else d.abs().sum(-1)).mean()
         tot += float(loss.detach()) * len(b)
         if lap is not None:  # rows are (frame, anchor) pairs, ANCHORS per frame
-            tt = torch.from_numpy(Tt[b].astype(np.float32)).reshape(len(b), V, 3)
             ls = torch.from_numpy(lap[0][b // ANCHORS].astype(np.float32))
             loss = loss + args.fold * fold_terms(h, tt, ls, lap[1], gmask)[0].mean()
         if trip is not None:

@@ -401,12 +401,11 @@ def main(argv=None) -> int:
                      metrics={}, description="Placeholder: an UNTRAINED network with the bundle format of a real one, "
                      "so that the extension can be built and tested. Its clothing is noise.")
     else:
-        from .checkpoint import load_checkpoint, load_state, load_weights, save_weights
+        from .checkpoint import check_network_body, load_checkpoint, load_state, load_weights, save_weights
 
         if a.weights:
             model, meta = load_weights(a.weights)
-            if model.graph.sizes[0] != body.n_vertices:
-                raise SystemExit(f"{a.weights}: a network for {model.graph.sizes[0]} vertices, {a.body} has {body.n_vertices}")
+            check_network_body(model, body, a.weights, a.body)
         else:
             hier = body_hierarchy(body)
             model, meta = load_checkpoint(a.checkpoint, hier)

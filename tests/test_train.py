@@ -745,6 +745,12 @@ def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
     assert json.loads(out_k.with_suffix(".json").read_text())["best"] == rep_f["best"]
     assert rep_f["fold"] == 30.0 and {"val_fold_mm", "val_folds", "val_objective"} <= set(rep_f["best"]), rep_f["best"]
     assert rep_f["best"]["val_objective"] == pytest.approx(rep_f["best"]["val_mm"] + 30 * rep_f["best"]["val_fold_mm"])
+    # kept weights of a network for another body (the shipped one's 13,718 vertices) are refused
+    # before anything is read or written
+    shipped = os.path.join(os.path.dirname(__file__), "..", "models", "weights", "cape-anny-default.npz")
+    with pytest.raises(SystemExit, match=r"a network for 13718 vertices, the data's body has"):
+        dynfit_main(["--checkpoint", shipped, "--data", str(data), "--out", str(tmp_path / "other" / "dynfit.pt")])
+    assert not (tmp_path / "other").exists()
 
 
 def test_vertex_kinematics_are_the_past_motion_in_each_vertex_frame(body):
