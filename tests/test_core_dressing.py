@@ -180,7 +180,9 @@ def test_garment_split_reads_the_decoded_clothing(body):
     J = {n: i for i, n in enumerate(body.joint_names)}
     W = body.weights
     disp = np.zeros((body.n_vertices, 3))
-    cloth = (W[:, [J["Head"], J["L_Hand"], J["R_Hand"], J["L_Foot"], J["R_Foot"], J["L_Ankle"], J["R_Ankle"]]].sum(1) < 0.5)
+    # bare: head, hands and feet (from the wrists and ankles; the fingers alone, under 100 cm²
+    # inside a glove of cloth, would count as cloth on the skin)
+    cloth = (W[:, [J["Head"], J["L_Hand"], J["R_Hand"], J["L_Wrist"], J["R_Wrist"], J["L_Foot"], J["R_Foot"], J["L_Ankle"], J["R_Ankle"]]].sum(1) < 0.5)
     disp[cloth, 2] = 0.01
     top, bottom = garment_weights(body, disp)
     assert np.allclose(top + bottom, np.where(cloth, 1.0, 0.0))
@@ -197,3 +199,97 @@ def test_garment_split_reads_the_decoded_clothing(body):
     # nothing displaced: all skin
     t0, b0 = garment_weights(body, np.zeros_like(disp))
     assert t0.max() == 0 and b0.max() == 0
+
+
+def test_cloth_touching_the_skin_is_cloth_not_a_skin_spot(body):
+    """A small bare patch inside the clothing (the cloth within a millimetre of the skin there)
+    counts as clothed, and a small clothed ring with skin all round counts as skin; a bare region
+    that is not small (a band between top and bottom) or not enclosed (the forearms below a short
+    sleeve) stays skin."""
+    from cape_addon.core.geometry import components, mesh_edges, vertex_areas
+    from cape_addon.core.materials import PATCH_MAX_M2, garment_weights
+
+    J = {n: i for i, n in enumerate(body.joint_names)}
+    W = body.weights
+    X = body.vertices
+    disp = np.zeros((body.n_vertices, 3))
+    cloth = W[:, [J["Head"], J["L_Hand"], J["R_Hand"], J["L_Foot"], J["R_Foot"], J["L_Ankle"], J["R_Ankle"],
+                  J["L_Wrist"], J["R_Wrist"], J["L_Elbow"], J["R_Elbow"], J["L_Knee"]]].sum(1) < 0.5  # short sleeves, the left leg bare below the knee
+    disp[cloth, 2] = 0.006
+    areas = vertex_areas(X, body.faces)
+    # a spot on the left thigh: the vertices within 4 cm of one there (tens of cm², one patch)
+    thigh = np.flatnonzero(cloth & (W[:, J["L_Hip"]] > 0.9))
+    c = thigh[np.argmin(np.abs(X[thigh, 2] - np.median(X[thigh, 2])))]
+    spot = cloth & (np.linalg.norm(X - X[c], axis=1) < 0.04)
+    # a band round the waist, 4 cm high, between the top and the bottom
+    pelvis = X[:, 2] - body.joints[J["Pelvis"], 2]
+    arm = W[:, [J[n] for n in ("L_Collar", "R_Collar", "L_Shoulder", "R_Shoulder", "L_Elbow", "R_Elbow", "L_Wrist", "R_Wrist")]].sum(1)
+    band = cloth & (arm < 0.5) & (np.abs(pelvis - 0.12) < 0.02)
+    disp[spot | band, 2] = 0.0004  # touching: within CLOTHED_M of the skin
+    # a stray ring of cloth 2 cm high round the left shin, skin around it
+    shin = W[:, J["L_Knee"]] > 0.9
+    stray = shin & ~cloth & (np.abs(X[:, 2] - np.median(X[shin, 2])) < 0.01)
+    disp[stray, 2] = 0.004
+    edges = mesh_edges(body.faces)
+    for patch in (spot, band, stray):
+        assert len(np.unique(components(edges, patch)[patch])) == 1
+    assert 1e-4 < areas[spot].sum() < PATCH_MAX_M2 < areas[band].sum()
+    assert 1e-4 < areas[stray].sum() < PATCH_MAX_M2
+    top, bottom = garment_weights(body, disp)
+    worn = top + bottom
+    assert (worn[spot] == 1.0).all()
+    assert (worn[band] == 0.0).all() and (worn[stray] == 0.0).all()
+    forearm = W[:, [J["L_Elbow"], J["R_Elbow"]]].sum(1) > 0.9
+    assert (worn[forearm] == 0.0).all() and (worn[cloth & ~spot & ~band] == 1.0).all()
+
+
+def test_components_label_each_patch_by_its_smallest_vertex():
+    """Connected components of a selection over mesh edges, numpy only (against a breadth-first
+    search on a random mesh-like graph)."""
+    from cape_addon.core.geometry import components
+
+    rng = np.random.default_rng(0)
+    n = 400
+    edges = np.concatenate([np.stack([np.arange(n - 1), np.arange(1, n)], 1)[rng.random(n - 1) < 0.7],
+                            rng.integers(0, n, (60, 2))])
+    select = rng.random(n) < 0.8
+    lab = components(edges, select)
+    nbrs = {i: set() for i in range(n)}
+    for a, b in edges:
+        if select[a] and select[b]:
+            nbrs[a].add(b), nbrs[b].add(a)
+    seen = {}
+    for s in range(n):
+        if select[s] and s not in seen:
+            stack, comp = [s], {s}
+            while stack:
+                for w in nbrs[stack.pop()]:
+                    if w not in comp:
+                        comp.add(w), stack.append(w)
+            for v in comp:
+                seen[v] = min(comp)
+    assert all(lab[v] == seen[v] for v in seen) and (lab[~select] == -1).all()
+
+
+def test_enclosed_patches_are_small_and_bordered():
+    """On a 1 m grid of 10 cm cells: a selected 2 × 2-vertex patch inside it is returned; a
+    selected half of the grid (over the area limit) and a small island of its own are not."""
+    from cape_addon.core.geometry import enclosed_patches, vertex_areas
+
+    n = 11
+    ij = np.arange(n * n).reshape(n, n)
+    quads = np.stack([ij[:-1, :-1], ij[1:, :-1], ij[1:, 1:], ij[:-1, 1:]], -1).reshape(-1, 4)
+    faces = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]], [[n * n, n * n + 1, n * n + 2]]])
+    X = np.concatenate([np.stack(np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n), indexing="ij"), -1).reshape(-1, 2),
+                        [[2.0, 0.0], [2.05, 0.0], [2.0, 0.05]]])
+    X = np.concatenate([X, np.zeros((len(X), 1))], 1)
+    areas = vertex_areas(X, faces)
+    patch = np.zeros(len(X), bool)
+    patch[ij[3:5, 3:5].ravel()] = True
+    half = np.zeros(len(X), bool)
+    half[ij[:, 7:].ravel()] = True
+    island = np.zeros(len(X), bool)
+    island[n * n:] = True
+    got = enclosed_patches(faces, patch | half | island, areas, max_area=0.05)
+    assert areas[island].sum() < 0.05 < areas[half].sum()
+    np.testing.assert_array_equal(got, patch)

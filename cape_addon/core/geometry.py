@@ -192,3 +192,58 @@ def closest_points_on_mesh(P: np.ndarray, V: np.ndarray, F: np.ndarray, k_vertic
     j = np.argmin(d2, axis=1)
     r = np.arange(len(P))
     return cand[r, j], w[r, j], np.sqrt(d2[r, j])
+
+
+def vertex_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """(V,) area around each vertex, m²: a third of each triangle's area to each of its corners
+    ((V, 3) vertices, metres; (F, 3) triangles)."""
+    V, F = np.asarray(V, np.float64), np.asarray(F, np.int64)
+    t = V[F]
+    area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+    out = np.zeros(len(V))
+    np.add.at(out, F.ravel(), np.repeat(area / 3.0, 3))
+    return out
+
+
+def components(edges: np.ndarray, select: np.ndarray) -> np.ndarray:
+    """(V,) int64 connected-component labels of the selected vertices (``select`` (V,) bool) over
+    the edges (E, 2) whose two ends are both selected; each component is labelled by its smallest
+    vertex index, unselected vertices by -1. (Numpy only: hooking and pointer jumping.)"""
+    select = np.asarray(select, bool)
+    e = np.asarray(edges, np.int64).reshape(-1, 2)
+    e = e[select[e[:, 0]] & select[e[:, 1]]]
+    u, v = e[:, 0], e[:, 1]
+    lab = np.arange(len(select), dtype=np.int64)
+    while True:
+        m = np.minimum(lab[u], lab[v])
+        new = lab.copy()
+        np.minimum.at(new, lab[u], m)  # hook each root onto the smaller root across an edge
+        np.minimum.at(new, lab[v], m)
+        while True:  # pointer jumping: every vertex straight to its root
+            jumped = new[new]
+            if np.array_equal(jumped, new):
+                break
+            new = jumped
+        if np.array_equal(new, lab):
+            break
+        lab = new
+    return np.where(select, lab, -1)
+
+
+def enclosed_patches(faces: np.ndarray, select: np.ndarray, areas: np.ndarray, max_area: float) -> np.ndarray:
+    """(V,) bool: the vertices of the connected patches of ``select`` (V,) bool whose area
+    (``areas`` (V,) m², :func:`vertex_areas`) is below ``max_area`` m² and which some unselected
+    vertex borders (a patch that is a whole mesh island of its own is left out)."""
+    select = np.asarray(select, bool)
+    edges = mesh_edges(faces)
+    lab = components(edges, select)
+    roots = np.flatnonzero(select & (lab == np.arange(len(select))))
+    size = np.zeros(len(select))
+    np.add.at(size, lab[select], np.asarray(areas, np.float64)[select])
+    bordered = np.zeros(len(select), bool)
+    cross = select[edges[:, 0]] != select[edges[:, 1]]
+    inner = np.where(select[edges[cross, 0]], edges[cross, 0], edges[cross, 1])
+    bordered[lab[inner]] = True
+    small = np.zeros(len(select), bool)
+    small[roots] = (size[roots] < max_area) & bordered[roots]
+    return select & small[np.maximum(lab, 0)]

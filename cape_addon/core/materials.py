@@ -6,16 +6,33 @@ torso above the hips wear the top, the legs and the torso below wear the bottom.
 the torso lies :data:`HEM_ABOVE_HIPS` above the hip joints, along the body's spine: a shirt hem
 hangs over a waistband, so the visible cloth between them is the top's. So a style code that
 gives trouser legs gives trouser (bottom) weights there, whatever the outfit label says.
+
+A bare patch smaller than :data:`PATCH_MAX_M2` that the clothing surrounds counts as clothed:
+the cloth lies on the skin there (within :data:`CLOTHED_M`), it has no hole. A threshold on the
+displacement alone showed such spots as skin on the trousers and shirts: 100 prior samples of the
+shipped model in the rest pose had 39 of them, 1–105 cm², each inside one garment (a tight code
+gave five on the thighs). In the simulated test frames every bare patch the clothing surrounds
+below 120 cm² is a hole of the mapping under a loose shirt (23–57 cm²), cloth too. Likewise a
+clothed patch smaller than that which bare skin surrounds is skin: the decoded garments are one
+piece of thousands of cm², but where the code leaves a hem's length open the decoder can leave a
+faint ring below it (48 rest-pose samples of the two outfits with shorts had five, 7–46 cm²:
+the band on the thigh in the demo's shorts).
 """
 from __future__ import annotations
 
 import numpy as np
+
+from .geometry import enclosed_patches, vertex_areas
 
 #: displacement (m) from which a vertex counts as clothed (ramp from half a millimetre below to
 #: half above; simulated cloth lies at least 2 mm out, bare skin decodes to a few hundredths)
 CLOTHED_M = 0.001
 #: height (m) of the top/bottom boundary above the hip joints, along the spine
 HEM_ABOVE_HIPS = 0.03
+#: bare patches (m²) below this area with clothing all around are cloth on the skin, and clothed ones
+#: with skin all around are skin (100 cm²; on the default body a bare band 4 cm high between a top
+#: and a bottom is about 280 cm², a hand beyond a long sleeve 400 cm²)
+PATCH_MAX_M2 = 0.01
 ARM_JOINTS = ("L_Shoulder", "R_Shoulder", "L_Elbow", "R_Elbow", "L_Wrist", "R_Wrist", "L_Hand", "R_Hand")
 LEG_JOINTS = ("L_Hip", "R_Hip", "L_Knee", "R_Knee", "L_Ankle", "R_Ankle", "L_Foot", "R_Foot")
 TOP, BOTTOM = "CAPE_top", "CAPE_bottom"
@@ -37,6 +54,9 @@ def garment_weights(body, disp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     h = (body.vertices - hips) @ up
     above = np.clip((h - HEM_ABOVE_HIPS) / 0.02 + 0.5, 0.0, 1.0)
     clothed = np.clip((np.linalg.norm(disp, axis=-1) - CLOTHED_M) / 0.001 + 0.5, 0.0, 1.0)
+    area = vertex_areas(body.vertices, body.faces)
+    clothed[enclosed_patches(body.faces, clothed < 0.5, area, PATCH_MAX_M2)] = 1.0  # cloth on the skin
+    clothed[enclosed_patches(body.faces, clothed >= 0.5, area, PATCH_MAX_M2)] = 0.0  # stray cloth
     top_share = np.clip(arm + torso * above, 0.0, 1.0)
     return clothed * top_share, clothed * (1.0 - top_share)
 
