@@ -274,7 +274,7 @@ def test_components_label_each_patch_by_its_smallest_vertex():
 def test_enclosed_patches_are_small_and_bordered():
     """On a 1 m grid of 10 cm cells: a selected 2 × 2-vertex patch inside it is returned; a
     selected half of the grid (over the area limit) and a small island of its own are not."""
-    from cape_addon.core.geometry import enclosed_patches, vertex_areas
+    from cape_addon.core.geometry import enclosed_patches, mesh_edges, vertex_areas
 
     n = 11
     ij = np.arange(n * n).reshape(n, n)
@@ -290,6 +290,6 @@ def test_enclosed_patches_are_small_and_bordered():
     half[ij[:, 7:].ravel()] = True
     island = np.zeros(len(X), bool)
     island[n * n:] = True
-    got = enclosed_patches(faces, patch | half | island, areas, max_area=0.05)
+    got = enclosed_patches(mesh_edges(faces), patch | half | island, areas, max_area=0.05)
     assert areas[island].sum() < 0.05 < areas[half].sum()
     np.testing.assert_array_equal(got, patch)

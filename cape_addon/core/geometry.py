@@ -230,12 +230,13 @@ def components(edges: np.ndarray, select: np.ndarray) -> np.ndarray:
     return np.where(select, lab, -1)
 
 
-def enclosed_patches(faces: np.ndarray, select: np.ndarray, areas: np.ndarray, max_area: float) -> np.ndarray:
-    """(V,) bool: the vertices of the connected patches of ``select`` (V,) bool whose area
-    (``areas`` (V,) m², :func:`vertex_areas`) is below ``max_area`` m² and which some unselected
-    vertex borders (a patch that is a whole mesh island of its own is left out)."""
+def enclosed_patches(edges: np.ndarray, select: np.ndarray, areas: np.ndarray, max_area: float) -> np.ndarray:
+    """(V,) bool: the vertices of the connected patches of ``select`` (V,) bool over the mesh's
+    ``edges`` (E, 2) (:func:`mesh_edges`) whose area (``areas`` (V,) m², :func:`vertex_areas`) is
+    below ``max_area`` m² and which some unselected vertex borders (a patch that is a whole mesh
+    island of its own is left out)."""
     select = np.asarray(select, bool)
-    edges = mesh_edges(faces)
+    edges = np.asarray(edges, np.int64).reshape(-1, 2)
     lab = components(edges, select)
     roots = np.flatnonzero(select & (lab == np.arange(len(select))))
     size = np.zeros(len(select))

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import enclosed_patches, vertex_areas
+from .geometry import enclosed_patches, mesh_edges, vertex_areas
 
 #: displacement (m) from which a vertex counts as clothed (ramp from half a millimetre below to
 #: half above; simulated cloth lies at least 2 mm out, bare skin decodes to a few hundredths)
@@ -54,9 +54,9 @@ def garment_weights(body, disp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     h = (body.vertices - hips) @ up
     above = np.clip((h - HEM_ABOVE_HIPS) / 0.02 + 0.5, 0.0, 1.0)
     clothed = np.clip((np.linalg.norm(disp, axis=-1) - CLOTHED_M) / 0.001 + 0.5, 0.0, 1.0)
-    area = vertex_areas(body.vertices, body.faces)
-    clothed[enclosed_patches(body.faces, clothed < 0.5, area, PATCH_MAX_M2)] = 1.0  # cloth on the skin
-    clothed[enclosed_patches(body.faces, clothed >= 0.5, area, PATCH_MAX_M2)] = 0.0  # stray cloth
+    edges, area = mesh_edges(body.faces), vertex_areas(body.vertices, body.faces)
+    clothed[enclosed_patches(edges, clothed < 0.5, area, PATCH_MAX_M2)] = 1.0  # cloth on the skin
+    clothed[enclosed_patches(edges, clothed >= 0.5, area, PATCH_MAX_M2)] = 0.0  # stray cloth
     top_share = np.clip(arm + torso * above, 0.0, 1.0)
     return clothed * top_share, clothed * (1.0 - top_share)
 
