@@ -164,16 +164,38 @@ def _load(args):
     return st, cfg, model.eval()
 
 
+def _cache_path(args, name: str) -> str:
+    """Where a cache of this stage lies: beside the output (or the checkpoint without one)."""
+    return os.path.join(os.path.dirname(os.path.abspath(args.out or args.checkpoint)), name)
+
+
+def _read_cache(path: str, key: str, what: str, log) -> dict | None:
+    """The arrays :func:`_write_cache` kept in ``path`` under ``key``; None where there is no
+    cache or it was written for another key (checkpoint, data, settings)."""
+    if not os.path.isfile(path):
+        return None
+    with np.load(path) as d:
+        if str(d["key"]) != key:
+            return None
+        log(f"{what} from {path}")
+        return {k: d[k] for k in d.files if k != "key"}
+
+
+def _write_cache(path: str, key: str, arrays: dict, label: str) -> None:
+    """Keep ``arrays`` in ``path`` under ``key`` (a kill leaves no half cache)."""
+    with replaced(path, label) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, key=np.array(key), **arrays)
+
+
 def _residual_sets(args, model, spec, log):
     """(Xt, Tt, Xv, Tv): training and validation residuals (:func:`residuals`), computed once
     per checkpoint and kept beside the output (``dynfit_residuals.npz``)."""
     from .data.splits import training_splits
 
-    cache = os.path.join(os.path.dirname(os.path.abspath(args.out or args.checkpoint)), "dynfit_residuals.npz")
+    cache = _cache_path(args, "dynfit_residuals.npz")
     key = f"{os.path.getmtime(args.checkpoint)}:{os.path.abspath(args.data)}:{args.seed}"
-    if os.path.isfile(cache) and str(np.load(cache)["key"]) == key:
-        d = np.load(cache)
-        log(f"residuals from {cache}")
+    d = _read_cache(cache, key, "residuals", log)
+    if d is not None:
         return d["Xt"], d["Tt"], d["Xv"], d["Tv"]
     train, val, _ = training_splits(args.data)
     train.add_motion(spec)
@@ -182,8 +204,7 @@ def _residual_sets(args, model, spec, log):
     rng = np.random.default_rng(args.seed)  # the anchors' own: the epochs draw the same whether cached or not
     Xt, Tt = residuals(model, train, _codes(model, train), anchors(train, rng), log=log)
     Xv, Tv = residuals(model, val, _codes(model, val), anchors(val, rng, middle=True), log=log)
-    with replaced(cache, "residual cache") as tmp, open(tmp, "wb") as fh:  # a kill leaves no half cache
-        np.savez(fh, key=np.array(key), Xt=Xt, Tt=Tt, Xv=Xv, Tv=Tv)
+    _write_cache(cache, key, {"Xt": Xt, "Tt": Tt, "Xv": Xv, "Tv": Tv}, "residual cache")
     return Xt, Tt, Xv, Tv
 
 
@@ -228,12 +249,11 @@ def _inertia_sets(args, model, spec, garment: np.ndarray, log) -> tuple[dict, di
     """(training, validation) :func:`inertia_set` with the data's frame rate (``fps``), computed
     once per checkpoint, dataset and garment and kept beside the output (``dynfit_inertia.npz``),
     like the residuals."""
-    cache = os.path.join(os.path.dirname(os.path.abspath(args.out or args.checkpoint)), "dynfit_inertia.npz")
+    cache = _cache_path(args, "dynfit_inertia.npz")
     key = f"{os.path.getmtime(args.checkpoint)}:{os.path.abspath(args.data)}:{int(garment.sum())}:with-fps"
-    if os.path.isfile(cache) and str(np.load(cache)["key"]) == key:
-        log(f"inertia sets from {cache}")
-        with np.load(cache) as d:
-            return tuple({k[2:]: d[k] for k in d.files if k.startswith(p)} for p in ("t_", "v_"))
+    d = _read_cache(cache, key, "inertia sets", log)
+    if d is not None:
+        return tuple({k[2:]: v for k, v in d.items() if k.startswith(p)} for p in ("t_", "v_"))
     from .data.splits import dataset_body, training_splits
 
     body = dataset_body(args.data)
@@ -242,8 +262,8 @@ def _inertia_sets(args, model, spec, garment: np.ndarray, log) -> tuple[dict, di
     for sp in (train, val):
         sp.add_motion(spec)
         sets.append(dict(inertia_set(model, sp, body, garment, log=log), fps=np.array(float(sp.meta.get("fps", 30.0)))))
-    with replaced(cache, "inertia cache") as tmp, open(tmp, "wb") as fh:  # a kill leaves no half cache
-        np.savez(fh, key=np.array(key), **{f"t_{k}": v for k, v in sets[0].items()}, **{f"v_{k}": v for k, v in sets[1].items()})
+    _write_cache(cache, key, {**{f"t_{k}": v for k, v in sets[0].items()}, **{f"v_{k}": v for k, v in sets[1].items()}},
+                 "inertia cache")
     return sets[0], sets[1]
 
 
@@ -271,16 +291,14 @@ def _laplacian_sets(args, out_mask: np.ndarray, log) -> tuple[np.ndarray, np.nda
     from .data.splits import dataset_body, training_splits
 
     edges = mesh_edges(dataset_body(args.data).faces)
-    cache = os.path.join(os.path.dirname(os.path.abspath(args.out or args.checkpoint)), "dynfit_laplacian.npz")
+    cache = _cache_path(args, "dynfit_laplacian.npz")
     key = f"{os.path.abspath(args.data)}:{os.path.getmtime(os.path.join(args.data, 'train_disp.npy'))}:{len(edges)}"
-    if os.path.isfile(cache) and str(np.load(cache)["key"]) == key:
-        log(f"simulator Laplacians from {cache}")
-        with np.load(cache) as d:
-            return d["t"], d["v"], edges
+    d = _read_cache(cache, key, "simulator Laplacians", log)
+    if d is not None:
+        return d["t"], d["v"], edges
     train, val, _ = training_splits(args.data)
     t, v = laplacian_set(train, out_mask, edges), laplacian_set(val, out_mask, edges)
-    with replaced(cache, "Laplacian cache") as tmp, open(tmp, "wb") as fh:
-        np.savez(fh, key=np.array(key), t=t, v=v)
+    _write_cache(cache, key, {"t": t, "v": v}, "Laplacian cache")
     return t, v, edges
 
 
