@@ -39,7 +39,7 @@ from cape_addon.core.geometry import vertex_normals
 from cape_addon.core.runtime import Decoder, encode, sample_z
 
 from .data.layout import coverage, read_dataset, recorded_clothing
-from .data.simulated import REPEAT_MASS, SAME_POSE_GAP, SAME_POSE_TOL, same_pose_pairs
+from .data.simulated import REPEAT_MASS, SAME_POSE_GAP, SAME_POSE_TOL, folded_faces, same_pose_pairs
 from .evaluate_report import checks
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -266,9 +266,11 @@ def load_coma(coma_ckpt: str | None, body):
 def autoencoding(t: TestSplit, pca: PCA, coma, edges, garment: np.ndarray, log=print) -> tuple[dict, dict]:
     """Every test frame encoded and decoded with its own pose and outfit (and motion window; for a
     motion bundle also at Dynamics 0), by PCA and the CoMA-style baseline. Returns the per-vertex
-    errors (m) {method: [(B, V)]} and the folds {"simulator", "reconstruction": [per batch]}."""
+    errors (m) {method: [(B, V)]}, the folds {"simulator", "reconstruction": [per batch]} and the
+    faces folded over {"simulator", "reconstruction": [(folded, counted) per batch]}."""
     err = {"cape": [], "pca": [], "coma": [], "dynamics_zero": []}
     folds = {"simulator": [], "reconstruction": []}
+    over = {"simulator": [], "reconstruction": []}
     for s in range(0, t.n, t.batch):
         e = min(t.n, s + t.batch)
         gt = np.asarray(t.test.disp[s:e], np.float32)
@@ -280,6 +282,9 @@ def autoencoding(t: TestSplit, pca: PCA, coma, edges, garment: np.ndarray, log=p
             err["dynamics_zero"].append(np.linalg.norm(rec0 - gt, axis=-1))
         folds["simulator"].append(fold_measure(gt, edges, garment))
         folds["reconstruction"].append(fold_measure(rec, edges, garment))
+        rot = _rotmats(t.test.rot[s:e])
+        over["simulator"].append(_folded_count(t.body, gt, rot))
+        over["reconstruction"].append(_folded_count(t.body, rec, rot))
         err["pca"].append(np.linalg.norm(pca.reconstruct(gt) - gt, axis=-1))
         if coma is not None:
             import torch
@@ -288,7 +293,28 @@ def autoencoding(t: TestSplit, pca: PCA, coma, edges, garment: np.ndarray, log=p
                 r, _, _ = coma(torch.from_numpy(gt))
             err["coma"].append(np.linalg.norm(r.numpy() - gt, axis=-1))
         log(f"auto-encoding {e}/{t.n}")
-    return err, folds
+    return err, folds, over
+
+
+def _rotmats(rot: np.ndarray) -> np.ndarray:
+    """(B, 216) packed rotations as (B, 24, 3, 3)."""
+    return np.asarray(rot, np.float64).reshape(len(rot), 24, 3, 3)
+
+
+def _folded_count(body: Body, disp: np.ndarray, rot: np.ndarray, moved_m: float = 1e-3) -> tuple[int, int]:
+    """(faces folded over, faces counted) of displacements (B, V, 3) metres at rotations
+    (B, 24, 3, 3): a face counts where all three of its vertices move more than ``moved_m``
+    (the decoder's output is nowhere exactly zero inside its mask), and folds over where the
+    posed clothed face points against the posed body face (:func:`capenet.data.simulated.folded_faces`)."""
+    d = np.where((np.linalg.norm(disp, axis=-1) > moved_m)[..., None], disp, 0.0)
+    flip, counted = folded_faces(body, d, rot)
+    return int(flip.sum()), int(counted.sum())
+
+
+def _fraction(counts: list) -> float:
+    """The share folded over of :func:`_folded_count`'s (folded, counted) pairs."""
+    c = np.asarray(counts, np.int64).reshape(-1, 2).sum(0)
+    return float(c[0] / max(c[1], 1))
 
 
 def error_summary(err: dict, clothing: np.ndarray, covered: np.ndarray) -> dict:
@@ -567,18 +593,19 @@ def speed_pairs(t: TestSplit, covered: np.ndarray) -> dict | None:
 def sample_validity(t: TestSplit, picks, edges, normals: np.ndarray, garment: np.ndarray, n_samples: int) -> tuple[dict, list]:
     """``n_samples`` samples of random z at each test frame of ``picks``: the fraction of garment
     vertices more than 1 mm inside the body and the spread across samples (the report's
-    ``samples``), and their folds (one per frame)."""
-    inside, spread, folds = [], [], []
+    ``samples``), their folds (one per frame) and their faces folded over (one pair per frame)."""
+    inside, spread, folds, over = [], [], [], []
     for k in picks:
         Z = np.stack([sample_z(1000 + j, t.bundle.latent_size) for j in range(n_samples)])
         S = t.dec.decode(Z, np.repeat(t.pose[k:k + 1], n_samples, 0), np.repeat(t.outfit[k:k + 1], n_samples, 0),
                          motion=None if t.motion is None else np.repeat(t.motion[k:k + 1], n_samples, 0))
         folds.append(fold_measure(S, edges, garment))
+        over.append(_folded_count(t.body, S, np.repeat(_rotmats(t.test.rot[k:k + 1]), n_samples, 0)))
         dn = np.einsum("svk,vk->sv", S, normals)
         inside.append((dn[:, garment] < -1e-3).mean())
         spread.append(S.std(0).mean() * 1000)
     return ({"inside_fraction": float(np.mean(inside)), "spread_mm": float(np.mean(spread)), "n_samples": n_samples,
-             "inside_threshold_mm": 1.0}, folds)
+             "inside_threshold_mm": 1.0}, folds, over)
 
 
 def label_adherence(t: TestSplit, clothing: np.ndarray, normals: np.ndarray) -> tuple[dict, dict]:
@@ -621,7 +648,7 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
 
     edges = mesh_edges(t.body.faces)
     covered = covered_vertices(t.test.disp, N)  # vertices some test garment covers
-    err, folds = autoencoding(t, PCA(t.train.disp, t.bundle.latent_size), load_coma(coma_ckpt, t.body), edges, covered, log)
+    err, folds, over = autoencoding(t, PCA(t.train.disp, t.bundle.latent_size), load_coma(coma_ckpt, t.body), edges, covered, log)
     report = {"bundle": t.bundle.name, "data": os.path.relpath(os.path.abspath(data_dir), ROOT), "test_frames": int(N),
               "splits": splits_of(data_dir)}
     clothing, report["clothing_source"] = clothing_vertices(t.train, t.test, data_dir=data_dir)
@@ -636,11 +663,14 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
     normals = vertex_normals(t.body.vertices, t.body.faces)
     garment = covered_vertices(t.test.disp, min(N, 200))
     picks = np.random.default_rng(0).choice(N, min(8, N), replace=False)
-    report["samples"], folds["samples"] = sample_validity(t, picks, edges, normals, garment, n_samples)
+    report["samples"], folds["samples"], over["samples"] = sample_validity(t, picks, edges, normals, garment, n_samples)
     report["label_adherence"], raw = label_adherence(t, clothing, normals)
     report["samples"].update(raw)
     report["folds"] = {k: float(np.mean(v)) for k, v in folds.items()}
     report["folds"]["measure"] = "mean norm of the uniform mesh Laplacian of the displacements, garment vertices (mm)"
+    report["folded_over"] = {k: _fraction(v) for k, v in over.items()}
+    report["folded_over"]["measure"] = ("share of the clothed faces (all three vertices moved > 1 mm) whose posed "
+                                        "clothed face points against the posed body face under it")
     report["style"] = style_spread(t.dec, t.bundle, t.train, t.test, t.pose, t.outfit, picks, garment, n_samples, t.motion)
     report["checks"] = checks(report)
     report["seconds"] = round(time.time() - t0, 1)

@@ -289,6 +289,11 @@ def motion_style_folds_lines(report: dict) -> list[str]:
         lines += [f"Folds ({fo['measure']}): simulator {fo['simulator']:.3f}, reconstructions {fo['reconstruction']:.3f} "
                   f"({100 * fo['reconstruction'] / fo['simulator']:.0f} %), samples {fo['samples']:.3f} "
                   f"({100 * fo['samples'] / fo['simulator']:.0f} %).", ""]
+    ov = report.get("folded_over")
+    if ov:
+        lines += [f"Folded over ({ov['measure']}; a blade out of a crease, docs/training-data.md): simulator "
+                  f"{100 * ov['simulator']:.3f} %, reconstructions {100 * ov['reconstruction']:.3f} %, "
+                  f"samples {100 * ov['samples']:.3f} %.", ""]
     if st:
         lines += [f"Style (at {st['frames']} test poses): the sd across {st['n_samples']} prior samples is "
                   f"{st['samples_sd_mm']:.2f} mm; across the data's garments of the same outfit at the nearest poses "

@@ -443,3 +443,42 @@ def test_despike_removes_single_frame_jumps_and_keeps_steady_motion():
     np.testing.assert_allclose(out, ramp, atol=step + 1e-12)  # the spike is gone; a neighbour's value at most
     assert np.abs(out - ramp).max() < 0.3 * 0.02
     assert jumps(spiky)[0] > jumps(out)[0] and jumps(out, 0.02)[0] == 0
+
+
+def test_unfold_takes_the_cloth_into_a_crease_and_leaves_the_rest():
+    """A 3 cm layer on an arm that comes down folds over in the armpit (the offset surface of a
+    tight crease crosses itself): unfold lowers it there until it does not, and nowhere else."""
+    from cape_addon.core.geometry import VertexNormals
+    from cape_addon.core.rotations import axis_angle_to_matrix
+    from capenet.data.simulated import CLEARANCE, folded_faces, unfold
+    from cape_addon.core.body import Body
+
+    body = Body.load(os.path.join(ROOT, "models", "bodies", "anny_default.npz"))
+    J = {n: i for i, n in enumerate(body.joint_names)}
+    aa = np.zeros((2, 24, 3))
+    aa[0, J["R_Shoulder"], 1] = -1.0  # frame 0: the right arm down against the side
+    rot = axis_angle_to_matrix(aa)  # frame 1: the rest pose, arms out
+    V = body.vertices
+    N = VertexNormals(body.faces, body.n_vertices)(V)
+    upper = (V[:, 2] > 1.0) & (V[:, 2] < 1.4) & (np.abs(V[:, 0]) < 0.33)  # torso and upper arms
+    disp = np.where(upper[None, :, None], 0.03 * N[None], 0.0).repeat(2, 0)
+    flip, counted = folded_faces(body, disp, rot)
+    assert flip[0].sum() > 20 and flip[1].sum() == 0  # the crease folds, the open armpit does not
+    out, stats = unfold(body, disp, rot)
+    assert stats["folded"] == flip.sum() and stats["counted"] == counted.sum()
+    after, _ = folded_faces(body, out, rot)
+    assert after.sum() == stats["left"] <= flip.sum() // 10
+    h0, h = np.linalg.norm(disp, axis=-1), np.linalg.norm(out, axis=-1)
+    np.testing.assert_array_equal(out[1], disp[1])  # a frame without folds is untouched
+    lowered = h < h0 - 1e-12
+    assert lowered[0].any() and not (h > h0 + 1e-12).any()  # offsets only go down
+    assert h[upper[None] & (h0 > 0)].min() >= CLEARANCE - 1e-12  # never under the clearance
+    on_folds = np.zeros(body.n_vertices, bool)
+    on_folds[body.faces[flip[0]]] = True
+    near = np.zeros(body.n_vertices, bool)
+    near[body.faces[on_folds[body.faces].any(1)]] = True  # their faces' vertices (lowering may fold those)
+    assert not lowered[0][~near].any()  # only where the surface folded ...
+    assert lowered[0].sum() < 0.05 * upper.sum()  # ... a small patch of the layer
+    assert (V[lowered[0], 0] < 0).all()  # the right side (the arm that came down)
+    cos = (out[0][lowered[0]] * disp[0][lowered[0]]).sum(-1) / (h[0][lowered[0]] * h0[0][lowered[0]])
+    np.testing.assert_allclose(cos, 1.0, atol=1e-9)  # each offset keeps its direction

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cape_addon.core.body import Body, forward_kinematics, pose_features, skin
+from cape_addon.core.body import Body, blend_transforms, forward_kinematics, pose_features, skin
 from cape_addon.core.conditioning import sample_at
 from cape_addon.core.npzio import load_npz, save_npz
 from cape_addon.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
@@ -526,7 +526,8 @@ def _evaluated_cloth(bpy, objs, root) -> list:
 class SimulatedSource(DataSource):
     """The simulation behind the data-source interface (:class:`capenet.data.synthetic.DataSource`):
     ``sequences(split, n_sequences, frames)`` yields :class:`layout.Sequence` objects (simulated
-    into ``out_dir``'s sequence files where they are missing, read back where they exist)."""
+    into ``out_dir``'s sequence files where they are missing, read back where they exist), their
+    displacements :func:`cleaned` as :func:`pack` writes them."""
 
     name = "blender-cloth-simulation"
 
@@ -540,7 +541,7 @@ class SimulatedSource(DataSource):
         simulate(self.out_dir, plans, self.body_path, log=lambda s: None)
         for p in plans:
             d = read_sequence(sequence_path(self.out_dir, p))
-            yield Sequence(p.name, d["pose"], d["rot"], d["disp"], p.outfit, d["info"], d["trans"])
+            yield Sequence(p.name, d["pose"], d["rot"], cleaned(self.body, d)[0], p.outfit, d["info"], d["trans"])
 
     def meta(self) -> dict:
         return {"source": self.name, "generator_version": SIM_VERSION, "seed": self.seed}
@@ -660,6 +661,105 @@ def despike(disp: np.ndarray) -> np.ndarray:
     return out
 
 
+#: steps at most per sequence of :func:`unfold`; each lowers the offsets on a folded face by this
+#: fraction of their height above :data:`CLEARANCE`
+UNFOLD_STEPS, UNFOLD_RATE = 30, 0.4
+
+
+def _posed_offsets(body: Body, disp: np.ndarray, rot: np.ndarray):
+    """The posed body (T, V, 3) and each displacement posed as a vector (T, V, 3), metres."""
+    A = blend_transforms(body.weights, forward_kinematics(body.joints, body.parents, np.asarray(rot, np.float64)))
+    P0 = np.einsum("tvij,vj->tvi", A[..., :3], body.vertices) + A[..., 3]
+    return P0, np.einsum("tvij,tvj->tvi", A[..., :3], np.asarray(disp, np.float64))
+
+
+def _face_normals(faces: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """(T, F, 3) unnormalised face normals of (T, V, 3) vertices."""
+    return np.cross(P[:, faces[:, 1]] - P[:, faces[:, 0]], P[:, faces[:, 2]] - P[:, faces[:, 0]])
+
+
+def _folds(faces: np.ndarray, P0: np.ndarray, off: np.ndarray, counted: np.ndarray) -> np.ndarray:
+    """(T, len(faces)) bool: the counted faces (T, len(faces)) whose posed clothed face
+    (P0 + off, (T, V, 3)) points against the posed body face (P0) under it."""
+    return ((_face_normals(faces, P0) * _face_normals(faces, P0 + off)).sum(-1) < 0) & counted
+
+
+def folded_faces(body: Body, disp: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where a clothed surface folds over itself.
+
+    Args:
+        body: the body the displacements belong to.
+        disp: (T, V, 3) rest-pose displacements, metres.
+        rot: (T, 24, 3, 3) local rotations, body frame.
+    Returns:
+        ((T, F) bool: the posed clothed face points against the posed body face under it;
+        (T, F) bool: all three of the face's vertices are displaced, the faces counted).
+    """
+    P0, off = _posed_offsets(body, disp, rot)
+    covered = (np.abs(np.asarray(disp)) > 0).any(-1)[:, body.faces].all(-1)
+    return _folds(body.faces, P0, off, covered), covered
+
+
+def unfold(body: Body, disp: np.ndarray, rot: np.ndarray, steps: int = UNFOLD_STEPS) -> tuple[np.ndarray, dict]:
+    """(T, V, 3) displacements whose clothed surface does not fold over itself in the body's
+    creases (armpits, crotch, the buttocks' cleft).
+
+    The mapping (:class:`BodyMapper`) moves each vertex along its own posed normal to the cloth.
+    In a crease those normals cross: the ray from the bottom of the crease meets the cloth that
+    bridges it far out, the rays from the crease's sides meet it close in, and the surface through
+    those points folds over (a blade that sticks out of the armpit when the arm comes down); where
+    the crease is tighter than the offset, even equal offsets fold. A body offset cannot hold a
+    bridge, so the cloth goes into the crease: each step finds the faces that fold over
+    (:func:`folded_faces`) and lowers the offsets of their vertices a fraction
+    (:data:`UNFOLD_RATE`) of the way down to :data:`CLEARANCE`, until none folds. Directions are
+    kept and offsets only go down, never below the clearance; vertices of faces that never fold
+    are not touched. A face that folds even at the clearance (the posed body's own crease is
+    sharper than that) is left.
+
+    Args:
+        body: the body the displacements belong to.
+        disp: (T, V, 3) rest-pose displacements, metres (0 where there is no cloth).
+        rot: (T, 24, 3, 3) local rotations, body frame.
+    Returns:
+        (displacements (T, V, 3) metres, {"folded": faces folded before, "left": after,
+        "counted": displaced faces, "changed": vertex-frames lowered, "change_m": their mean
+        lowering}).
+    """
+    d = np.asarray(disp, np.float64)
+    F = body.faces
+    h = np.linalg.norm(d, axis=-1)  # (T, V) the offsets
+    covered_v = h > 0
+    u = np.divide(d, h[..., None], out=np.zeros_like(d), where=covered_v[..., None])
+    P0, w = _posed_offsets(body, u, rot)  # w (T, V, 3): each offset's posed unit direction
+    covered = covered_v[:, F].all(-1)
+    h0 = h.copy()
+
+    def folds(faces):
+        """(T, len(faces)) bool: which of ``faces`` fold over at the offsets h."""
+        return _folds(F[faces], P0, h[..., None] * w, covered[:, faces])
+
+    flip = folds(np.arange(len(F)))
+    folded = int(flip.sum())
+    # only the vertices of folded faces move, so only the faces that touch them can change
+    moving = np.zeros(body.n_vertices, bool)
+    moving[F[flip.any(0)]] = True
+    active = np.flatnonzero(moving[F].any(1))
+    flip = flip[:, active]
+    for _ in range(steps):
+        t, f = np.nonzero(flip)
+        if not len(t):
+            break
+        sel = np.zeros(h.shape, bool)
+        sel[t[:, None], F[active[f]]] = True
+        h = np.where(sel, h - UNFOLD_RATE * (h - np.minimum(h, CLEARANCE)), h)
+        flip = folds(active)
+    left = int(flip.sum())
+    changed = h < h0
+    stats = {"folded": int(folded), "left": int(left), "counted": int(covered.sum()),
+             "changed": int(changed.sum()), "change_m": float((h0 - h)[changed].mean()) if changed.any() else 0.0}
+    return np.where(changed[..., None], u * h[..., None], d).astype(np.asarray(disp).dtype), stats
+
+
 def jumps(disp: np.ndarray, threshold: float = JUMP_M) -> tuple[int, int]:
     """(vertex-frames whose displacement changes by more than ``threshold`` metres since the
     previous frame, vertex-frames counted), over the vertices the sequence moves at all."""
@@ -699,6 +799,12 @@ def quasi_static(disp: np.ndarray, rot: np.ndarray, tol: float = SAME_POSE_TOL, 
     return {"same_pose_m": float(same), "rigid_m": float(rigid), "pairs": int(len(i) // 2)}
 
 
+def cleaned(body: Body, seq: dict) -> tuple[np.ndarray, dict]:
+    """A simulated sequence's displacements as packed: :func:`despike` then :func:`unfold`;
+    (T, V, 3) metres and unfold's counts."""
+    return unfold(body, despike(seq["disp"]), seq["rot"])
+
+
 def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=print) -> dict:
     """Write the packed layout from the sequence files (deterministic: same files, same dataset)."""
     body = Body.load(body_path)
@@ -706,7 +812,7 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
     if missing:
         raise SystemExit(f"simdata: {len(missing)} sequence(s) not simulated yet (e.g. {missing[0]}): run without --pack first")
     phases: dict[str, list] = {}
-    rejected, qs, jit = [], {}, {}
+    rejected, qs, jit, unf = [], {}, {}, {}
     for p in plans:
         path = sequence_path(out_dir, p)
         d = read_sequence(path)
@@ -717,9 +823,11 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
             log(f"  left out {p.name}: {why}")
             continue
         if not p.repeat:  # the dataset's own statistics; a repeat is a measuring device of make eval's
-            clean = despike(d["disp"])
+            clean, fs = cleaned(body, d)
             j = jit.setdefault(p.phase, np.zeros(3, np.int64))
             j += (*jumps(d["disp"])[:1], *jumps(clean))
+            u = unf.setdefault(p.phase, np.zeros(5))
+            u += (fs["folded"], fs["left"], fs["counted"], fs["changed"], fs["changed"] * fs["change_m"])
             q = quasi_static(clean, d["rot"])
             if q:
                 qs.setdefault(p.phase, []).append(q)
@@ -728,7 +836,7 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
         replay_of, repeat_of = (None, of) if p.repeat else (of, None)
         phases.setdefault(p.phase, []).append(SequenceSource(
             p.name, n, p.outfit,
-            (lambda path=path: iter([(lambda d: (d["pose"], d["rot"], despike(d["disp"]), d["trans"]))(load_npz(path))])),
+            (lambda path=path: iter([(lambda d: (d["pose"], d["rot"], cleaned(body, d)[0], d["trans"]))(load_npz(path))])),
             {**{k: info[k] for k in ("motion", "motion_params", "style", "cloth", "phase", "index", "max_disp_m",
                                      "holes_max", "sim_s", "map_s")}, "speed": p.speed, "replay_of": replay_of,
                "repeat_of": repeat_of}))
@@ -741,6 +849,9 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
                      "unexplained_fraction": same / rigid if rigid else None}
     jitter = {ph: {"jump_mm": JUMP_M * 1e3, "raw_fraction": float(j[0] / max(j[2], 1)),
                    "despiked_fraction": float(j[1] / max(j[2], 1))} for ph, j in jit.items()}
+    unfolded = {ph: {"folded_fraction": float(u[0] / max(u[2], 1)), "left_fraction": float(u[1] / max(u[2], 1)),
+                     "lowered_vertex_frames": int(u[3]), "mean_lowering_mm": float(1e3 * u[4] / max(u[3], 1))}
+                for ph, u in unf.items()}
     counts = {ph: {"sequences": len(phases[ph]), "frames": int(sum(s.n_frames for s in phases[ph])),
                    "per_outfit": [int(sum(s.n_frames for s in phases[ph] if s.outfit == o)) for o in range(4)]}
               for ph in order}
@@ -748,6 +859,7 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
             "vertex_count": body.n_vertices, "topology_hash": body.topology_hash, "outfits": list(OUTFITS),
             "fps": FPS, "body": "body.npz", "counts": counts, "rejected": rejected, "quasi_static": quasi,
             "jitter": jitter, "despike": "median of 3 neighbouring frames per vertex and coordinate (despike)",
+            "unfold": {"rule": "offsets on faces that fold over lowered towards the clearance (unfold)", **unfolded},
             "recorded_from_frame": FIRST_RECORDED,
             "settle_frames": SETTLE, "transition_frames": TRANSITION, "dropped_frames_at_end": DROP,
             "split_rule": (f"test: motion types {list(TEST_MOTIONS)} (never in train or val), parameters inside the "
@@ -761,6 +873,10 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
     for ph, q in jitter.items():
         log(f"  jitter ({ph}): {100 * q['raw_fraction']:.1f} % of vertex-frames jump by more than 5 mm, "
             f"{100 * q['despiked_fraction']:.1f} % after despiking")
+    for ph, q in unfolded.items():
+        log(f"  unfold ({ph}): {100 * q['folded_fraction']:.2f} % of the clothed faces folded over, "
+            f"{100 * q['left_fraction']:.3f} % after lowering {q['lowered_vertex_frames']} vertex-frames "
+            f"by {q['mean_lowering_mm']:.1f} mm on average")
     for ph, q in quasi.items():
         log(f"  quasi-static ({ph}): frames of nearly the same pose differ by {q['same_pose_mm']:.2f} mm per garment "
             f"vertex, the rigid baseline by {q['rigid_mm']:.2f} mm ({100 * q['unexplained_fraction']:.0f} % unexplained by the pose)")
@@ -787,8 +903,9 @@ def render_grid(out_dir: str, png: str, plans: list[Plan], body_path: str = DEFA
             f = int(np.argmax(np.linalg.norm(pose_features(d["rot"].astype(np.float64)) - pose_features(
                 np.tile(np.eye(3), (1, 24, 1, 1))), axis=1)))
             cu, cl = base.coverage(p.style())
-            meshes.append((posed(body, d["disp"][f], d["rot"][f]), body.faces))
-            colours.append(garment_colours(d["disp"][f], bottom=cl > cu))
+            disp = cleaned(body, d)[0][f]  # as packed: what the model learns
+            meshes.append((posed(body, disp, d["rot"][f]), body.faces))
+            colours.append(garment_colours(disp, bottom=cl > cu))
             labels.append(f"{OUTFITS[outfit]} · {p.generator} · {p.phase}")
     render_coloured(meshes, colours, labels, png, rows=4, size=(columns * 380, 4 * 640))
 
