@@ -49,9 +49,13 @@ for f in frames:
     diff = inside - full
     moved = np.linalg.norm(diff, axis=1) > 1e-4
     inward = np.einsum("ij,ij->i", diff, n)
-    # (against the rest normals of the posed bare mesh; Keep Outside also works in the posed frame,
-    # so a vertex of a few may differ a little sideways)
-    assert moved.any() and (inward[moved] < 0).mean() >= 0.9, (f, moved.sum(), (inward[moved] < 0).mean())
+    cos = inward / np.maximum(np.linalg.norm(diff, axis=1), 1e-12)
+    # (against the normals of the posed bare mesh: Keep Outside removes the inward part along the
+    # rest normal, which the skinning carries along; in a closed armpit that direction lies nearly
+    # in the posed surface's tangent plane: with v3.5, which lays the cloth into the creases, 3 of
+    # 25 vertices there at cos 0.03-0.15. Never clearly outward, and inward nearly everywhere)
+    assert moved.any() and (inward[moved] < 0).mean() >= 0.8 and (cos[moved] < 0.5).all(), (
+        f, moved.sum(), (inward[moved] < 0).mean(), cos[moved].max())
 
 # the pose file: 120 fps into the 30 fps scene, every 4th file frame, translation from the first
 d = np.load(os.path.join(tmp, "motion120.npz"))
