@@ -39,7 +39,7 @@ from cape_addon.core.geometry import vertex_normals
 from cape_addon.core.runtime import Decoder, encode, sample_z
 
 from .data.layout import coverage, read_dataset, recorded_clothing
-from .data.simulated import REPEAT_MASS, SAME_POSE_GAP, SAME_POSE_TOL, folded_faces, same_pose_pairs
+from .data.simulated import MEDIAL_MIN, REPEAT_MASS, SAME_POSE_GAP, SAME_POSE_TOL, clip_medial, folded_faces, same_pose_pairs
 from .evaluate_report import checks
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -270,7 +270,7 @@ def autoencoding(t: TestSplit, pca: PCA, coma, edges, garment: np.ndarray, log=p
     faces folded over {"simulator", "reconstruction": [(folded, counted) per batch]}."""
     err = {"cape": [], "pca": [], "coma": [], "dynamics_zero": []}
     folds = {"simulator": [], "reconstruction": []}
-    over = {"simulator": [], "reconstruction": []}
+    over = {"simulator": [], "reconstruction": [], "past_middle": {"simulator": [], "reconstruction": []}}
     for s in range(0, t.n, t.batch):
         e = min(t.n, s + t.batch)
         gt = np.asarray(t.test.disp[s:e], np.float32)
@@ -285,6 +285,10 @@ def autoencoding(t: TestSplit, pca: PCA, coma, edges, garment: np.ndarray, log=p
         rot = _rotmats(t.test.rot[s:e])
         over["simulator"].append(_folded_count(t.body, gt, rot))
         over["reconstruction"].append(_folded_count(t.body, rec, rot))
+        sel = np.flatnonzero(np.arange(s, e) % MEDIAL_EVERY == 0)
+        if len(sel):
+            over["past_middle"]["simulator"].append(_past_middle(t.body, gt[sel], rot[sel]))
+            over["past_middle"]["reconstruction"].append(_past_middle(t.body, rec[sel], rot[sel]))
         err["pca"].append(np.linalg.norm(pca.reconstruct(gt) - gt, axis=-1))
         if coma is not None:
             import torch
@@ -309,6 +313,21 @@ def _folded_count(body: Body, disp: np.ndarray, rot: np.ndarray, moved_m: float 
     d = np.where((np.linalg.norm(disp, axis=-1) > moved_m)[..., None], disp, 0.0)
     flip, counted = folded_faces(body, d, rot)
     return int(flip.sum()), int(counted.sum())
+
+
+#: make eval counts the offsets past the middle of a gap of the body on every MEDIAL_EVERY-th test
+#: frame; one counts where :func:`capenet.data.simulated.clip_medial` cuts it by more than MEDIAL_CUT_M
+MEDIAL_EVERY, MEDIAL_CUT_M = 8, 0.005
+
+
+def _past_middle(body: Body, disp: np.ndarray, rot: np.ndarray) -> tuple[int, int]:
+    """(offsets past the middle of the gap, offsets counted) of displacements (B, V, 3) metres at
+    rotations (B, 24, 3, 3): an offset over MEDIAL_MIN counts, and is past the middle where its
+    cloth point lies nearer another part of the posed body than 0.7 times the offset, by more
+    than MEDIAL_CUT_M (the armpit fin: the data's rays that met the sleeve beyond the arm)."""
+    out, stats = clip_medial(body, disp, rot)
+    cut = np.linalg.norm(disp, axis=-1) - np.linalg.norm(out, axis=-1) > MEDIAL_CUT_M
+    return int(cut.sum()), int(stats["checked"])
 
 
 def _fraction(counts: list) -> float:
@@ -593,14 +612,16 @@ def speed_pairs(t: TestSplit, covered: np.ndarray) -> dict | None:
 def sample_validity(t: TestSplit, picks, edges, normals: np.ndarray, garment: np.ndarray, n_samples: int) -> tuple[dict, list]:
     """``n_samples`` samples of random z at each test frame of ``picks``: the fraction of garment
     vertices more than 1 mm inside the body and the spread across samples (the report's
-    ``samples``), their folds (one per frame) and their faces folded over (one pair per frame)."""
+    ``samples``), their folds (one per frame) and, per frame, the pairs of their faces folded over
+    (:func:`_folded_count`) and their offsets past the middle of a gap (:func:`_past_middle`)."""
     inside, spread, folds, over = [], [], [], []
     for k in picks:
         Z = np.stack([sample_z(1000 + j, t.bundle.latent_size) for j in range(n_samples)])
         S = t.dec.decode(Z, np.repeat(t.pose[k:k + 1], n_samples, 0), np.repeat(t.outfit[k:k + 1], n_samples, 0),
                          motion=None if t.motion is None else np.repeat(t.motion[k:k + 1], n_samples, 0))
         folds.append(fold_measure(S, edges, garment))
-        over.append(_folded_count(t.body, S, np.repeat(_rotmats(t.test.rot[k:k + 1]), n_samples, 0)))
+        R = np.repeat(_rotmats(t.test.rot[k:k + 1]), n_samples, 0)
+        over.append((_folded_count(t.body, S, R), _past_middle(t.body, S, R)))
         dn = np.einsum("svk,vk->sv", S, normals)
         inside.append((dn[:, garment] < -1e-3).mean())
         spread.append(S.std(0).mean() * 1000)
@@ -668,9 +689,17 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
     report["samples"].update(raw)
     report["folds"] = {k: float(np.mean(v)) for k, v in folds.items()}
     report["folds"]["measure"] = "mean norm of the uniform mesh Laplacian of the displacements, garment vertices (mm)"
+    past = over.pop("past_middle")
+    past["samples"] = [m for _, m in over["samples"]]
+    over["samples"] = [f for f, _ in over["samples"]]
     report["folded_over"] = {k: _fraction(v) for k, v in over.items()}
     report["folded_over"]["measure"] = ("share of the clothed faces (all three vertices moved > 1 mm) whose posed "
                                         "clothed face points against the posed body face under it")
+    report["past_middle"] = {k: _fraction(v) for k, v in past.items()}
+    report["past_middle"]["measure"] = (f"share of the offsets over {MEDIAL_MIN * 100:g} cm (every {MEDIAL_EVERY}th test "
+                                        f"frame; the samples' frames) whose cloth point lies nearer another part of "
+                                        f"the posed body than 0.7 times the offset, by more than "
+                                        f"{MEDIAL_CUT_M * 1e3:g} mm (clip_medial)")
     report["style"] = style_spread(t.dec, t.bundle, t.train, t.test, t.pose, t.outfit, picks, garment, n_samples, t.motion)
     report["checks"] = checks(report)
     report["seconds"] = round(time.time() - t0, 1)

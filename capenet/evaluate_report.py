@@ -294,6 +294,11 @@ def motion_style_folds_lines(report: dict) -> list[str]:
         lines += [f"Folded over ({ov['measure']}; a blade out of a crease, docs/training-data.md): simulator "
                   f"{100 * ov['simulator']:.3f} %, reconstructions {100 * ov['reconstruction']:.3f} %, "
                   f"samples {100 * ov['samples']:.3f} %.", ""]
+    pm = report.get("past_middle")
+    if pm:
+        lines += [f"Past the middle of a gap ({pm['measure']}; the armpit fin, docs/training-data.md): simulator "
+                  f"{100 * pm['simulator']:.3f} %, reconstructions {100 * pm['reconstruction']:.3f} %, "
+                  f"samples {100 * pm['samples']:.3f} %.", ""]
     if st:
         lines += [f"Style (at {st['frames']} test poses): the sd across {st['n_samples']} prior samples is "
                   f"{st['samples_sd_mm']:.2f} mm; across the data's garments of the same outfit at the nearest poses "

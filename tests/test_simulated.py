@@ -305,11 +305,13 @@ def test_make_simdata_end_to_end_resumes_and_packs(simdata, tmp_path):
     assert meta["quasi_static"].get("test", {}).get("sequences", 0) <= 1
     assert (out / "body.npz").is_file() and "quasi_static" in meta
     assert 0 <= meta["jitter"]["train"]["despiked_fraction"] <= meta["jitter"]["train"]["raw_fraction"] <= 1
+    assert "cleaning 6 sequence(s)" in log  # once each, cached for the statistics and the streaming
+    assert 0 <= meta["medial"]["train"]["cut_offsets"] <= meta["medial"]["train"]["checked_offsets"]
     first = {f: (out / f).read_bytes() for f in os.listdir(out) if f.endswith(".npy")}
     args = ["-m", "capenet.data.simulated", "--out", str(out), *SIM_ARGS, "--jobs", "2"]
     # a rerun simulates nothing and packs the same dataset
     log = _run(args)
-    assert "0 to go" in log
+    assert "0 to go" in log and "cleaning" not in log
     assert all((out / f).read_bytes() == b for f, b in first.items())
     # lost sequences are re-simulated alone, each by the worker whose chunk it is in (the workers
     # run `--chunk k/2`, as a farm's tasks do, and simulate only their share)
@@ -318,6 +320,7 @@ def test_make_simdata_end_to_end_resumes_and_packs(simdata, tmp_path):
         os.remove(f)
     log = _run(args)
     assert "2 to go" in log and all(os.path.isfile(f) for f in lost)
+    assert "cleaning 2 sequence(s)" in log  # the cache follows the sequence files
     assert log.count("frames simulated in") == 2, log
     for w, f in enumerate(lost):
         assert f"[w{w}] {os.path.splitext(os.path.basename(f))[0]}: " in log, log
@@ -482,3 +485,41 @@ def test_unfold_takes_the_cloth_into_a_crease_and_leaves_the_rest():
     assert (V[lowered[0], 0] < 0).all()  # the right side (the arm that came down)
     cos = (out[0][lowered[0]] * disp[0][lowered[0]]).sum(-1) / (h[0][lowered[0]] * h0[0][lowered[0]])
     np.testing.assert_allclose(cos, 1.0, atol=1e-9)  # each offset keeps its direction
+
+
+def test_clip_medial_cuts_the_ray_that_left_a_closed_armpit_and_keeps_open_cloth():
+    """An 8 cm offset out of a closed armpit ends past the middle of the gap between arm and
+    torso (the mapping's ray met the sleeve beyond the arm): clip_medial cuts it below 4 cm, keeps
+    its direction, and leaves the same offset on the open belly and on the open armpit alone."""
+    from cape_addon.core.body import Body
+    from cape_addon.core.geometry import VertexNormals
+    from cape_addon.core.rotations import axis_angle_to_matrix
+    from capenet.data.simulated import CLEARANCE, MEDIAL_MIN, clip_medial
+
+    body = Body.load(os.path.join(ROOT, "models", "bodies", "anny_default.npz"))
+    J = {n: i for i, n in enumerate(body.joint_names)}
+    aa = np.zeros((2, 24, 3))
+    aa[0, J["R_Shoulder"], 1] = -1.2  # frame 0: the right arm down, the armpit closed
+    rot = axis_angle_to_matrix(aa)  # frame 1: the rest pose, arms out
+    V = body.vertices
+    N = VertexNormals(body.faces, body.n_vertices)(V)
+    armpit = np.linalg.norm(V - [-0.173, -0.049, 1.234], axis=1) < 0.02
+    belly = np.linalg.norm(V - [0.0, -0.12, 1.05], axis=1) < 0.03
+    belly &= N[:, 1] < -0.8  # the front of the belly, facing forward
+    small = np.linalg.norm(V - [0.0, 0.05, 1.06], axis=1) < 0.03  # the back, under MEDIAL_MIN
+    assert armpit.sum() >= 3 and belly.sum() >= 3 and small.sum() >= 3
+    disp = np.zeros((2, body.n_vertices, 3))
+    disp[:, armpit | belly] = 0.08 * N[armpit | belly]
+    disp[:, small] = 0.5 * MEDIAL_MIN * N[small]
+    out, stats = clip_medial(body, disp, rot)
+    h0, h = np.linalg.norm(disp, axis=-1), np.linalg.norm(out, axis=-1)
+    assert h[0, armpit].max() < 0.04  # the fin cut ...
+    assert h[0, armpit].min() >= CLEARANCE - 1e-12  # ... never under the clearance
+    np.testing.assert_array_equal(out[0, belly], disp[0, belly])  # open cloth kept
+    np.testing.assert_array_equal(out[0, small], disp[0, small])  # short offsets not checked
+    np.testing.assert_array_equal(out[1], disp[1])  # the open armpit keeps its 8 cm
+    cut = h < h0 - 1e-12
+    assert stats["cut"] == cut.sum() and stats["checked"] == 2 * (armpit | belly).sum()
+    assert not (h > h0 + 1e-12).any()
+    cos = (out[cut] * disp[cut]).sum(-1) / (h[cut] * h0[cut])
+    np.testing.assert_allclose(cos, 1.0, atol=1e-9)  # directions kept

@@ -678,7 +678,8 @@ def test_a_motion_model_learns_what_the_pose_cannot_explain(body, tmp_path):
     assert len(by["dynamics_zero"]) == len(by["cape"]) == len(by["offset_frames"])
     assert set(rep["folds"]) >= {"simulator", "reconstruction", "samples"} and rep["folds"]["simulator"] > 0
     assert all(0 <= rep["folded_over"][k] <= 1 for k in ("simulator", "reconstruction", "samples"))
-    assert "folded over" in page.lower(), page
+    assert all(0 <= rep["past_middle"][k] <= 1 for k in ("simulator", "reconstruction", "samples"))
+    assert "folded over" in page.lower() and "past the middle of a gap" in page.lower(), page
     assert rep["style"]["data_sd_mm"] > 0 and rep["style"]["samples_sd_mm"] >= 0
     # the speed replay: the same poses at twice the speed differ by the doubled lag alone; the
     # pose-only part decodes them alike, the motion model explains a good part of the difference (36 % here, at

@@ -760,6 +760,66 @@ def unfold(body: Body, disp: np.ndarray, rot: np.ndarray, steps: int = UNFOLD_ST
     return np.where(changed[..., None], u * h[..., None], d).astype(np.asarray(disp).dtype), stats
 
 
+#: offsets over MEDIAL_MIN are checked by :func:`clip_medial`: the cloth point must lie no nearer
+#: than MEDIAL_RATIO times its offset to the posed body, found by MEDIAL_STEPS bisection steps
+MEDIAL_MIN, MEDIAL_RATIO, MEDIAL_STEPS = 0.01, 0.7, 8
+
+
+def clip_medial(body: Body, disp: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, dict]:
+    """(T, V, 3) displacements cut where the mapping's ray left the body's gap (the closed
+    armpit: the ray from the armpit runs down between arm and torso, or through the arm, and meets
+    the sleeve on the arm's far side, 9-10 cm out, which a model decodes as a fin).
+
+    Cloth that belongs to a vertex lies nearer that vertex than any other part of the body; an
+    offset whose cloth point is nearer another part of the posed body than ``MEDIAL_RATIO`` times
+    the offset has crossed the middle of the gap. Each offset over :data:`MEDIAL_MIN` is checked
+    against the posed body's nearest point (mathutils' BVH tree), and one that fails is bisected
+    (:data:`MEDIAL_STEPS` steps) to the longest that passes. Directions are kept, offsets only go
+    down and never below :data:`CLEARANCE`. Cutting at the first body hit on the segment instead
+    leaves about 6 cm in the armpit (the ray runs down the gap; docs/evaluation.md, History 15).
+
+    Args:
+        body: the body the displacements belong to.
+        disp: (T, V, 3) rest-pose displacements, metres (0 where there is no cloth).
+        rot: (T, 24, 3, 3) local rotations, body frame.
+    Returns:
+        (displacements (T, V, 3) metres, {"checked": offsets over MEDIAL_MIN, "cut": offsets cut,
+        "cut_m": their mean cut}).
+    """
+    import bpy  # noqa: F401  (mathutils comes with bpy)
+    from mathutils.bvhtree import BVHTree
+
+    d = np.asarray(disp, np.float64)
+    h = np.linalg.norm(d, axis=-1)  # (T, V)
+    P0, off = _posed_offsets(body, d, rot)
+    faces = body.faces.tolist()
+    scale = np.ones(h.shape)
+    checked = 0
+    for t in range(len(d)):
+        cand = np.flatnonzero(h[t] > MEDIAL_MIN)
+        checked += len(cand)
+        if not len(cand):
+            continue
+        tree = BVHTree.FromPolygons(P0[t].tolist(), faces, all_triangles=True)
+
+        def passes(v, s):
+            """the cloth point at s times vertex v's offset is far enough from the posed body"""
+            return tree.find_nearest((P0[t, v] + s * off[t, v]).tolist())[3] >= MEDIAL_RATIO * s * h[t, v]
+
+        for v in cand:
+            if passes(v, 1.0):
+                continue
+            lo, hi = 0.0, 1.0
+            for _ in range(MEDIAL_STEPS):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if passes(v, mid) else (lo, mid)
+            scale[t, v] = max(lo, CLEARANCE / h[t, v])
+    cut = scale < 1.0
+    stats = {"checked": int(checked), "cut": int(cut.sum()),
+             "cut_m": float(((1.0 - scale) * h)[cut].mean()) if cut.any() else 0.0}
+    return np.where(cut[..., None], d * scale[..., None], d).astype(np.asarray(disp).dtype), stats
+
+
 def jumps(disp: np.ndarray, threshold: float = JUMP_M) -> tuple[int, int]:
     """(vertex-frames whose displacement changes by more than ``threshold`` metres since the
     previous frame, vertex-frames counted), over the vertices the sequence moves at all."""
@@ -800,34 +860,115 @@ def quasi_static(disp: np.ndarray, rot: np.ndarray, tol: float = SAME_POSE_TOL, 
 
 
 def cleaned(body: Body, seq: dict) -> tuple[np.ndarray, dict]:
-    """A simulated sequence's displacements as packed: :func:`despike` then :func:`unfold`;
-    (T, V, 3) metres and unfold's counts."""
-    return unfold(body, despike(seq["disp"]), seq["rot"])
+    """A simulated sequence's displacements as packed: :func:`despike`, :func:`clip_medial`, then
+    :func:`unfold`; (T, V, 3) metres and their counts ({"unfold": ..., "medial": ...})."""
+    medial, ms = clip_medial(body, despike(seq["disp"]), seq["rot"])
+    out, us = unfold(body, medial, seq["rot"])
+    return out, {"unfold": us, "medial": ms}
 
 
-def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=print) -> dict:
-    """Write the packed layout from the sequence files (deterministic: same files, same dataset)."""
+#: what :func:`cleaned` does, in the key of pack's cache of cleaned sequences (change it with the rules)
+CLEAN_RULES = f"despike3;medial{MEDIAL_MIN},{MEDIAL_RATIO},{MEDIAL_STEPS};unfold{UNFOLD_STEPS},{UNFOLD_RATE};clear{CLEARANCE}"
+
+
+def _cleaned_path(out_dir: str, p: Plan) -> str:
+    return os.path.join(out_dir, "cleaned", os.path.basename(sequence_path(out_dir, p)))
+
+
+def _clean_one(args) -> str:
+    """Worker of :func:`clean_all`: one sequence cleaned into its cache file; returns its name."""
+    out_dir, p, body_path = args
+    path = _cleaned_path(out_dir, p)
+    d = read_sequence(sequence_path(out_dir, p))
+    disp, stats = cleaned(Body.load(body_path), d)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = path + ".tmp.npz"
+    save_npz(tmp, {"disp": disp.astype(np.float32), "info": np.array([json.dumps(
+        {**_clean_key(out_dir, p), "stats": stats}, sort_keys=True)])})
+    os.replace(tmp, path)
+    return p.name
+
+
+def _clean_key(out_dir: str, p: Plan) -> dict:
+    """What a cached cleaned sequence was made from: the plan, the rules, the sequence file."""
+    st = os.stat(sequence_path(out_dir, p))
+    return {"plan_key": p.key(), "rules": CLEAN_RULES, "source": [st.st_size, st.st_mtime_ns]}
+
+
+def _read_cleaned(out_dir: str, p: Plan) -> tuple[np.ndarray, dict] | None:
+    """A sequence's cleaned displacements (T, V, 3) metres and counts from pack's cache, or None
+    where it is missing or was made from another simulation or by other rules."""
+    path = _cleaned_path(out_dir, p)
+    if not os.path.isfile(path):
+        return None
+    try:
+        d = load_npz(path)
+        info = json.loads(str(d["info"][0]))
+    except Exception:
+        return None
+    if any(info.get(k) != v for k, v in _clean_key(out_dir, p).items()):
+        return None
+    return d["disp"], info["stats"]
+
+
+def clean_all(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, jobs: int = 2, log=print) -> None:
+    """:func:`cleaned` once per sequence, in ``jobs`` worker processes, into ``<out>/cleaned/``
+    (resumable: a rerun cleans only what is missing or stale), so that pack's statistics and its
+    streaming read one result."""
+    todo = [p for p in plans if _read_cleaned(out_dir, p) is None]
+    if not todo:
+        return
+    log(f"cleaning {len(todo)} sequence(s) in {jobs} worker(s)")
+    t0 = time.time()
+    work = [(out_dir, p, body_path) for p in todo]
+    if jobs <= 1:
+        results = map(_clean_one, work)
+    else:
+        import multiprocessing as mp
+
+        pool = mp.get_context("spawn").Pool(jobs)
+        results = pool.imap_unordered(_clean_one, work)
+    try:
+        for k, name in enumerate(results, 1):
+            if k % 16 == 0 or k == len(todo):
+                log(f"  cleaned {k}/{len(todo)}, {(time.time() - t0) / 60:.1f} min")
+    finally:
+        if jobs > 1:
+            pool.close()
+            pool.join()
+
+
+def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=print, jobs: int = 2) -> dict:
+    """Write the packed layout from the sequence files (deterministic: same files, same dataset);
+    the sequences are :func:`cleaned` first, in ``jobs`` processes (:func:`clean_all`)."""
     body = Body.load(body_path)
     missing = [p.name for p in plans if not _is_current(out_dir, p)]
     if missing:
         raise SystemExit(f"simdata: {len(missing)} sequence(s) not simulated yet (e.g. {missing[0]}): run without --pack first")
-    phases: dict[str, list] = {}
-    rejected, qs, jit, unf = [], {}, {}, {}
+    kept, rejected = [], []
     for p in plans:
-        path = sequence_path(out_dir, p)
-        d = read_sequence(path)
-        info = d["info"]
-        why = check_sequence(info)
+        why = check_sequence(read_sequence(sequence_path(out_dir, p))["info"])
         if why:
             rejected.append({"name": p.name, "why": why})
             log(f"  left out {p.name}: {why}")
-            continue
+        else:
+            kept.append(p)
+    clean_all(out_dir, kept, body_path, jobs, log)
+    phases: dict[str, list] = {}
+    qs, jit, unf, med = {}, {}, {}, {}
+    for p in kept:
+        path = sequence_path(out_dir, p)
+        d = read_sequence(path)
+        info = d["info"]
         if not p.repeat:  # the dataset's own statistics; a repeat is a measuring device of make eval's
-            clean, fs = cleaned(body, d)
+            clean, st = _read_cleaned(out_dir, p)
+            fs, ms = st["unfold"], st["medial"]
             j = jit.setdefault(p.phase, np.zeros(3, np.int64))
             j += (*jumps(d["disp"])[:1], *jumps(clean))
             u = unf.setdefault(p.phase, np.zeros(5))
             u += (fs["folded"], fs["left"], fs["counted"], fs["changed"], fs["changed"] * fs["change_m"])
+            m = med.setdefault(p.phase, np.zeros(3))
+            m += (ms["checked"], ms["cut"], ms["cut"] * ms["cut_m"])
             q = quasi_static(clean, d["rot"])
             if q:
                 qs.setdefault(p.phase, []).append(q)
@@ -836,7 +977,8 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
         replay_of, repeat_of = (None, of) if p.repeat else (of, None)
         phases.setdefault(p.phase, []).append(SequenceSource(
             p.name, n, p.outfit,
-            (lambda path=path: iter([(lambda d: (d["pose"], d["rot"], cleaned(body, d)[0], d["trans"]))(load_npz(path))])),
+            (lambda path=path, p=p: iter([(lambda d: (d["pose"], d["rot"], _read_cleaned(out_dir, p)[0], d["trans"]))(
+                load_npz(path))])),
             {**{k: info[k] for k in ("motion", "motion_params", "style", "cloth", "phase", "index", "max_disp_m",
                                      "holes_max", "sim_s", "map_s")}, "speed": p.speed, "replay_of": replay_of,
                "repeat_of": repeat_of}))
@@ -852,6 +994,8 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
     unfolded = {ph: {"folded_fraction": float(u[0] / max(u[2], 1)), "left_fraction": float(u[1] / max(u[2], 1)),
                      "lowered_vertex_frames": int(u[3]), "mean_lowering_mm": float(1e3 * u[4] / max(u[3], 1))}
                 for ph, u in unf.items()}
+    medial = {ph: {"checked_offsets": int(m[0]), "cut_offsets": int(m[1]), "mean_cut_mm": float(1e3 * m[2] / max(m[1], 1))}
+              for ph, m in med.items()}
     counts = {ph: {"sequences": len(phases[ph]), "frames": int(sum(s.n_frames for s in phases[ph])),
                    "per_outfit": [int(sum(s.n_frames for s in phases[ph] if s.outfit == o)) for o in range(4)]}
               for ph in order}
@@ -860,6 +1004,8 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
             "fps": FPS, "body": "body.npz", "counts": counts, "rejected": rejected, "quasi_static": quasi,
             "jitter": jitter, "despike": "median of 3 neighbouring frames per vertex and coordinate (despike)",
             "unfold": {"rule": "offsets on faces that fold over lowered towards the clearance (unfold)", **unfolded},
+            "medial": {"rule": (f"offsets over {MEDIAL_MIN * 100:g} cm cut until the cloth point lies no nearer than "
+                                f"{MEDIAL_RATIO:g} times the offset to the posed body (clip_medial), before unfold"), **medial},
             "recorded_from_frame": FIRST_RECORDED,
             "settle_frames": SETTLE, "transition_frames": TRANSITION, "dropped_frames_at_end": DROP,
             "split_rule": (f"test: motion types {list(TEST_MOTIONS)} (never in train or val), parameters inside the "
@@ -873,6 +1019,9 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
     for ph, q in jitter.items():
         log(f"  jitter ({ph}): {100 * q['raw_fraction']:.1f} % of vertex-frames jump by more than 5 mm, "
             f"{100 * q['despiked_fraction']:.1f} % after despiking")
+    for ph, q in medial.items():
+        log(f"  medial ({ph}): {q['cut_offsets']} of {q['checked_offsets']} offsets over {MEDIAL_MIN * 100:g} cm cut, "
+            f"by {q['mean_cut_mm']:.1f} mm on average")
     for ph, q in unfolded.items():
         log(f"  unfold ({ph}): {100 * q['folded_fraction']:.2f} % of the clothed faces folded over, "
             f"{100 * q['left_fraction']:.3f} % after lowering {q['lowered_vertex_frames']} vertex-frames "
@@ -960,7 +1109,7 @@ def main(argv=None) -> int:
     if not a.pack:
         run_parallel(a.out, plans, a.jobs, a.body)
     if not a.no_pack:
-        pack(a.out, plans, a.body)
+        pack(a.out, plans, a.body, jobs=a.jobs)
     return 0
 
 
