@@ -289,16 +289,13 @@ def motion_style_folds_lines(report: dict) -> list[str]:
         lines += [f"Folds ({fo['measure']}): simulator {fo['simulator']:.3f}, reconstructions {fo['reconstruction']:.3f} "
                   f"({100 * fo['reconstruction'] / fo['simulator']:.0f} %), samples {fo['samples']:.3f} "
                   f"({100 * fo['samples'] / fo['simulator']:.0f} %).", ""]
-    ov = report.get("folded_over")
-    if ov:
-        lines += [f"Folded over ({ov['measure']}; a blade out of a crease, docs/training-data.md): simulator "
-                  f"{100 * ov['simulator']:.3f} %, reconstructions {100 * ov['reconstruction']:.3f} %, "
-                  f"samples {100 * ov['samples']:.3f} %.", ""]
-    pm = report.get("past_middle")
-    if pm:
-        lines += [f"Past the middle of a gap ({pm['measure']}; the armpit fin, docs/training-data.md): simulator "
-                  f"{100 * pm['simulator']:.3f} %, reconstructions {100 * pm['reconstruction']:.3f} %, "
-                  f"samples {100 * pm['samples']:.3f} %.", ""]
+    for key, title, what in (("folded_over", "Folded over", "a blade out of a crease"),
+                             ("past_middle", "Past the middle of a gap", "the armpit fin")):
+        q = report.get(key)
+        if q:
+            lines += [f"{title} ({q['measure']}; {what}, docs/training-data.md): simulator "
+                      f"{100 * q['simulator']:.3f} %, reconstructions {100 * q['reconstruction']:.3f} %, "
+                      f"samples {100 * q['samples']:.3f} %.", ""]
     if st:
         lines += [f"Style (at {st['frames']} test poses): the sd across {st['n_samples']} prior samples is "
                   f"{st['samples_sd_mm']:.2f} mm; across the data's garments of the same outfit at the nearest poses "
