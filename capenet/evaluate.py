@@ -263,14 +263,15 @@ def load_coma(coma_ckpt: str | None, body):
     return load_checkpoint(coma_ckpt, hier)[0]
 
 
-def autoencoding(t: TestSplit, pca: PCA, coma, edges, garment: np.ndarray, log=print) -> tuple[dict, dict]:
+def autoencoding(t: TestSplit, pca: PCA, coma, edges, garment: np.ndarray, log=print) -> tuple[dict, dict, dict]:
     """Every test frame encoded and decoded with its own pose and outfit (and motion window; for a
     motion bundle also at Dynamics 0), by PCA and the CoMA-style baseline. Returns the per-vertex
     errors (m) {method: [(B, V)]}, the folds {"simulator", "reconstruction": [per batch]} and the
-    faces folded over {"simulator", "reconstruction": [(folded, counted) per batch]}."""
+    counts {"folded_over", "past_middle": {"simulator", "reconstruction": [(count, counted) per
+    batch]}} (:func:`_folded_count`, :func:`_past_middle`)."""
     err = {"cape": [], "pca": [], "coma": [], "dynamics_zero": []}
     folds = {"simulator": [], "reconstruction": []}
-    over = {"simulator": [], "reconstruction": [], "past_middle": {"simulator": [], "reconstruction": []}}
+    over = {key: {"simulator": [], "reconstruction": []} for key in ("folded_over", "past_middle")}
     for s in range(0, t.n, t.batch):
         e = min(t.n, s + t.batch)
         gt = np.asarray(t.test.disp[s:e], np.float32)
@@ -283,8 +284,8 @@ def autoencoding(t: TestSplit, pca: PCA, coma, edges, garment: np.ndarray, log=p
         folds["simulator"].append(fold_measure(gt, edges, garment))
         folds["reconstruction"].append(fold_measure(rec, edges, garment))
         rot = _rotmats(t.test.rot[s:e])
-        over["simulator"].append(_folded_count(t.body, gt, rot))
-        over["reconstruction"].append(_folded_count(t.body, rec, rot))
+        over["folded_over"]["simulator"].append(_folded_count(t.body, gt, rot))
+        over["folded_over"]["reconstruction"].append(_folded_count(t.body, rec, rot))
         sel = np.flatnonzero(np.arange(s, e) % MEDIAL_EVERY == 0)
         if len(sel):
             over["past_middle"]["simulator"].append(_past_middle(t.body, gt[sel], rot[sel]))
@@ -331,7 +332,7 @@ def _past_middle(body: Body, disp: np.ndarray, rot: np.ndarray) -> tuple[int, in
 
 
 def _fraction(counts: list) -> float:
-    """The share folded over of :func:`_folded_count`'s (folded, counted) pairs."""
+    """The share counted of (count, counted) pairs (:func:`_folded_count`, :func:`_past_middle`)."""
     c = np.asarray(counts, np.int64).reshape(-1, 2).sum(0)
     return float(c[0] / max(c[1], 1))
 
@@ -609,19 +610,22 @@ def speed_pairs(t: TestSplit, covered: np.ndarray) -> dict | None:
     return out
 
 
-def sample_validity(t: TestSplit, picks, edges, normals: np.ndarray, garment: np.ndarray, n_samples: int) -> tuple[dict, list]:
+def sample_validity(t: TestSplit, picks, edges, normals: np.ndarray, garment: np.ndarray, n_samples: int) -> tuple[dict, list, dict]:
     """``n_samples`` samples of random z at each test frame of ``picks``: the fraction of garment
     vertices more than 1 mm inside the body and the spread across samples (the report's
-    ``samples``), their folds (one per frame) and, per frame, the pairs of their faces folded over
-    (:func:`_folded_count`) and their offsets past the middle of a gap (:func:`_past_middle`)."""
-    inside, spread, folds, over = [], [], [], []
+    ``samples``), their folds (one per frame) and, per frame, the (count, counted) pairs of their
+    faces folded over and their offsets past the middle of a gap {"folded_over", "past_middle": [...]}
+    (:func:`_folded_count`, :func:`_past_middle`)."""
+    inside, spread, folds = [], [], []
+    over = {"folded_over": [], "past_middle": []}
     for k in picks:
         Z = np.stack([sample_z(1000 + j, t.bundle.latent_size) for j in range(n_samples)])
         S = t.dec.decode(Z, np.repeat(t.pose[k:k + 1], n_samples, 0), np.repeat(t.outfit[k:k + 1], n_samples, 0),
                          motion=None if t.motion is None else np.repeat(t.motion[k:k + 1], n_samples, 0))
         folds.append(fold_measure(S, edges, garment))
         R = np.repeat(_rotmats(t.test.rot[k:k + 1]), n_samples, 0)
-        over.append((_folded_count(t.body, S, R), _past_middle(t.body, S, R)))
+        over["folded_over"].append(_folded_count(t.body, S, R))
+        over["past_middle"].append(_past_middle(t.body, S, R))
         dn = np.einsum("svk,vk->sv", S, normals)
         inside.append((dn[:, garment] < -1e-3).mean())
         spread.append(S.std(0).mean() * 1000)
@@ -684,18 +688,16 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
     normals = vertex_normals(t.body.vertices, t.body.faces)
     garment = covered_vertices(t.test.disp, min(N, 200))
     picks = np.random.default_rng(0).choice(N, min(8, N), replace=False)
-    report["samples"], folds["samples"], over["samples"] = sample_validity(t, picks, edges, normals, garment, n_samples)
+    report["samples"], folds["samples"], sampled = sample_validity(t, picks, edges, normals, garment, n_samples)
     report["label_adherence"], raw = label_adherence(t, clothing, normals)
     report["samples"].update(raw)
     report["folds"] = {k: float(np.mean(v)) for k, v in folds.items()}
     report["folds"]["measure"] = "mean norm of the uniform mesh Laplacian of the displacements, garment vertices (mm)"
-    past = over.pop("past_middle")
-    past["samples"] = [m for _, m in over["samples"]]
-    over["samples"] = [f for f, _ in over["samples"]]
-    report["folded_over"] = {k: _fraction(v) for k, v in over.items()}
+    for key, counts in sampled.items():
+        over[key]["samples"] = counts
+        report[key] = {k: _fraction(v) for k, v in over[key].items()}
     report["folded_over"]["measure"] = ("share of the clothed faces (all three vertices moved > 1 mm) whose posed "
                                         "clothed face points against the posed body face under it")
-    report["past_middle"] = {k: _fraction(v) for k, v in past.items()}
     report["past_middle"]["measure"] = (f"share of the offsets over {MEDIAL_MIN * 100:g} cm (every {MEDIAL_EVERY}th test "
                                         f"frame; the samples' frames) whose cloth point lies nearer another part of "
                                         f"the posed body than 0.7 times the offset, by more than "

@@ -527,7 +527,7 @@ class SimulatedSource(DataSource):
     """The simulation behind the data-source interface (:class:`capenet.data.synthetic.DataSource`):
     ``sequences(split, n_sequences, frames)`` yields :class:`layout.Sequence` objects (simulated
     into ``out_dir``'s sequence files where they are missing, read back where they exist), their
-    displacements :func:`cleaned` as :func:`pack` writes them."""
+    displacements :func:`cleaned` as :func:`pack` writes them (:func:`cleaned_sequence`, whose cache they share)."""
 
     name = "blender-cloth-simulation"
 
@@ -541,7 +541,8 @@ class SimulatedSource(DataSource):
         simulate(self.out_dir, plans, self.body_path, log=lambda s: None)
         for p in plans:
             d = read_sequence(sequence_path(self.out_dir, p))
-            yield Sequence(p.name, d["pose"], d["rot"], cleaned(self.body, d)[0], p.outfit, d["info"], d["trans"])
+            yield Sequence(p.name, d["pose"], d["rot"], cleaned_sequence(self.out_dir, p, self.body)[0], p.outfit,
+                           d["info"], d["trans"])
 
     def meta(self) -> dict:
         return {"source": self.name, "generator_version": SIM_VERSION, "seed": self.seed}
@@ -562,6 +563,12 @@ def read_sequence(path: str) -> dict:
     d = load_npz(path)
     d["info"] = json.loads(str(d["info"][0]))
     return d
+
+
+def _sequence_info(path: str) -> dict:
+    """A sequence file's info alone (npz members load lazily: the arrays are not read)."""
+    with np.load(path, allow_pickle=False) as d:
+        return json.loads(str(d["info"][0]))
 
 
 def simulate(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=print) -> int:
@@ -585,8 +592,7 @@ def _is_current(out_dir: str, p: Plan) -> bool:
     if not os.path.isfile(path):
         return False
     try:
-        with np.load(path) as d:
-            return json.loads(str(d["info"][0]))["plan_key"] == p.key()
+        return _sequence_info(path)["plan_key"] == p.key()
     except Exception:
         return False
 
@@ -875,47 +881,58 @@ def _cleaned_path(out_dir: str, p: Plan) -> str:
     return os.path.join(out_dir, "cleaned", os.path.basename(sequence_path(out_dir, p)))
 
 
-def _clean_one(args) -> str:
-    """Worker of :func:`clean_all`: one sequence cleaned into its cache file; returns its name."""
-    out_dir, p, body_path = args
-    path = _cleaned_path(out_dir, p)
-    d = read_sequence(sequence_path(out_dir, p))
-    disp, stats = cleaned(Body.load(body_path), d)
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = path + ".tmp.npz"
-    save_npz(tmp, {"disp": disp.astype(np.float32), "info": np.array([json.dumps(
-        {**_clean_key(out_dir, p), "stats": stats}, sort_keys=True)])})
-    os.replace(tmp, path)
-    return p.name
-
-
 def _clean_key(out_dir: str, p: Plan) -> dict:
     """What a cached cleaned sequence was made from: the plan, the rules, the sequence file."""
     st = os.stat(sequence_path(out_dir, p))
     return {"plan_key": p.key(), "rules": CLEAN_RULES, "source": [st.st_size, st.st_mtime_ns]}
 
 
-def _read_cleaned(out_dir: str, p: Plan) -> tuple[np.ndarray, dict] | None:
-    """A sequence's cleaned displacements (T, V, 3) metres and counts from pack's cache, or None
-    where it is missing or was made from another simulation or by other rules."""
+def _read_cleaned(out_dir: str, p: Plan, with_disp: bool = True) -> tuple[np.ndarray | None, dict] | None:
+    """A sequence's cleaned displacements (T, V, 3) metres (None unless ``with_disp``: only the
+    key is read then) and counts from pack's cache, or None where it is missing or was made from
+    another simulation or by other rules."""
     path = _cleaned_path(out_dir, p)
     if not os.path.isfile(path):
         return None
     try:
-        d = load_npz(path)
-        info = json.loads(str(d["info"][0]))
+        with np.load(path, allow_pickle=False) as d:
+            info = json.loads(str(d["info"][0]))
+            if any(info.get(k) != v for k, v in _clean_key(out_dir, p).items()):
+                return None
+            return (d["disp"] if with_disp else None), info["stats"]
     except Exception:
         return None
-    if any(info.get(k) != v for k, v in _clean_key(out_dir, p).items()):
-        return None
-    return d["disp"], info["stats"]
+
+
+def cleaned_sequence(out_dir: str, p: Plan, body: Body) -> tuple[np.ndarray, dict]:
+    """A simulated sequence's :func:`cleaned` displacements (T, V, 3) float32 metres and counts,
+    read from the cache in ``<out>/cleaned/`` or, where that is missing or stale, cleaned and
+    written there (a temporary name, then renamed)."""
+    hit = _read_cleaned(out_dir, p)
+    if hit is not None:
+        return hit
+    disp, stats = cleaned(body, read_sequence(sequence_path(out_dir, p)))
+    disp = disp.astype(np.float32)
+    path = _cleaned_path(out_dir, p)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = path + ".tmp.npz"
+    save_npz(tmp, {"disp": disp, "info": np.array([json.dumps({**_clean_key(out_dir, p), "stats": stats}, sort_keys=True)])})
+    os.replace(tmp, path)
+    return disp, stats
+
+
+def _clean_one(args) -> str:
+    """Worker of :func:`clean_all`: one sequence cleaned into its cache file; returns its name."""
+    out_dir, p, body_path = args
+    cleaned_sequence(out_dir, p, Body.load(body_path))
+    return p.name
 
 
 def clean_all(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, jobs: int = 2, log=print) -> None:
     """:func:`cleaned` once per sequence, in ``jobs`` worker processes, into ``<out>/cleaned/``
     (resumable: a rerun cleans only what is missing or stale), so that pack's statistics and its
     streaming read one result."""
-    todo = [p for p in plans if _read_cleaned(out_dir, p) is None]
+    todo = [p for p in plans if _read_cleaned(out_dir, p, with_disp=False) is None]
     if not todo:
         return
     log(f"cleaning {len(todo)} sequence(s) in {jobs} worker(s)")
@@ -947,7 +964,7 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
         raise SystemExit(f"simdata: {len(missing)} sequence(s) not simulated yet (e.g. {missing[0]}): run without --pack first")
     kept, rejected = [], []
     for p in plans:
-        why = check_sequence(read_sequence(sequence_path(out_dir, p))["info"])
+        why = check_sequence(_sequence_info(sequence_path(out_dir, p)))
         if why:
             rejected.append({"name": p.name, "why": why})
             log(f"  left out {p.name}: {why}")
@@ -961,7 +978,7 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
         d = read_sequence(path)
         info = d["info"]
         if not p.repeat:  # the dataset's own statistics; a repeat is a measuring device of make eval's
-            clean, st = _read_cleaned(out_dir, p)
+            clean, st = cleaned_sequence(out_dir, p, body)
             fs, ms = st["unfold"], st["medial"]
             j = jit.setdefault(p.phase, np.zeros(3, np.int64))
             j += (*jumps(d["disp"])[:1], *jumps(clean))
@@ -977,7 +994,7 @@ def pack(out_dir: str, plans: list[Plan], body_path: str = DEFAULT_BODY, log=pri
         replay_of, repeat_of = (None, of) if p.repeat else (of, None)
         phases.setdefault(p.phase, []).append(SequenceSource(
             p.name, n, p.outfit,
-            (lambda path=path, p=p: iter([(lambda d: (d["pose"], d["rot"], _read_cleaned(out_dir, p)[0], d["trans"]))(
+            (lambda path=path, p=p: iter([(lambda d: (d["pose"], d["rot"], cleaned_sequence(out_dir, p, body)[0], d["trans"]))(
                 load_npz(path))])),
             {**{k: info[k] for k in ("motion", "motion_params", "style", "cloth", "phase", "index", "max_disp_m",
                                      "holes_max", "sim_s", "map_s")}, "speed": p.speed, "replay_of": replay_of,
@@ -1052,7 +1069,7 @@ def render_grid(out_dir: str, png: str, plans: list[Plan], body_path: str = DEFA
             f = int(np.argmax(np.linalg.norm(pose_features(d["rot"].astype(np.float64)) - pose_features(
                 np.tile(np.eye(3), (1, 24, 1, 1))), axis=1)))
             cu, cl = base.coverage(p.style())
-            disp = cleaned(body, d)[0][f]  # as packed: what the model learns
+            disp = cleaned_sequence(out_dir, p, body)[0][f]  # as packed: what the model learns
             meshes.append((posed(body, disp, d["rot"][f]), body.faces))
             colours.append(garment_colours(disp, bottom=cl > cu))
             labels.append(f"{OUTFITS[outfit]} · {p.generator} · {p.phase}")
