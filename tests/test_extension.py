@@ -13,6 +13,7 @@ SCEN = os.path.join(ROOT, "tests", "bl")
 
 
 def run_py(args, env, timeout=900, check=True):
+    env = dict(env, PYTHONFAULTHANDLER="1")  # a crash prints every thread's Python stack
     p = subprocess.run([sys.executable, *args], env=env, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
     if check and p.returncode != 0:
         raise AssertionError(f"{' '.join(args)} exited {p.returncode}\n--- stdout\n{p.stdout[-6000:]}\n--- stderr\n{p.stderr[-6000:]}")
@@ -100,6 +101,11 @@ def test_the_motion_window_scrubs_bakes_and_falls_back_like_the_preview(blender_
     out = scenario("motion.py", blender_env, motion_bundle[1]).stdout
     for tag in ("SCRUB OK", "DYNAMICS OK", "KEYFRAME OK", "BAKE OK", "FALLBACK OK"):
         assert tag in out, out[-3000:]
+
+
+def test_the_sessions_are_released_at_exit_after_the_worker(blender_env, motion_bundle):
+    out = scenario("exit_release.py", blender_env, motion_bundle[1]).stdout
+    assert "QUEUED AHEAD AT EXIT" in out and "RELEASED AT EXIT OK" in out, out[-3000:]
 
 
 def test_the_frame_cache_replays_frames_and_is_never_stale(blender_env, motion_bundle):

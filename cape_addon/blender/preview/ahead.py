@@ -147,12 +147,13 @@ def drop() -> None:
     _SPAN[:] = [0.0, -1.0]
 
 
-def stop() -> None:
-    """Drop everything and let the worker thread go (file load, disabling the extension)."""
+def stop(wait: bool = False) -> None:
+    """Drop everything and let the worker thread go (file load, disabling the extension);
+    ``wait``: until the batch it is on is done (at exit, before its decoder is released)."""
     global _POOL
     drop()
-    _DECODERS.clear()
     with _LOCK:
         pool, _POOL = _POOL, None
     if pool is not None:
-        pool.shutdown(wait=False, cancel_futures=True)
+        pool.shutdown(wait=wait, cancel_futures=True)
+    _DECODERS.clear()

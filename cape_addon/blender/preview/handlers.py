@@ -1,10 +1,13 @@
 """The persistent handlers: the live preview's frame change; forgetting cached dressers when
 another file is loaded (their object pointers would be stale); and saving files that play
 their bake without the extension (the live preview key is stored muted, see
-:func:`preview.store_for_save`)."""
+:func:`preview.store_for_save`); and, at exit, releasing the onnxruntime sessions in order."""
+import atexit
+import gc
+
 import bpy
 
-from ..io import dresser, shapekeys
+from ..io import dresser, shapekeys, state
 from . import ahead, preview
 
 
@@ -34,6 +37,19 @@ def cape_save_post(*_args):
     _SAVING.clear()
 
 
+def release_at_exit():
+    """At interpreter exit, while Python and onnxruntime are whole: the worker finishes its batch
+    and goes, then every cached Dresser and Bundle, and with them their onnxruntime sessions, is
+    released. (Left to the teardown of Python's modules, a session could be destroyed after
+    onnxruntime's environment, and the process crash on its way out: once in a CI run, a
+    scenario that had printed all its checks exited with SIGSEGV.) Registered after ``bpy``'s own
+    exit function, it runs before it."""
+    ahead.stop(wait=True)
+    dresser.forget_dressers()
+    state.forget_bundles()
+    gc.collect()
+
+
 _SAVING: list[int] = []
 _HANDLERS = ((bpy.app.handlers.frame_change_post, cape_frame_change_post), (bpy.app.handlers.load_post, cape_load_post),
              (bpy.app.handlers.save_pre, cape_save_pre), (bpy.app.handlers.save_post, cape_save_post))
@@ -43,6 +59,8 @@ def register():
     for lst, fn in _HANDLERS:
         if fn not in lst:
             lst.append(fn)
+    atexit.unregister(release_at_exit)
+    atexit.register(release_at_exit)
     # enabled while a file is open (not at start-up, where Blender restricts bpy.data and
     # load_post follows): that file gets what opening it would have done
     if isinstance(bpy.data, bpy.types.BlendData):
@@ -54,5 +72,6 @@ def unregister():
         for h in list(lst):
             if getattr(h, "__name__", "") == fn.__name__:
                 lst.remove(h)
+    atexit.unregister(release_at_exit)
     ahead.stop()  # the worker thread goes with the extension
     dresser.forget_dressers()
