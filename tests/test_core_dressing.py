@@ -293,3 +293,17 @@ def test_enclosed_patches_are_small_and_bordered():
     got = enclosed_patches(mesh_edges(faces), patch | half | island, areas, max_area=0.05)
     assert areas[island].sum() < 0.05 < areas[half].sum()
     np.testing.assert_array_equal(got, patch)
+
+
+def test_a_rig_bone_with_both_ends_at_one_point_gets_no_rest_offset():
+    """A rig joint at the same place as its chain child has no bone direction to align the
+    bundle's to: it is left out (it was a rotation of NaN), while a bone turned 30° is kept."""
+    from cape_addon.core.pose import rest_offsets
+
+    bundle_joints = {"A": np.zeros(3), "B": np.array([0.0, 1.0, 0.0]), "C": np.array([0.0, 2.0, 0.0])}
+    t = np.radians(30)
+    rig = {"A": np.zeros(3), "B": np.array([np.sin(t), np.cos(t), 0.0])}
+    rig["C"] = rig["B"].copy()  # the bone B → C has no length in the rig
+    out = rest_offsets(bundle_joints, rig, {"A": "B", "B": "C"})
+    assert set(out) == {"A"}
+    np.testing.assert_allclose(out["A"] @ bundle_joints["B"], rig["B"], atol=1e-12)

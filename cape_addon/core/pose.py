@@ -73,7 +73,8 @@ def rest_offsets(bundle_joints: dict[str, np.ndarray], rig_joints: dict[str, np.
                  tol_deg: float = 2.0) -> dict[str, np.ndarray]:
     """Per joint, the smallest rotation taking the bundle body's rest bone (joint → chain child)
     to the rig's rest bone, both in the bundle frame; joints within ``tol_deg`` are left out
-    (a rig in the bundle's T-pose gets no offsets at all)."""
+    (a rig in the bundle's T-pose gets no offsets at all), and so are joints whose bone has no
+    direction, its two ends at one point (there is nothing to align: it was a rotation of NaN)."""
     from .rotations import rotation_between
 
     out = {}
@@ -81,6 +82,8 @@ def rest_offsets(bundle_joints: dict[str, np.ndarray], rig_joints: dict[str, np.
         if j in bundle_joints and c in bundle_joints and j in rig_joints and c in rig_joints:
             a = bundle_joints[c] - bundle_joints[j]
             b = rig_joints[c] - rig_joints[j]
+            if min(np.linalg.norm(a), np.linalg.norm(b)) < 1e-9:
+                continue
             cosang = np.dot(a, b) / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-12)
             if np.degrees(np.arccos(np.clip(cosang, -1, 1))) > tol_deg:
                 out[j] = rotation_between(a, b)
