@@ -82,9 +82,10 @@ def rest_offsets(bundle_joints: dict[str, np.ndarray], rig_joints: dict[str, np.
         if j in bundle_joints and c in bundle_joints and j in rig_joints and c in rig_joints:
             a = bundle_joints[c] - bundle_joints[j]
             b = rig_joints[c] - rig_joints[j]
-            if min(np.linalg.norm(a), np.linalg.norm(b)) < 1e-9:
+            na, nb = np.linalg.norm(a), np.linalg.norm(b)
+            if min(na, nb) < 1e-9:
                 continue
-            cosang = np.dot(a, b) / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-12)
+            cosang = np.dot(a, b) / max(na * nb, 1e-12)
             if np.degrees(np.arccos(np.clip(cosang, -1, 1))) > tol_deg:
                 out[j] = rotation_between(a, b)
     return out

@@ -23,7 +23,7 @@ def check():
 
 
 atexit.register(check)
-addon_utils.disable(_bl.EXT)  # registered again below: its exit function after the check's
+addon_utils.disable(_bl.EXT)  # (if enabled at start-up) registered below: its exit function after the check's
 obj, arm = _bl.dressed_body(sys.argv[1], 60)
 scn = bpy.context.scene
 for f in range(1, 6):
