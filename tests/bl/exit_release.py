@@ -28,6 +28,9 @@ obj, arm = _bl.dressed_body(sys.argv[1], 60)
 scn = bpy.context.scene
 for f in range(1, 6):
     scn.frame_set(f)  # the preview decodes; the worker gets the frames ahead
+# a jump past the frames queued: the frames after it are queued afresh (counted until the next
+# frame change harvests them, however fast the worker is), the worker likely still on them
+scn.frame_set(40)
 ahead = _bl.addon("blender.preview.ahead")
 assert ahead.pending() > 0, "nothing queued ahead: the exit would not wait for the worker"
 bundle = _bl.addon("blender.io.state").bundle_for(obj)
