@@ -116,11 +116,47 @@ class PCA:
         _, _, Vt = torch.svd_lowrank(X - self.mean, q=k + 12, niter=6)
         self.basis = Vt[:, :k].T.contiguous()  # (k, D)
 
+    def truncated(self, k: int) -> "PCA":
+        """The same mean with only the top ``k`` directions (at most this one's)."""
+        out = object.__new__(PCA)
+        out.mean, out.basis = self.mean, self.basis[:k]
+        return out
+
     def reconstruct(self, disp: np.ndarray) -> np.ndarray:
+        """Displacements (B, V, 3) metres projected onto the mean plus the span of the basis."""
         import torch
 
-        X = torch.from_numpy(np.asarray(disp, np.float32).reshape(len(disp), -1)) - self.mean
+        X = torch.from_numpy(np.array(disp, np.float32).reshape(len(disp), -1)) - self.mean
         return ((X @ self.basis.T) @ self.basis + self.mean).numpy().reshape(disp.shape)
+
+
+#: latent sizes at which make eval also scores PCA (:func:`pca_ladder`): how large a linear code
+#: the auto-encoding target asks for
+PCA_LADDER = (18, 24, 30, 40, 60, 80)
+
+
+def pca_ladder(pca: PCA, disp: np.ndarray, n: int, clothing: np.ndarray, ks=PCA_LADDER, batch: int = 64) -> dict:
+    """PCA's auto-encoding error (mm, mean over the ``clothing`` vertices (V,) bool) on the first
+    ``n`` frames of ``disp`` (N, V, 3) metres at every latent size of ``ks`` (each at most the
+    basis size of ``pca``): {"latent": [k], "ae_clothing_mm": [mm]}. The PCA code of a frame is
+    the best linear code of its size for the training garments, so the ladder says how many
+    linear dimensions a given error takes; :func:`equivalent_latent` reads it."""
+    total = np.zeros(len(ks))
+    for s in range(0, n, batch):
+        gt = np.asarray(disp[s:min(n, s + batch)], np.float32)
+        for i, k in enumerate(ks):
+            total[i] += np.linalg.norm(pca.truncated(k).reconstruct(gt) - gt, axis=-1)[:, clothing].sum()
+    return {"latent": [int(k) for k in ks], "ae_clothing_mm": [float(v) for v in total / (n * clothing.sum()) * 1000]}
+
+
+def equivalent_latent(ladder: dict, mm: float) -> float | None:
+    """The latent size at which PCA's error on the ladder (:func:`pca_ladder`) falls to ``mm``,
+    interpolated linearly between its rungs; None outside the ladder's range."""
+    ks, e = ladder["latent"], ladder["ae_clothing_mm"]
+    for (k0, e0), (k1, e1) in zip(zip(ks, e), zip(ks[1:], e[1:])):
+        if e1 <= mm <= e0:
+            return float(k0 + (k1 - k0) * (e0 - mm) / (e0 - e1)) if e0 > e1 else float(k0)
+    return None
 
 
 def motion_inputs(bundle, phase, n: int) -> np.ndarray | None:
@@ -673,11 +709,14 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
 
     edges = mesh_edges(t.body.faces)
     covered = covered_vertices(t.test.disp, N)  # vertices some test garment covers
-    err, folds, over = autoencoding(t, PCA(t.train.disp, t.bundle.latent_size), load_coma(coma_ckpt, t.body), edges, covered, log)
+    nz = t.bundle.latent_size
+    pca = PCA(t.train.disp, max(nz, *PCA_LADDER))
+    err, folds, over = autoencoding(t, pca.truncated(nz), load_coma(coma_ckpt, t.body), edges, covered, log)
     report = {"bundle": t.bundle.name, "data": os.path.relpath(os.path.abspath(data_dir), ROOT), "test_frames": int(N),
               "splits": splits_of(data_dir)}
     clothing, report["clothing_source"] = clothing_vertices(t.train, t.test, data_dir=data_dir)
     report.update(error_summary(err, clothing, covered))
+    report["pca_by_latent"] = pca_ladder(pca, t.test.disp, N, clothing, sorted({nz, *PCA_LADDER}))
     report["clothing_vertices"] = int(clothing.sum())
     report["covered_vertices"] = int(covered.sum())
     pose_dependence(t, report)

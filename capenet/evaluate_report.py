@@ -191,7 +191,30 @@ def autoencoding_lines(report: dict) -> list[str]:
     lines.append(_ae_row("**CAPE**", report["cape"]))
     if report.get("dynamics_zero"):
         lines.append(_ae_row("CAPE at Dynamics 0 (its pose-only part)", report["dynamics_zero"]))
-    return lines + [""]
+    return lines + [""] + pca_ladder_lines(report)
+
+
+def pca_ladder_lines(report: dict) -> list[str]:
+    """How large a linear code the auto-encoding target asks for: PCA's clothing-vertex error at
+    larger latent sizes (``pca_by_latent``), the size at which it meets the target, and the size
+    CAPE's error is worth."""
+    lad = report.get("pca_by_latent")
+    key = "ae_clothing_mm"
+    if not lad or report["pca"].get(key) is None:
+        return []
+    from .evaluate import equivalent_latent
+
+    nz = report.get("latent_size", lad["latent"][0])
+    goal = (1 - TARGETS["ae_below_pca"]) * report["pca"][key]
+    rungs = ", ".join(f"{k}: {e:.2f}" for k, e in zip(lad["latent"], lad["ae_clothing_mm"]))
+
+    def size(mm):
+        k = equivalent_latent(lad, mm)
+        return f"about {k:.0f}" if k is not None else f"more than {lad['latent'][-1]}" if mm < lad["ae_clothing_mm"][-1] else f"under {lad['latent'][0]}"
+
+    return [f"PCA with a larger code (clothing vertices, mm; latent {rungs}): the auto-encoding target, {goal:.2f} mm "
+            f"({TARGETS['ae_below_pca']:.0%} below PCA at latent {nz}), is what a linear code of {size(goal)} dimensions "
+            f"reaches; CAPE's {report['cape'][key]:.2f} mm, from its {nz} and the pose, is worth {size(report['cape'][key])}.", ""]
 
 
 def posedep_lines(report: dict) -> list[str]:

@@ -150,6 +150,8 @@ def test_train_resume_plot_export(tiny_data, tmp_path, monkeypatch):
     la = rep["label_adherence"]
     assert la["model"]["samples"] == 4 * la["seeds"] and 0 <= la["model"]["overall"] <= 1 and la["ground_truth"]["samples"] == 48
     assert 0 <= rep["samples"]["inside_raw_fraction"] <= 1
+    lad = rep["pca_by_latent"]  # the ladder's rung at the model's latent size is the PCA row itself
+    assert lad["latent"][0] == 6 and abs(lad["ae_clothing_mm"][0] - rep["pca"]["ae_clothing_mm"]) < 1e-4 * rep["pca"]["ae_clothing_mm"]
     by = rep["posedep_garment_by_offset_mm"]
     assert by["offset_frames"][0] == 0 and by["rigid"][0] == 0.0 and by["rigid"][-1] > 0  # the copy is exact where it was taken
     assert len(by["cape"]) == len(by["offset_frames"]) > 10 and all(np.isfinite(by["cape"]))
@@ -974,3 +976,28 @@ def test_tensorboard_events_hold_the_losses_validation_lr_and_pictures(tiny_data
     assert [s.step for s in ev.Scalars("train/recon")] == steps
     imgs = ev.Images("val/decoded_frames")
     assert len(imgs) == 2 and imgs[0].width > 100 and imgs[0].height > 100
+
+
+def test_the_pca_ladder_finds_the_rank_of_the_garments():
+    """make eval's PCA ladder: displacements spanned by 30 directions are reconstructed exactly
+    from 30 PCA dimensions on and no better from more, worse from fewer; the equivalent latent
+    size interpolates between rungs; the report says what size the target takes."""
+    from capenet.evaluate import PCA, equivalent_latent, pca_ladder
+    from capenet.evaluate_report import pca_ladder_lines
+
+    rng = np.random.default_rng(0)
+    basis = rng.normal(size=(30, 50 * 3)) * np.linspace(3, 0.5, 30)[:, None] * 1e-3
+    disp = (rng.normal(size=(400, 30)) @ basis).reshape(400, 50, 3).astype(np.float32)
+    clothing = np.ones(50, bool)
+    clothing[:5] = False
+    pca = PCA(disp[:300], 40)
+    lad = pca_ladder(pca, disp[300:], 100, clothing, ks=(10, 20, 30, 40))
+    e = lad["ae_clothing_mm"]
+    assert lad["latent"] == [10, 20, 30, 40] and e[0] > e[1] > e[2] and e[2] < 1e-3 * e[0] and e[3] < 1e-3 * e[0]
+    truth = np.linalg.norm(pca.truncated(20).reconstruct(disp[300:]) - disp[300:], axis=-1)[:, clothing].mean() * 1000
+    assert abs(e[1] - truth) < 1e-4 * truth
+    assert equivalent_latent(lad, e[1]) == 20 and 10 < equivalent_latent(lad, (e[0] + e[1]) / 2) < 20
+    assert equivalent_latent(lad, 2 * e[0]) is None
+    rep = {"pca_by_latent": lad, "latent_size": 10, "pca": {"ae_clothing_mm": e[0]}, "cape": {"ae_clothing_mm": e[1]}}
+    text = " ".join(pca_ladder_lines(rep))
+    assert f"{0.85 * e[0]:.2f} mm" in text and "CAPE's" in text and "worth about 20" in text
