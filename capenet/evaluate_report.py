@@ -213,7 +213,7 @@ def pca_ladder_lines(report: dict) -> list[str]:
         return f"about {k:.0f}" if k is not None else f"more than {lad['latent'][-1]}" if mm < lad["ae_clothing_mm"][-1] else f"under {lad['latent'][0]}"
 
     return [f"PCA with a larger code (clothing vertices, mm; latent {rungs}): the auto-encoding target, {goal:.2f} mm "
-            f"({TARGETS['ae_below_pca']:.0%} below PCA at latent {nz}), is what a linear code of {size(goal)} dimensions "
+            f"({TARGETS['ae_below_pca'] * 100:.0f} % below PCA at latent {nz}), is what a linear code of {size(goal)} dimensions "
             f"reaches; CAPE's {report['cape'][key]:.2f} mm, from its {nz} and the pose, is worth {size(report['cape'][key])}.", ""]
 
 
