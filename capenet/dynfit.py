@@ -67,7 +67,7 @@ def _codes(model, split, batch: int = 32) -> np.ndarray:
     out = []
     with torch.no_grad():
         for s in range(0, len(split), batch):
-            x = torch.from_numpy(np.ascontiguousarray(split.disp[s:s + batch], np.float32))
+            x = torch.from_numpy(np.array(split.disp[s:s + batch], np.float32))  # a copy: the memmap is read-only
             out.append(model.encoder(x)[0].numpy())
     return np.concatenate(out)
 

@@ -130,9 +130,35 @@ class PCA:
         return ((X @ self.basis.T) @ self.basis + self.mean).numpy().reshape(disp.shape)
 
 
-#: latent sizes at which make eval also scores PCA (:func:`pca_ladder`): how large a linear code
+#: latent sizes at which make eval also scores PCA (:class:`PCALadder`): how large a linear code
 #: the auto-encoding target asks for
 PCA_LADDER = (18, 24, 30, 40, 60, 80)
+
+
+class PCALadder:
+    """PCA at several latent sizes ``ks`` (each at most the basis size of ``pca``) scored in one
+    pass: :meth:`add` takes each batch of frames, :meth:`report` reads the mean error over any
+    vertex mask afterwards, so the mask need not be known while the frames are read."""
+
+    def __init__(self, pca: PCA, ks=PCA_LADDER):
+        self.ks = [int(k) for k in ks]
+        self.rungs = [pca.truncated(k) for k in self.ks]
+        self.sums = None  # (len(ks), V) per-vertex error summed over the frames (m)
+        self.n = 0
+
+    def add(self, gt: np.ndarray) -> list[np.ndarray]:
+        """Score a batch ``gt`` (B, V, 3) metres; returns each rung's per-vertex errors (B, V) m."""
+        errs = [np.linalg.norm(r.reconstruct(gt) - gt, axis=-1) for r in self.rungs]
+        sums = np.stack([e.sum(0) for e in errs])
+        self.sums = sums if self.sums is None else self.sums + sums
+        self.n += len(gt)
+        return errs
+
+    def report(self, clothing: np.ndarray) -> dict:
+        """{"latent": [k], "ae_clothing_mm": [mm]}: each rung's mean error over the ``clothing``
+        vertices (V,) bool of the frames added."""
+        mm = self.sums[:, clothing].sum(1) / (self.n * clothing.sum()) * 1000
+        return {"latent": list(self.ks), "ae_clothing_mm": [float(v) for v in mm]}
 
 
 def pca_ladder(pca: PCA, disp: np.ndarray, n: int, clothing: np.ndarray, ks=PCA_LADDER, batch: int = 64) -> dict:
@@ -140,13 +166,12 @@ def pca_ladder(pca: PCA, disp: np.ndarray, n: int, clothing: np.ndarray, ks=PCA_
     ``n`` frames of ``disp`` (N, V, 3) metres at every latent size of ``ks`` (each at most the
     basis size of ``pca``): {"latent": [k], "ae_clothing_mm": [mm]}. The PCA code of a frame is
     the best linear code of its size for the training garments, so the ladder says how many
-    linear dimensions a given error takes; :func:`equivalent_latent` reads it."""
-    total = np.zeros(len(ks))
+    linear dimensions a given error takes; :func:`equivalent_latent` reads it. make eval scores
+    the ladder inside its auto-encoding pass (:class:`PCALadder`)."""
+    lad = PCALadder(pca, ks)
     for s in range(0, n, batch):
-        gt = np.asarray(disp[s:min(n, s + batch)], np.float32)
-        for i, k in enumerate(ks):
-            total[i] += np.linalg.norm(pca.truncated(k).reconstruct(gt) - gt, axis=-1)[:, clothing].sum()
-    return {"latent": [int(k) for k in ks], "ae_clothing_mm": [float(v) for v in total / (n * clothing.sum()) * 1000]}
+        lad.add(np.asarray(disp[s:min(n, s + batch)], np.float32))
+    return lad.report(clothing)
 
 
 def equivalent_latent(ladder: dict, mm: float) -> float | None:
@@ -299,9 +324,10 @@ def load_coma(coma_ckpt: str | None, body):
     return load_checkpoint(coma_ckpt, hier)[0]
 
 
-def autoencoding(t: TestSplit, pca: PCA, coma, edges, garment: np.ndarray, log=print) -> tuple[dict, dict, dict]:
+def autoencoding(t: TestSplit, ladder: "PCALadder", coma, edges, garment: np.ndarray, log=print) -> tuple[dict, dict, dict]:
     """Every test frame encoded and decoded with its own pose and outfit (and motion window; for a
-    motion bundle also at Dynamics 0), by PCA and the CoMA-style baseline. Returns the per-vertex
+    motion bundle also at Dynamics 0), by PCA at every rung of ``ladder`` (its rung at the model's
+    latent size is the "pca" row) and the CoMA-style baseline. Returns the per-vertex
     errors (m) {method: [(B, V)]}, the folds {"simulator", "reconstruction": [per batch]} and the
     counts {"folded_over", "past_middle": {"simulator", "reconstruction": [(count, counted) per
     batch]}} (:func:`_folded_count`, :func:`_past_middle`)."""
@@ -310,7 +336,7 @@ def autoencoding(t: TestSplit, pca: PCA, coma, edges, garment: np.ndarray, log=p
     over = {key: {"simulator": [], "reconstruction": []} for key in ("folded_over", "past_middle")}
     for s in range(0, t.n, t.batch):
         e = min(t.n, s + t.batch)
-        gt = np.asarray(t.test.disp[s:e], np.float32)
+        gt = np.array(t.test.disp[s:e], np.float32)  # a copy: torch warns on the read-only memmap
         mu = t.encode(gt)
         rec = t.dec.decode(mu, t.pose[s:e], t.outfit[s:e], motion=t.mo(slice(s, e)))
         err["cape"].append(np.linalg.norm(rec - gt, axis=-1))
@@ -326,7 +352,7 @@ def autoencoding(t: TestSplit, pca: PCA, coma, edges, garment: np.ndarray, log=p
         if len(sel):
             over["past_middle"]["simulator"].append(_past_middle(t.body, gt[sel], rot[sel]))
             over["past_middle"]["reconstruction"].append(_past_middle(t.body, rec[sel], rot[sel]))
-        err["pca"].append(np.linalg.norm(pca.reconstruct(gt) - gt, axis=-1))
+        err["pca"].append(ladder.add(gt)[ladder.ks.index(t.bundle.latent_size)])
         if coma is not None:
             import torch
 
@@ -710,13 +736,13 @@ def evaluate(bundle_dir: str, data_dir: str, coma_ckpt: str | None = None, batch
     edges = mesh_edges(t.body.faces)
     covered = covered_vertices(t.test.disp, N)  # vertices some test garment covers
     nz = t.bundle.latent_size
-    pca = PCA(t.train.disp, max(nz, *PCA_LADDER))
-    err, folds, over = autoencoding(t, pca.truncated(nz), load_coma(coma_ckpt, t.body), edges, covered, log)
+    ladder = PCALadder(PCA(t.train.disp, max(nz, *PCA_LADDER)), sorted({nz, *PCA_LADDER}))
+    err, folds, over = autoencoding(t, ladder, load_coma(coma_ckpt, t.body), edges, covered, log)
     report = {"bundle": t.bundle.name, "data": os.path.relpath(os.path.abspath(data_dir), ROOT), "test_frames": int(N),
               "splits": splits_of(data_dir)}
     clothing, report["clothing_source"] = clothing_vertices(t.train, t.test, data_dir=data_dir)
     report.update(error_summary(err, clothing, covered))
-    report["pca_by_latent"] = pca_ladder(pca, t.test.disp, N, clothing, sorted({nz, *PCA_LADDER}))
+    report["pca_by_latent"] = ladder.report(clothing)
     report["clothing_vertices"] = int(clothing.sum())
     report["covered_vertices"] = int(covered.sum())
     pose_dependence(t, report)
