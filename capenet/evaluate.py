@@ -829,7 +829,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-bundle-metrics", dest="bundle_metrics", action="store_false",
                     help="do not record the results in the bundle's manifest (metrics.eval)")
     a = ap.parse_args(argv)
-    rep = evaluate(a.bundle, a.data, a.coma, n_frames=a.frames, log=lambda s: print(s, end="\r", flush=True))
+    end = "\r" if sys.stdout.isatty() else "\n"  # progress on one terminal line; a line per step in a log file
+    rep = evaluate(a.bundle, a.data, a.coma, n_frames=a.frames, log=lambda s: print(s, end=end, flush=True))
     rep["latent_size"] = load_bundle(a.bundle).latent_size
     path = os.path.join(a.out, "report.json")
     write_report(rep, path)
