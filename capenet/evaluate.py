@@ -138,7 +138,9 @@ PCA_LADDER = (18, 24, 30, 40, 60, 80)
 class PCALadder:
     """PCA at several latent sizes ``ks`` (each at most the basis size of ``pca``) scored in one
     pass: :meth:`add` takes each batch of frames, :meth:`report` reads the mean error over any
-    vertex mask afterwards, so the mask need not be known while the frames are read."""
+    vertex mask afterwards, so the mask need not be known while the frames are read. The PCA code
+    of a frame is the best linear code of its size for the training garments, so the ladder says
+    how many linear dimensions a given error takes; :func:`equivalent_latent` reads it."""
 
     def __init__(self, pca: PCA, ks=PCA_LADDER):
         self.ks = [int(k) for k in ks]
@@ -161,21 +163,8 @@ class PCALadder:
         return {"latent": list(self.ks), "ae_clothing_mm": [float(v) for v in mm]}
 
 
-def pca_ladder(pca: PCA, disp: np.ndarray, n: int, clothing: np.ndarray, ks=PCA_LADDER, batch: int = 64) -> dict:
-    """PCA's auto-encoding error (mm, mean over the ``clothing`` vertices (V,) bool) on the first
-    ``n`` frames of ``disp`` (N, V, 3) metres at every latent size of ``ks`` (each at most the
-    basis size of ``pca``): {"latent": [k], "ae_clothing_mm": [mm]}. The PCA code of a frame is
-    the best linear code of its size for the training garments, so the ladder says how many
-    linear dimensions a given error takes; :func:`equivalent_latent` reads it. make eval scores
-    the ladder inside its auto-encoding pass (:class:`PCALadder`)."""
-    lad = PCALadder(pca, ks)
-    for s in range(0, n, batch):
-        lad.add(np.asarray(disp[s:min(n, s + batch)], np.float32))
-    return lad.report(clothing)
-
-
 def equivalent_latent(ladder: dict, mm: float) -> float | None:
-    """The latent size at which PCA's error on the ladder (:func:`pca_ladder`) falls to ``mm``,
+    """The latent size at which PCA's error on the ladder (:meth:`PCALadder.report`) falls to ``mm``,
     interpolated linearly between its rungs; None outside the ladder's range."""
     ks, e = ladder["latent"], ladder["ae_clothing_mm"]
     for (k0, e0), (k1, e1) in zip(zip(ks, e), zip(ks[1:], e[1:])):

@@ -982,7 +982,7 @@ def test_the_pca_ladder_finds_the_rank_of_the_garments():
     """make eval's PCA ladder: displacements spanned by 30 directions are reconstructed exactly
     from 30 PCA dimensions on and no better from more, worse from fewer; the equivalent latent
     size interpolates between rungs; the report says what size the target takes."""
-    from capenet.evaluate import PCA, equivalent_latent, pca_ladder
+    from capenet.evaluate import PCA, PCALadder, equivalent_latent
     from capenet.evaluate_report import pca_ladder_lines
 
     rng = np.random.default_rng(0)
@@ -991,7 +991,10 @@ def test_the_pca_ladder_finds_the_rank_of_the_garments():
     clothing = np.ones(50, bool)
     clothing[:5] = False
     pca = PCA(disp[:300], 40)
-    lad = pca_ladder(pca, disp[300:], 100, clothing, ks=(10, 20, 30, 40))
+    ladder = PCALadder(pca, ks=(10, 20, 30, 40))
+    for s in (300, 364):  # two batches, as make eval adds them
+        ladder.add(disp[s:s + 64])
+    lad = ladder.report(clothing)
     e = lad["ae_clothing_mm"]
     assert lad["latent"] == [10, 20, 30, 40] and e[0] > e[1] > e[2] and e[2] < 1e-3 * e[0] and e[3] < 1e-3 * e[0]
     truth = np.linalg.norm(pca.truncated(20).reconstruct(disp[300:]) - disp[300:], axis=-1)[:, clothing].mean() * 1000
