@@ -73,8 +73,8 @@ data: $(STAMP)
 	$(PY) -m capenet.data.synthetic --out data/synthetic --seed 0
 
 # Training data from Blender's cloth solver on the default body (resumable: a rerun simulates
-# only what is missing; JOBS worker processes; ~65 min on 2 cores: the v3 data's 96 sequences in 44 min,
-# its 16 speed replays 8 min and 16 test repeats 12 min).
+# only what is missing; JOBS worker processes; ~125 min on 2 cores: the v3 data's 96 sequences in 44 min,
+# its 16 speed replays 8 min and 16 test repeats 12 min, each 72 training sequences more about 30 min).
 JOBS ?= 2
 simdata: $(STAMP)
 	$(PY) -m capenet.data.simulated --out data/simulated --jobs $(JOBS)

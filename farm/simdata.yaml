@@ -28,7 +28,7 @@ parameterDefinitions:
   description: Tasks of the Simulate step (chunk k of Chunks takes every Chunks-th sequence).
 - name: Sequences
   type: STRING
-  default: train=144,val=8,test=16
+  default: train=216,val=8,test=16
   description: Sequences per phase (the defaults are make simdata's, capenet.data.simulated.DEFAULTS).
 - name: Frames
   type: STRING

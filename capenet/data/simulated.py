@@ -81,7 +81,7 @@ TRAIN_MOTIONS = tuple(g for g in M.GENERATORS if g not in TEST_MOTIONS)
 #: a fourth number the phase's **repeats**: repeat j simulates sequence j again, the cloth
 #: REPEAT_MASS heavier, so make eval measures the solver's own path noise (the test split only;
 #: make eval keeps them out of every other measure)
-DEFAULTS = {"train": (144, 40), "val": (8, 40, 8), "test": (16, 60, 8, 16)}
+DEFAULTS = {"train": (216, 40), "val": (8, 40, 8), "test": (16, 60, 8, 16)}
 PHASE_ID = {"train": 0, "val": 2, "test": 1}
 SPEEDS = (2.0, 0.5, 1.5)
 REPLAY_K0 = 1000  # replay j is sequence REPLAY_K0 + j of its phase (its plan never depends on the counts)
