@@ -132,8 +132,9 @@ def render_samples(bundle_dir: str, data_dir: str, out_png: str, n_seeds: int = 
 def render_dynamics(bundle_dir: str, data_dir: str, out_png: str, n_frames: int = 5) -> dict:
     """The same motion at Dynamics 0 and 1 against the simulator: the test sequence whose
     simulated cloth moves most between frames, ``n_frames`` frames of it, rows simulator /
-    Dynamics 1 / Dynamics 0, decoded from its middle frame's code; the cloth of the model's rows
-    coloured by what the dynamics add (white 0 → red ≥ 20 mm). Returns what it showed."""
+    Dynamics 1 / Dynamics 0, decoded from its middle frame's code; the cloth of the Dynamics 1 row
+    coloured by what the dynamics add (white 0 → red ≥ 20 mm), the others in the plain cloth
+    colour (Dynamics 0 lacks what the map shows). Returns what it showed."""
     bundle = load_bundle(bundle_dir)
     if bundle.motion is None:
         raise SystemExit(f"{bundle_dir}: the bundle has no motion input")
@@ -163,7 +164,7 @@ def render_dynamics(bundle_dir: str, data_dir: str, out_png: str, n_frames: int 
     for who, D in (("simulator", gt), ("Dynamics 1", d1), ("Dynamics 0", d0)):
         for j, k in enumerate(pick):
             meshes.append((posed(body, D[j], test.rot[k]), body.faces))
-            colours.append(garment_colours(D[j], None if who == "simulator" else added[j]))
+            colours.append(garment_colours(D[j], added[j] if who == "Dynamics 1" else None))
             labels.append((f"{who} · {name.split('_', 1)[-1]} · " if j == 0 else f"{who} ") + f"frame {k - rows[0]}")
     render_coloured(meshes, colours, labels, out_png, rows=3, size=(n_frames * 420, 3 * 640))
     cloth = np.abs(gt).max(axis=(0, 2)) > 1e-4

@@ -114,9 +114,9 @@ def _caption_samples(report: dict, shown: dict) -> str:
 
 def _caption_dynamics(report: dict, shown: dict) -> str:
     return (f"The same held-out motion ({shown['sequence']}) as simulated, and decoded at Dynamics 1 and 0 "
-            "from its middle frame's code: the model's cloth coloured by what the motion window adds "
+            "from its middle frame's code: the Dynamics 1 cloth coloured by what the motion window adds "
             f"(white 0 → red ≥ 20 mm; on average {shown['dynamic_part_mm']:.1f} mm on the garment, "
-            f"at most {shown['dynamic_part_max_mm']:.0f} mm).")
+            f"at most {shown['dynamic_part_max_mm']:.0f} mm), the simulator's and the Dynamics 0 cloth plain.")
 
 
 #: the pictures of decoded meshes in the order the page shows them: (name in the report's

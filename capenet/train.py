@@ -276,6 +276,8 @@ def checkpoint(r: Run, path: str, val: dict | None = None) -> None:
         return
     a, B = r.args, r.cfg.optim.batch_size
     meta_data = {k: r.train_split.meta.get(k) for k in ("source", "seed", "generator_version", "vertex_count", "topology_hash")}
+    # the sequences trained and validated on, so a bundle says what it learned from without the (local) data folder
+    sequences = {"train": int(len(np.unique(r.train_split.seq))), "val": int(len(np.unique(r.val_split.seq)))}
     hours = round((r.state["train_seconds"] + time.time() - r.t_start) / 3600, 3)
     st = {"model": r.model.state_dict(), "opt_g": r.opt_g.state_dict(), "opt_d": r.opt_d.state_dict() if r.opt_d else None,
           "opt_c": r.opt_c.state_dict() if r.opt_c else None, "model_kind": a.model,
@@ -285,8 +287,10 @@ def checkpoint(r: Run, path: str, val: dict | None = None) -> None:
           "meta": {"provenance": {
               "data": {"path": os.path.relpath(os.path.abspath(a.data), ROOT), **meta_data,
                        "train_frames": len(r.train_split), "val_frames": len(r.val_split), "validation": r.val_rule,
-                       "clothing_vertices": int(r.clothing.sum())},
-              "training": {"config": os.path.relpath(os.path.abspath(a.config), ROOT), "epochs_done": r.state["epoch"],
+                       "clothing_vertices": int(r.clothing.sum()), "sequences": sequences},
+              "training": {"config": os.path.relpath(os.path.abspath(a.config), ROOT),
+                           "settings": r.cfg.raw,  # the config's tables as read: the file may be a scratch copy
+                           "epochs_done": r.state["epoch"],
                            "steps": r.state["global_step"], "batch_size": B, "world_size": r.world,
                            "device": str(r.device) if r.device.type == "cpu" else torch.cuda.get_device_name(r.device),
                            "threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),

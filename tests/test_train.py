@@ -2,6 +2,7 @@
 the curve is plotted, and the checkpoint exports to a bundle the add-on loads."""
 import json
 import os
+import tomllib
 
 import numpy as np
 import pytest
@@ -121,6 +122,9 @@ def test_train_resume_plot_export(tiny_data, tmp_path, monkeypatch):
     assert b.trained and b.vertex_count == 600 and b.latent_size == 6
     assert b.manifest["provenance"]["training"]["epochs_done"] >= 1
     assert b.manifest["provenance"]["data"]["train_frames"] == 8 * 24
+    # the bundle says what it learned from and how, without the run's (local, maybe scratch) files
+    assert b.manifest["provenance"]["data"]["sequences"] == {"train": 8, "val": 2}
+    assert b.manifest["provenance"]["training"]["settings"]["optim"]["batch_size"] == tomllib.loads(cfg.read_text())["optim"]["batch_size"]
     # make eval's machinery on the tiny set (the CoMA baseline is optional)
     from capenet.evaluate import evaluate
 
