@@ -277,7 +277,7 @@ def checkpoint(r: Run, path: str, val: dict | None = None) -> None:
     a, B = r.args, r.cfg.optim.batch_size
     meta_data = {k: r.train_split.meta.get(k) for k in ("source", "seed", "generator_version", "vertex_count", "topology_hash")}
     # the sequences trained and validated on, so a bundle says what it learned from without the (local) data folder
-    sequences = {"train": int(len(np.unique(r.train_split.seq))), "val": int(len(np.unique(r.val_split.seq)))}
+    sequences = {"train": r.train_split.n_sequences, "val": r.val_split.n_sequences}
     hours = round((r.state["train_seconds"] + time.time() - r.t_start) / 3600, 3)
     st = {"model": r.model.state_dict(), "opt_g": r.opt_g.state_dict(), "opt_d": r.opt_d.state_dict() if r.opt_d else None,
           "opt_c": r.opt_c.state_dict() if r.opt_c else None, "model_kind": a.model,

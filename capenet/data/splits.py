@@ -43,6 +43,7 @@ class Split:
         pos[order] = np.arange(len(order))
         group = np.repeat(np.arange(len(start)), count)[pos]
         self._order, self._pos, self._first, self._count = order, pos, start[group], count[group]
+        self.n_sequences = len(start)  # the sequences these frames come from
 
     def __len__(self):
         return len(self.pose)
