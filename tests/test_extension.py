@@ -112,7 +112,7 @@ def test_the_frame_cache_replays_frames_and_is_never_stale(blender_env, motion_b
     out = scenario("framecache.py", blender_env, motion_bundle[1]).stdout
     assert "CACHE HITS OK" in out and "DECODE AHEAD OK" in out and "AHEAD FRESH AFTER A KEYFRAME OK" in out, out[-3000:]
     for what in ("an earlier keyframe", "the current keyframe", "the bone map", "the outfit", "the seed", "a z component",
-                 "the strength", "the dynamics", "keep outside", "the bundle", "the rest position shown",
+                 "the strength", "the dynamics", "the frame rate", "keep outside", "the bundle", "the rest position shown",
                  "the pose position again"):
         assert f"FRESH AFTER {what} OK" in out, (what, out[-3000:])
 

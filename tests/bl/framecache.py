@@ -91,6 +91,7 @@ check("the seed", lambda: setattr(obj.cape, "seed", obj.cape.seed + 7))
 check("a z component", lambda: setattr(obj.cape.z[0], "value", obj.cape.z[0].value + 1.0))
 check("the strength", lambda: setattr(obj.cape, "strength", 0.5))
 check("the dynamics", lambda: setattr(obj.cape, "dynamics", 2.0))
+check("the frame rate", lambda: setattr(scn.render, "fps", 24 if scn.render.fps != 24 else 30))  # the window's
 check("keep outside", lambda: setattr(obj.cape, "keep_outside", not obj.cape.keep_outside))
 check("the bundle", lambda: setattr(obj.cape, "bundle_path", state.default_bundle_dir()))
 check("the rest position shown", lambda: setattr(arm.data, "pose_position", "REST"))

@@ -83,4 +83,32 @@ assert values == sorted(values) and values[-1] >= 95, values
 names = [k.name for k in obj.data.shape_keys.key_blocks]
 assert names == ["Basis"] + [f"CAPE_bake_{f}" for f in range(1, 31)], names
 assert op.reports[-1][0] == {"INFO"} and op.reports[-1][1].startswith("Baked frames 1–30")
+
+# settings changed while it runs (the panel stays live) do not mix into the bake: every frame is
+# baked with the settings it started with, and the panel then says they changed since
+dresser = _bl.addon("blender.io.dresser")
+state = _bl.addon("blender.io.state")
+ref = {f: _bl.offsets(obj, f"CAPE_bake_{f}") for f in range(1, 31)}
+wm = WM()
+op = operator(frame_start=1, frame_end=30)
+ctx = context(wm)
+assert op.invoke(ctx, MOUSE) == {"RUNNING_MODAL"}
+assert op.modal(ctx, TIMER) == {"RUNNING_MODAL"}
+assert op._job.phase == "pose"  # nothing decoded yet
+z0 = obj.cape.z[0].value
+obj.cape.strength, obj.cape.z[0].value = 0.3, z0 + 1.5
+for _ in range(10000):
+    r = op.modal(ctx, TIMER)
+    if r != {"RUNNING_MODAL"}:
+        break
+assert r == {"FINISHED"}, r
+worst = max(float(abs(_bl.offsets(obj, f"CAPE_bake_{f}") - ref[f]).max()) for f in range(1, 31))
+assert worst < 1e-6, f"the settings changed mid-bake went into it: {worst} m"
+bundle = state.bundle_for(obj, networks=False)
+assert dresser.settings_signature(obj, bundle) != obj.cape.baked_settings  # "Settings changed since the bake"
+obj.cape.strength, obj.cape.z[0].value = 1.0, z0
+assert dresser.settings_signature(obj, bundle) == obj.cape.baked_settings
+obj.cape.keep_outside = not obj.cape.keep_outside
+assert dresser.settings_signature(obj, bundle) != obj.cape.baked_settings
+obj.cape.keep_outside = not obj.cape.keep_outside
 print("MODAL BAKE OK")

@@ -173,6 +173,33 @@ for o in [o for o in bpy.data.objects if o not in existing]:
 for m in [m for m in bpy.data.meshes if m not in existing_meshes]:
     bpy.data.meshes.remove(m)
 
+# ---- with the live preview on (at other settings), the export still writes the bake
+obj.cape.strength = 0.5  # baked at 1
+obj.cape.live = True
+scn.frame_set(12)
+assert np.abs(_bl.evaluated_world(obj) - ref[12]).max() > 5e-3  # the preview shows, not the bake
+kbs = obj.data.shape_keys.key_blocks
+showing = {k.name: k.mute for k in kbs}
+abc_live = os.path.join(out, "workflow_live.abc")
+obj.cape.alembic_path = abc_live
+_bl.activate(obj)
+assert bpy.ops.cape.export_alembic() == {"FINISHED"}
+bpy.ops.wm.alembic_import(filepath=abc_live, as_background_job=False)
+(imp,) = [o for o in bpy.data.objects if o not in existing and o.type == "MESH"]
+for f in (1, 12, 24):
+    scn.frame_set(f)
+    worst = float(np.abs(_bl.evaluated_world(imp) - ref[f]).max())
+    assert worst < 1e-5, f"with the live preview on, the Alembic of frame {f} is not the bake ({worst} m)"
+assert obj.cape.live and {k.name: k.mute for k in kbs} == showing  # the preview shows again, the bake muted
+for o in [o for o in bpy.data.objects if o not in existing]:
+    bpy.data.objects.remove(o)
+for m in [m for m in bpy.data.meshes if m not in existing_meshes]:
+    bpy.data.meshes.remove(m)
+obj.cape.live = False
+obj.cape.strength = 1.0
+obj.cape.alembic_path = abc
+assert [k.name for k in kbs if k.mute] == [] and "CAPE_preview" not in kbs
+
 # ---- save for the reload scenario
 scn.frame_set(7)
 np.save(os.path.join(out, "frame7.npy"), _bl.evaluated_world(obj))

@@ -9,8 +9,8 @@ import numpy as np
 
 from ...core.dressing import frame_range
 from ..io import scene, shapekeys
-from ..io.dresser import (_BAKING, decode_frames, make_dresser, motion_for, outfit_vector, set_live, set_z,
-                          settings_signature, wants_motion, z_vector)
+from ..io.dresser import (_BAKING, decode_frames, decode_settings, make_dresser, motion_for, set_live, set_z,
+                          settings_signature, wants_motion)
 from ..preview import ahead
 
 
@@ -35,13 +35,17 @@ class BakeJob:
         self.frames = frame_range(start, end)
         shapekeys.check_names_free(obj, [f"{shapekeys.BAKE_PREFIX}{f}" for f in self.frames])
         self.dresser, self.arm = make_dresser(obj)
-        outfit_vector(obj, self.dresser.bundle)  # fail now, not after posing every frame
+        # the settings as the bake starts (checked now, not after posing every frame): what the
+        # panel shows while it runs does not mix into it
+        self.settings = decode_settings(obj, self.dresser.bundle)
+        self.signature = settings_signature(obj, self.dresser.bundle)
         ahead.drop()  # the bake has the cores now
         self.names = self.dresser.pose_bones
         self.frame0 = (self.scene.frame_current, self.scene.frame_subframe)
         self.pre: list[int] = []  # frames before the range posed for the window (not baked)
         self.motion_source = "none"
-        if wants_motion(obj, self.dresser):
+        self.wants_motion = wants_motion(obj, self.dresser)
+        if self.wants_motion:
             from ..io.poses import scene_fps, why_not_from_action, window_frames
 
             if why_not_from_action(self.arm) is None:
@@ -101,7 +105,8 @@ class BakeJob:
                 while self.i < len(self.frames):  # at least one batch per step
                     e = min(len(self.frames), self.i + B)
                     m = None if self.motion is None else self.motion[self.i:e]
-                    self.coords[self.i:e] = decode_frames(self.obj, self.dresser, self.posed[self.i:e], motion=m)
+                    self.coords[self.i:e] = decode_frames(self.obj, self.dresser, self.posed[self.i:e], motion=m,
+                                                            settings=self.settings)
                     self.i = e
                     if time.perf_counter() - t0 >= budget_s:
                         break
@@ -123,7 +128,7 @@ class BakeJob:
     def _motion(self):
         """The frames' motion input, once every frame is posed (None: Dynamics 0 or pose-only)."""
         if self.motion_source == "action":
-            return motion_for(self.obj, self.dresser, self.arm, self.frames)[0]
+            return motion_for(self.obj, self.dresser, self.arm, self.frames, wanted=True)[0]
         if self.motion_source == "frames":
             from ..io.poses import scene_fps
 
@@ -139,9 +144,9 @@ class BakeJob:
         shapekeys.ensure_basis(obj, s)
         shapekeys.key_per_frame(obj, s, self.frames, self.coords)
         s.baked, s.baked_start, s.baked_end = True, self.frames[0], self.frames[-1]
-        s.baked_settings = settings_signature(obj, self.dresser.bundle)
+        s.baked_settings = self.signature
         if len(s.z) != self.dresser.bundle.latent_size:
-            set_z(obj, z_vector(s, self.dresser.bundle.latent_size))
+            set_z(obj, self.settings["z"])
 
     def cancel(self):
         self._release()

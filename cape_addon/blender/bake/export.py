@@ -8,6 +8,7 @@ import bpy
 
 from ...core.atomic import replaced
 from ...core.dressing import DressError
+from ..preview.preview import showing_bake
 
 
 def alembic_target(filepath: str) -> str:
@@ -132,7 +133,7 @@ def _export_baked(context, obj, filepath: str, what: str, write) -> tuple[int, i
             o.select_set(False)
         obj.select_set(True)
         view_layer.objects.active = obj
-        with replaced(path, f"{what} file") as tmp:
+        with replaced(path, f"{what} file") as tmp, showing_bake(obj):  # the bake, not the live preview
             write(tmp, s)
     except (OSError, RuntimeError) as exc:  # the exporter's own errors (unwritable path, ...) too
         raise DressError(f"{what} export failed: {exc}") from None

@@ -94,9 +94,12 @@ def set_live(obj, value: bool) -> None:
 
 
 def settings_signature(obj, bundle) -> str:
+    """A short hash of every setting a bake depends on (the panel compares it with the bake's
+    ``baked_settings`` to say the settings changed since)."""
     s = obj.cape
     d = {"bundle": bundle.path, "outfit": s.outfit, "z": [round(float(v), 6) for v in z_vector(s, bundle.latent_size)],
-         "strength": round(s.strength, 6), "bones": sorted(bone_map_dict(s).items())}
+         "strength": round(s.strength, 6), "bones": sorted(bone_map_dict(s).items()), "keep_outside": bool(s.keep_outside),
+         "fit": hashlib.sha1(s.fit_info.encode()).hexdigest() if s.fit_info else ""}
     if bundle.motion is not None:
         d["dynamics"] = round(s.dynamics, 6)
     return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
@@ -195,15 +198,24 @@ def outfit_vector(obj, bundle) -> np.ndarray:
     return outfit_one_hot(bundle, name)
 
 
-def decode_frames(obj, dresser, posed: np.ndarray, progress=None, motion: np.ndarray | None = None) -> np.ndarray:
+def decode_settings(obj, bundle) -> dict:
+    """The object's settings a decode reads, as :meth:`Dresser.coordinates`' keyword arguments
+    (``z``, ``outfit_one_hot``, ``strength``, ``keep_outside``, ``dynamics``), read now: a bake
+    takes them once, so that settings changed while it runs do not mix into it."""
+    s = obj.cape
+    return {"z": z_vector(s, bundle.latent_size), "outfit_one_hot": outfit_vector(obj, bundle), "strength": s.strength,
+            "keep_outside": s.keep_outside, "dynamics": s.dynamics}
+
+
+def decode_frames(obj, dresser, posed: np.ndarray, progress=None, motion: np.ndarray | None = None,
+                  settings: dict | None = None) -> np.ndarray:
     """(B, len(dresser.pose_bones), 4, 4) posed bone matrices → (B, V, 3) absolute shape-key
     coordinates. ``motion``: (B, size) the frames' motion input (:func:`motion_for`), or None
-    (Dynamics 0)."""
-    s = obj.cape
-    bundle = dresser.bundle
-    return dresser.coordinates(z_vector(s, bundle.latent_size), outfit_vector(obj, bundle), posed, s.strength,
-                               keep_outside=s.keep_outside, progress=progress, motion=motion,
-                               dynamics=s.dynamics if motion is not None else 0.0)
+    (Dynamics 0). ``settings``: :func:`decode_settings`' (else the object's, read now)."""
+    kw = dict(settings if settings is not None else decode_settings(obj, dresser.bundle))
+    if motion is None:
+        kw["dynamics"] = 0.0
+    return dresser.coordinates(posed=posed, progress=progress, motion=motion, **kw)
 
 
 def wants_motion(obj, dresser) -> bool:
@@ -223,15 +235,15 @@ def action_source(dresser, arm):
     return src, src.fingerprint()
 
 
-def motion_for(obj, dresser, arm, frames, source=None) -> tuple[np.ndarray | None, str]:
+def motion_for(obj, dresser, arm, frames, source=None, wanted: bool | None = None) -> tuple[np.ndarray | None, str]:
     """The motion input (len(frames), size) of the given (increasing) frames, from the
     armature's action (:class:`.poses.ActionPoses`, no frame change), and "" ; or (None, why)
     where the window cannot be read that way (constraints, drivers, NLA), or (None, "") where
-    no window is wanted (:func:`wants_motion`). ``source``: :func:`action_source`'s result,
-    where the caller has it."""
+    no window is wanted (``wanted``, else :func:`wants_motion` now). ``source``:
+    :func:`action_source`'s result, where the caller has it."""
     from .poses import scene_fps
 
-    if not wants_motion(obj, dresser):
+    if not (wants_motion(obj, dresser) if wanted is None else wanted):
         return None, ""
     src, fp = source if source is not None else action_source(dresser, arm)
     if src is None:

@@ -2,12 +2,14 @@
 changes and setting changes; its bookkeeping around saves; garments as materials per dressing."""
 from __future__ import annotations
 
+import contextlib
+
 from ...core.dressing import Dresser
 from ...core.framecache import frame_key
 from ...core.runtime import sample_z
 from ..io import report, shapekeys, state
 from ..io.dresser import (
-    _BAKING, _MUTED, action_source, cached_dresser, current_pose, decode_frames, make_dresser, motion_for, outfit_vector,
+    _BAKING, _MUTED, action_source, cached_dresser, current_pose, decode_frames, decode_settings, make_dresser, motion_for, outfit_vector,
     set_live, set_z, z_vector,
 )
 from ..io.report import USER_ERRORS
@@ -58,10 +60,12 @@ def _decode_current(obj, dresser, arm, depsgraph=None):
         return decode_frames(obj, dresser, current_pose(dresser, arm, depsgraph), motion=motion)
     s = obj.cape
     # everything the frame depends on: the Dresser (bundle, fit, bone map, rest shape, skin),
-    # the settings, and the pose: for an action-driven rig the action (its fingerprint) and the
-    # frame, else every bone read and the motion window
+    # the settings, and the pose: for an action-driven rig the action (its fingerprint), the
+    # frame and the scene's frame rate (the window's), else every bone read and the motion window
+    from ..io.poses import scene_fps
+
     settings = (obj.as_pointer(), dresser.cache_token, s.outfit, z_vector(s, dresser.bundle.latent_size),
-                round(s.strength, 9), s.keep_outside, round(s.dynamics, 9))
+                round(s.strength, 9), s.keep_outside, round(s.dynamics, 9), round(scene_fps(scn), 9))
     src, fp = source
     if src is None:
         posed = current_pose(dresser, arm, depsgraph)
@@ -93,12 +97,11 @@ def _ahead_inputs(obj, dresser, arm, source, frames: list[float]):
     """What the worker needs to decode ``frames`` (read now, on the main thread): the Dresser and
     the keyword arguments of :meth:`Dresser.coordinates` (decode_frames' own). ``source``:
     :func:`.dresser.action_source`'s (ActionPoses, fingerprint)."""
-    s = obj.cape
-    src = source[0]
     motion, _ = motion_for(obj, dresser, arm, frames, source=source)
-    return dresser, {"z": z_vector(s, dresser.bundle.latent_size), "outfit_one_hot": outfit_vector(obj, dresser.bundle),
-                     "posed": src.at(frames), "strength": s.strength, "keep_outside": s.keep_outside, "motion": motion,
-                     "dynamics": s.dynamics if motion is not None else 0.0}
+    kw = decode_settings(obj, dresser.bundle)
+    if motion is None:
+        kw["dynamics"] = 0.0
+    return dresser, dict(kw, posed=source[0].at(frames), motion=motion)
 
 
 def split_garments(obj, dresser) -> None:
@@ -161,6 +164,25 @@ def restore_after_save(objects) -> None:
             mute_bake(obj, True)
 
 
+#: pointers of the objects whose bake an export is writing (:func:`showing_bake`)
+_SHOWING_BAKE: set[int] = set()
+
+
+@contextlib.contextmanager
+def showing_bake(obj):
+    """Meanwhile ``obj`` plays its bake, not its live preview: the preview key muted and not
+    re-dressed on frame changes, the bake keys unmuted (an export writes the bake, whatever the
+    panel previews); as they were afterwards."""
+    changed = store_for_save([obj])
+    _SHOWING_BAKE.add(obj.as_pointer())
+    try:
+        yield
+    finally:
+        _SHOWING_BAKE.discard(obj.as_pointer())
+        if changed:
+            restore_after_save([obj])
+
+
 def remove_preview(obj) -> None:
     if has_preview(obj):
         shapekeys.remove_keys(obj, obj.cape, [shapekeys.PREVIEW_KEY])
@@ -203,5 +225,5 @@ def frame_changed(scn, depsgraph) -> None:
     if any(not job._released for job in list(_BAKING)):
         return
     for obj in scn.objects:
-        if obj.type == "MESH" and obj.cape.live and has_preview(obj):
+        if obj.type == "MESH" and obj.cape.live and obj.as_pointer() not in _SHOWING_BAKE and has_preview(obj):
             refresh_preview(obj, depsgraph)
