@@ -51,4 +51,28 @@ assert (idx[(face_z > 0.2) & (face_z < 0.4)] == 0).mean() > 0.5  # the user's ow
 assert bpy.ops.cape.clear() == {"FINISHED"}
 obj.cape.outfit = "shortlong"  # the setting the test changed (Clear keeps settings)
 _bl.assert_same(before, _bl.snapshot(obj), "clear after materials")
+
+# the user's own material dropped into the CAPE_top slot, and a material of theirs given to the
+# feet after the dressing: dressing again keeps both (the garment faces follow the new outfit)
+obj.cape.outfit = "shortshort"
+assert bpy.ops.cape.dress() == {"FINISHED"}
+me.materials[1] = denim = bpy.data.materials.new("Denim")
+me.materials.append(bpy.data.materials.new("Shoes"))
+me.polygons.foreach_get("material_index", idx)
+feet = (face_z < 0.04) & (idx == 0)
+assert feet.sum() > 50, feet.sum()
+idx[feet] = 3
+me.polygons.foreach_set("material_index", idx)
+obj.cape.outfit = "longlong"
+assert bpy.ops.cape.dress() == {"FINISHED"}
+assert [m.name for m in me.materials] == ["MySkin", "Denim", "CAPE_bottom", "Shoes"], [m.name for m in me.materials]
+me.polygons.foreach_get("material_index", idx)
+assert (idx[feet] == 3).all(), np.bincount(idx[feet])  # the feet keep the user's material
+assert (idx[(face_z > 0.2) & (face_z < 0.4)] == 2).mean() > 0.5 and (idx == 1).sum() > 500  # trousers; the top in Denim
+# Clear takes the slots it added out, Denim's too, and leaves the user's own where they point
+assert bpy.ops.cape.clear() == {"FINISHED"}
+assert [m.name for m in me.materials] == ["MySkin", "Shoes"], [m.name for m in me.materials]
+me.polygons.foreach_get("material_index", idx)
+assert (idx[feet] == 1).all() and (idx[~feet] == 0).all()
+assert denim.name in bpy.data.materials  # the user's material itself stays
 print("MATERIALS OK")

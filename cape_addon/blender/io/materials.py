@@ -10,7 +10,10 @@ the rest pose (:mod:`cape_addon.core.materials`) and writes it as
 
 Material indices cannot animate, so the split is fixed for a dressing; dressing again updates
 it. Clear removes the groups and the slots the extension added and restores every face's own
-material (kept in the face attribute ``cape_material_orig`` meanwhile).
+material (kept in the face attribute ``cape_material_orig`` meanwhile, and updated at each
+dressing and at Clear from what the faces outside the garment slots show then: a material the user
+gave a face after dressing stays). The slots are found by their material's name, else, where the
+user dropped their own material into one, at the index recorded when last dressed.
 """
 from __future__ import annotations
 
@@ -42,13 +45,21 @@ def _material(name: str):
 
 
 def _record(obj) -> dict:
-    """What :func:`apply` added: {"slots": [names], "index_attribute": whether the mesh had its
-    own ``material_index`` attribute before}."""
-    return json.loads(obj.cape.material_slots or '{"slots": [], "index_attribute": true}')
+    """What :func:`apply` added: {"slots": [names], "index": {name: the slot's index when last
+    dressed}, "index_attribute": whether the mesh had its own ``material_index`` attribute before}."""
+    rec = json.loads(obj.cape.material_slots or '{"slots": [], "index_attribute": true}')
+    rec.setdefault("index", {})
+    return rec
 
 
-def _slot(me, name: str) -> int | None:
-    return next((i for i, m in enumerate(me.materials) if m is not None and m.name == name), None)
+def _slot(me, name: str, rec: dict) -> int | None:
+    """The index of the slot the extension added as ``name``: the slot whose material has that
+    name, else (the user dropped their own material into it) the slot at its recorded index."""
+    i = next((i for i, m in enumerate(me.materials) if m is not None and m.name == name), None)
+    if i is None and name in rec["slots"]:
+        j = rec["index"].get(name)
+        i = j if j is not None and j < len(me.materials) else None
+    return i
 
 
 def garment_split(obj, dresser, z: np.ndarray, outfit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -74,27 +85,42 @@ def apply(obj, top: np.ndarray, bottom: np.ndarray) -> None:
         for i in np.flatnonzero(w > 1e-3):
             vg.add([int(i)], float(w[i]), "REPLACE")
     n = len(me.polygons)
+    current = np.zeros(n, np.int32)
+    me.polygons.foreach_get("material_index", current)
     if ORIG_ATTR not in me.attributes:  # the first dressing: keep every face's own material
-        orig = np.zeros(n, np.int32)
-        me.polygons.foreach_get("material_index", orig)
-        rec = {"slots": [], "index_attribute": "material_index" in me.attributes}
-        me.attributes.new(ORIG_ATTR, "INT", "FACE").data.foreach_set("value", orig)
+        rec = {"slots": [], "index": {}, "index_attribute": "material_index" in me.attributes}
+        me.attributes.new(ORIG_ATTR, "INT", "FACE").data.foreach_set("value", current)
         if len(me.materials) == 0:  # skin needs a slot of its own, or it would show the top's
+            rec["index"][SKIN] = len(me.materials)
             me.materials.append(_material(SKIN))
             rec["slots"].append(SKIN)
-        obj.cape.material_slots = json.dumps(rec)
-    rec = _record(obj)
+    else:
+        rec = _record(obj)
     for name in (TOP, BOTTOM):
-        if name not in rec["slots"]:
+        if _slot(me, name, rec) is None:
             me.materials.append(_material(name))
-            rec["slots"].append(name)
+            if name not in rec["slots"]:
+                rec["slots"].append(name)
+    rec["index"] = {name: _slot(me, name, rec) for name in rec["slots"]}
     obj.cape.material_slots = json.dumps(rec)
-    orig = np.zeros(n, np.int32)
-    me.attributes[ORIG_ATTR].data.foreach_get("value", orig)
+    top_i, bottom_i = rec["index"][TOP], rec["index"][BOTTOM]
+    orig = _own_materials(me, current, (top_i, bottom_i))
     label = face_garments([p.vertices[:] for p in me.polygons], top, bottom)
-    index = np.where(label == 1, _slot(me, TOP), np.where(label == 2, _slot(me, BOTTOM), orig)).astype(np.int32)
+    index = np.where(label == 1, top_i, np.where(label == 2, bottom_i, orig)).astype(np.int32)
     me.polygons.foreach_set("material_index", index)
     me.update()
+
+
+def _own_materials(me, current: np.ndarray, garment_slots) -> np.ndarray:
+    """(F,) each face's own material index, kept in :data:`ORIG_ATTR` (updated): what it shows
+    now (``current``) where that is not one of the ``garment_slots`` (the user may have given it
+    another since the last dressing), else the one kept from before."""
+    orig = np.zeros(len(current), np.int32)
+    me.attributes[ORIG_ATTR].data.foreach_get("value", orig)
+    own = ~np.isin(current, [i for i in garment_slots if i is not None])
+    orig[own] = current[own]
+    me.attributes[ORIG_ATTR].data.foreach_set("value", orig)
+    return orig
 
 
 def clear(obj) -> None:
@@ -102,16 +128,16 @@ def clear(obj) -> None:
     me = obj.data
     rec = _record(obj)
     if ORIG_ATTR in me.attributes:
-        orig = np.zeros(len(me.polygons), np.int32)
-        me.attributes[ORIG_ATTR].data.foreach_get("value", orig)
+        current = np.zeros(len(me.polygons), np.int32)
+        me.polygons.foreach_get("material_index", current)
+        orig = _own_materials(me, current, (_slot(me, TOP, rec), _slot(me, BOTTOM, rec)))
         me.polygons.foreach_set("material_index", orig)
         me.attributes.remove(me.attributes[ORIG_ATTR])
         if not rec["index_attribute"] and not orig.any() and "material_index" in me.attributes:
             me.attributes.remove(me.attributes["material_index"])  # Blender made it for our indices
-    for name in reversed(rec["slots"]):  # appended last, so no face of the user's points past them
-        i = _slot(me, name)
-        if i is not None:
-            me.materials.pop(index=i)
+    # the highest first; popping a slot moves the faces of the slots after it down one
+    for i in sorted({_slot(me, name, rec) for name in rec["slots"]} - {None}, reverse=True):
+        me.materials.pop(index=i)
     obj.cape.material_slots = ""
     for name in (TOP, BOTTOM):
         vg = obj.vertex_groups.get(name)
