@@ -224,15 +224,15 @@ def prepare(bpy, obj, a, bundle) -> None:
     arm = obj.find_armature() or next((m.object for m in obj.modifiers if m.type == "ARMATURE" and m.object), None)
     if arm is None:
         raise Fail(f"{obj.name} has no armature to key the pose file on")
-    view_layer, scn = bpy.context.view_layer, bpy.context.scene
-    view_layer.objects.active = arm
+    scn = bpy.context.scene
     was = scn.frame_start, scn.frame_end
+    # with the mesh active (as it is here), Import Pose File keys its armature through the mesh's
+    # bone map (--bone-map) and reads the mesh's bundle (--bundle)
     op(bpy.ops.cape.import_pose, filepath=os.path.abspath(a.pose_file), frame_start=scn.frame_start,
        scene_range=not a.frames)  # the scene plays the motion, unless --frames says which frames
     if not a.frames and was != (scn.frame_start, scn.frame_end):
         log.info(f"frames {scn.frame_start}-{scn.frame_end}: the pose file's motion (the scene had "
                  f"{was[0]}-{was[1]}; --frames A-B bakes others)")
-    view_layer.objects.active = obj
 
 
 def write_outputs(bpy, a) -> None:

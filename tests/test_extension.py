@@ -412,6 +412,40 @@ def test_bake_anim_takes_negative_frames_and_a_bone_map_file(blender_env, tmp_pa
         assert len(line.split()) > 2 or "default" in p.stdout, line  # every option has a description
 
 
+def test_bake_anim_keys_a_pose_file_through_its_bone_map(blender_env, tmp_path):
+    """--pose-file with --bone-map on a rig whose bone names no detection knows (b00, b01, ...):
+    the pose file's motion is keyed on the mapped bones, and the bake follows it."""
+    import numpy as np
+
+    from cape_addon.core.motion import demo_motion
+
+    setup = ("import sys, json, bpy, _bl; _bl.enable(); _bl.clean_scene(); assert bpy.ops.cape.add_body() == {'FINISHED'}; "
+             "arm = next(o for o in bpy.data.objects if o.type == 'ARMATURE'); "
+             "m = {b.name: f'b{i:02d}' for i, b in enumerate(arm.data.bones)}; "
+             "[setattr(arm.data.bones[j], 'name', b) for j, b in m.items()]; "
+             "open(sys.argv[2], 'w').write(json.dumps(m)); bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1])")
+    run_py(["-c", setup, str(tmp_path / "renamed.blend"), str(tmp_path / "map.json")], blender_env)
+    with open(os.path.join(ROOT, "models", "cape-anny-default", "bundle.json")) as fh:
+        joints = ["Pelvis", *json.load(fh)["condition_joints"]]  # the root and the conditioning joints
+    m = {j: b for j, b in json.loads((tmp_path / "map.json").read_text()).items() if j in joints}  # what a bone map holds
+    (tmp_path / "map.json").write_text(json.dumps(m))
+    poses, transl = demo_motion(12, fps=30)
+    np.savez(tmp_path / "motion.npz", poses=poses, trans=transl, mocap_framerate=np.array(30.0))
+    out = tmp_path / "keyed.blend"
+    p = run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), "--blend", str(tmp_path / "renamed.blend"),
+                "--bone-map", str(tmp_path / "map.json"), "--pose-file", str(tmp_path / "motion.npz"), "--frames", "1-4",
+                "--save", str(out)], blender_env, check=False)
+    assert p.returncode == 0, p.stderr[-2000:]
+    want = [f'pose.bones["{m["L_Elbow"]}"].rotation_quaternion', f'pose.bones["{m["Pelvis"]}"].location']
+    check = ("import sys, json, bpy, _bl; _bl.enable(); bpy.ops.wm.open_mainfile(filepath=sys.argv[1]); "
+             "arm = next(o for o in bpy.data.objects if o.type == 'ARMATURE'); "
+             "paths = {fc[0] for fc in _bl.fcurves_of(arm)}; "
+             "assert set(json.loads(sys.argv[2])) <= paths, sorted(paths)[:6]; "
+             "o = bpy.data.objects['CAPE Body']; keys = [k.name for k in o.data.shape_keys.key_blocks]; "
+             "assert keys[-4:] == [f'CAPE_bake_{f}' for f in range(1, 5)], keys; print('POSE FILE MAPPED OK')")
+    assert "POSE FILE MAPPED OK" in run_py(["-c", check, str(out), json.dumps(want)], blender_env).stdout
+
+
 def test_bake_anim_bad_bundle_is_a_user_error(blender_env, tmp_path):
     """A bundle whose manifest disagrees with its body: exit 1, one line, no Python class name."""
     import json
