@@ -105,8 +105,12 @@ with open(os.path.join(bad3, "bundle.json"), "w") as fh:
 obj.cape.bundle_path = bad3
 check(obj, bpy.ops.cape.resample, "latent_size is 1,000,000,000, beyond", seed=5)  # refused before allocating z
 obj.cape.bundle_path = os.path.join(tmp, "no_such_bundle")
-check(obj, bpy.ops.cape.dress, "is not a folder")
+check(obj, bpy.ops.cape.dress, "is not a folder (set in the object's Bundle Override (CAPE ▸ Model): clear it")
 obj.cape.bundle_path = ""
+prefs = bpy.context.preferences.addons[_bl.EXT].preferences
+prefs.bundle_dir = os.path.join(tmp, "no_such_bundle")
+check(obj, bpy.ops.cape.dress, "is not a folder (set in the add-on preferences' model bundle")
+prefs.bundle_dir = ""
 
 # huge and empty frame ranges
 check(obj, bpy.ops.cape.bake, "has 100000 frames; at most 5000", frame_start=1, frame_end=100000)

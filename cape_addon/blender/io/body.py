@@ -30,7 +30,8 @@ def demo_scene(context, n_frames: int, bundle_path: str = "", fps: int = 24):
         bpy.data.objects.remove(o)
     scn = context.scene
     scn.render.fps = fps
-    bundle = state.get_bundle(bundle_path or state.bundle_dir_for(None), networks=False)
+    path, where = (bundle_path, "given") if bundle_path else state.bundle_source(None)
+    bundle = state.get_bundle(path, networks=False, where=where)
     obj, arm = add_body(context, bundle)
     if bundle_path:
         obj.cape.bundle_path = bundle_path

@@ -27,18 +27,27 @@ def preferences():
     return addon.preferences if addon else None
 
 
+#: where a missing bundle folder was set, and what to do (by :func:`bundle_source`'s answer)
+_WHERE = {"object": "the object's Bundle Override (CAPE ▸ Model): clear it or pick the bundle's folder",
+          "preferences": "the add-on preferences' model bundle: pick the bundle's folder there",
+          "default": "the extension's own bundle is missing: reinstall the extension, or set a bundle in its preferences",
+          "given": "the bundle path given (the Bundle option, bake_anim.py --bundle)"}
+
+
+def bundle_source(obj=None) -> tuple[str, str]:
+    """(bundle folder, where it was set: "object", "preferences" or "default"): the object's own
+    choice (Bundle Override), else the preferences', else the shipped default."""
+    if obj is not None and getattr(obj, "cape", None) is not None and obj.cape.bundle_path:
+        return os.path.normpath(bpy.path.abspath(obj.cape.bundle_path)), "object"
+    prefs = preferences()
+    if prefs is not None and prefs.bundle_dir:
+        return os.path.normpath(bpy.path.abspath(prefs.bundle_dir)), "preferences"
+    return default_bundle_dir(), "default"
+
+
 def bundle_dir_for(obj=None) -> str:
     """Bundle folder: the object's own choice, else the preferences', else the shipped default."""
-    path = ""
-    if obj is not None and getattr(obj, "cape", None) is not None and obj.cape.bundle_path:
-        path = obj.cape.bundle_path
-    else:
-        prefs = preferences()
-        if prefs is not None and prefs.bundle_dir:
-            path = prefs.bundle_dir
-    if not path:
-        return default_bundle_dir()
-    return os.path.normpath(bpy.path.abspath(path))
+    return bundle_source(obj)[0]
 
 
 def threads() -> int:
@@ -76,13 +85,14 @@ def _stamp(path: str) -> tuple:
     return tuple(out)
 
 
-def get_bundle(path: str, networks: bool = True) -> Bundle:
-    """Load (or reuse) a validated bundle; raises BundleError / RuntimeMissing.
+def get_bundle(path: str, networks: bool = True, where: str = "preferences") -> Bundle:
+    """Load (or reuse) a validated bundle; raises BundleError / RuntimeMissing. ``where``: where
+    the path was set (:func:`bundle_source`), which a missing folder's message names.
 
     With ``networks=False`` only the manifest and body asset are checked (enough to add the
     body, and possible without onnxruntime); the ONNX checks run on first use for decoding."""
     if not os.path.isdir(path):
-        raise BundleError(f"bundle {path!r}: is not a folder (set the model bundle in the add-on preferences)")
+        raise BundleError(f"bundle {path!r}: is not a folder (set in {_WHERE[where]})")
     stamp = _stamp(path)
     hit = _CACHE.get(path)
     if hit and hit[0] == stamp:
@@ -96,7 +106,8 @@ def get_bundle(path: str, networks: bool = True) -> Bundle:
 
 
 def bundle_for(obj, networks: bool = True) -> Bundle:
-    return get_bundle(bundle_dir_for(obj), networks)
+    path, where = bundle_source(obj)
+    return get_bundle(path, networks, where)
 
 
 def forget_bundles() -> None:

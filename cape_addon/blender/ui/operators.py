@@ -94,8 +94,8 @@ class CAPE_OT_add_body(_Runs, bpy.types.Operator):
         return context.mode == "OBJECT"
 
     def run(self, context):
-        path = bpy.path.abspath(self.bundle_path) if self.bundle_path else state.bundle_dir_for(None)
-        bundle = state.get_bundle(path, networks=False)
+        path, where = (bpy.path.abspath(self.bundle_path), "given") if self.bundle_path else state.bundle_source(None)
+        bundle = state.get_bundle(path, networks=False, where=where)
         obj, arm = body.add_body(context, bundle)
         if self.bundle_path:
             obj.cape.bundle_path = path
