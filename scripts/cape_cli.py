@@ -18,6 +18,15 @@ class Fail(Exception):
     """An error for the user: printed as one line, exit code 1."""
 
 
+class Bug(Exception):
+    """An operator's internal error (a bug, its traceback in the report file the line names):
+    printed as one line, exit code 2."""
+
+
+#: how an operator's error report of an internal error begins (:func:`report.internal_error`)
+INTERNAL = "CAPE internal error in "
+
+
 def ensure_addon() -> str:
     """Register the CAPE operators: the installed extension if present, else this checkout's.
     Returns where the add-on came from."""
@@ -57,7 +66,7 @@ def op(fn, **kw):
         for prefix in ("Error: ", "Warning: "):
             if msg.startswith(prefix):
                 msg = msg[len(prefix):]
-        raise Fail(msg.splitlines()[0]) from None
+        raise (Bug if msg.startswith(INTERNAL) else Fail)(msg.splitlines()[0]) from None
     if "FINISHED" not in r:
         raise Fail(f"{fn.idname_py()} did not finish ({', '.join(r)})")
 
@@ -113,6 +122,9 @@ def run_main(main, prog: str, args: list[str] | None = None) -> None:
     except Fail as exc:
         log.error("%s", exc)
         code = 1
+    except Bug as exc:  # an operator's internal error: its line names the report file
+        log.error("%s", exc)
+        code = 2
     except Exception as exc:
         if _user_error(exc):  # the add-on's own user errors (a bad bundle, a body it cannot dress)
             log.error("%s", exc)
