@@ -80,4 +80,17 @@ obj = bpy.data.objects[name]
 _bl.activate(obj)
 assert bpy.ops.cape.clear() == {"FINISHED"}
 assert sorted(k.name for k in obj.data.shape_keys.key_blocks) == ["Basis", "Belly"]
+
+# frames changed in Edit Mode: the preview waits (leaving Edit Mode writes the edit mesh's keys
+# back, a write meanwhile would be lost and the key no longer the extension's), then follows
+sk = _bl.addon("blender.io.shapekeys")
+assert bpy.ops.cape.dress() == {"FINISHED"}
+at1 = _bl.offsets(obj, "CAPE_preview").copy()
+bpy.ops.object.mode_set(mode="EDIT")
+bpy.context.scene.frame_set(6)
+assert obj.cape.status.startswith("Live preview paused in Edit Mode")
+bpy.ops.object.mode_set(mode="OBJECT")
+assert sk.owns(obj, "CAPE_preview"), "the preview key was lost in Edit Mode"
+bpy.context.scene.frame_set(7)
+assert sk.owns(obj, "CAPE_preview") and obj.cape.status == "" and abs(_bl.offsets(obj, "CAPE_preview") - at1).max() > 1e-4
 print("USER KEYS OK")

@@ -113,9 +113,17 @@ def split_garments(obj, dresser) -> None:
     materials.apply(obj, top, bottom)
 
 
+#: the status while the object is in Edit Mode (the preview follows again after it)
+PAUSED_IN_EDIT = "Live preview paused in Edit Mode (it follows again in Object Mode)"
+
+
 def refresh_preview(obj, depsgraph=None) -> None:
     """Re-decode the preview key if the object has one (one decode)."""
     if not has_preview(obj):
+        return
+    if obj.mode == "EDIT":  # leaving Edit Mode writes the edit mesh's keys back: a write now would be lost
+        if obj.cape.status != PAUSED_IN_EDIT:
+            obj.cape.status = PAUSED_IN_EDIT
         return
     try:
         d, arm = cached_dresser(obj)
