@@ -216,7 +216,11 @@ def apply_settings(bpy, obj, a) -> None:
 def prepare(bpy, obj, a, bundle) -> None:
     """What the artist does before baking, through the same operators: Fit to Mesh where the
     mesh needs a fit (or --refit), Import Pose File on the armature (--pose-file)."""
-    if a.refit or addon_module(bpy, "blender.io.fitting").needs_fit(obj, bundle):
+    fitting = addon_module(bpy, "blender.io.fitting")
+    if fitting.same_topology(obj, bundle):
+        if a.refit:  # a shot list may ask it of every shot: not an error
+            log.warning(f"--refit: {obj.name} has the bundle body's own topology: no fit needed")
+    elif a.refit or fitting.needs_fit(obj, bundle):
         log.info(f"fitting the bundle's body to {obj.name} ({len(obj.data.vertices)} vertices)")
         op(bpy.ops.cape.fit)
     if not a.pose_file:

@@ -414,7 +414,8 @@ def test_bake_anim_takes_negative_frames_and_a_bone_map_file(blender_env, tmp_pa
 
 def test_bake_anim_keys_a_pose_file_through_its_bone_map(blender_env, tmp_path):
     """--pose-file with --bone-map on a rig whose bone names no detection knows (b00, b01, ...):
-    the pose file's motion is keyed on the mapped bones, and the bake follows it."""
+    the pose file's motion is keyed on the mapped bones, and the bake follows it; --refit on a
+    mesh that needs no fit only warns."""
     import numpy as np
 
     from cape_addon.core.motion import demo_motion
@@ -434,8 +435,10 @@ def test_bake_anim_keys_a_pose_file_through_its_bone_map(blender_env, tmp_path):
     out = tmp_path / "keyed.blend"
     p = run_py([os.path.join(ROOT, "scripts", "bake_anim.py"), "--blend", str(tmp_path / "renamed.blend"),
                 "--bone-map", str(tmp_path / "map.json"), "--pose-file", str(tmp_path / "motion.npz"), "--frames", "1-4",
-                "--save", str(out)], blender_env, check=False)
+                "--refit", "--save", str(out)], blender_env, check=False)
     assert p.returncode == 0, p.stderr[-2000:]
+    # --refit (a shot list may give it to every shot) on the bundle's own topology: a warning, not a failure
+    assert "bake_anim: warning: --refit: CAPE Body has the bundle body's own topology: no fit needed" in p.stderr, p.stderr
     want = [f'pose.bones["{m["L_Elbow"]}"].rotation_quaternion', f'pose.bones["{m["Pelvis"]}"].location']
     check = ("import sys, json, bpy, _bl; _bl.enable(); bpy.ops.wm.open_mainfile(filepath=sys.argv[1]); "
              "arm = next(o for o in bpy.data.objects if o.type == 'ARMATURE'); "
