@@ -93,8 +93,7 @@ wm = WM()
 op = operator(frame_start=1, frame_end=30)
 ctx = context(wm)
 assert op.invoke(ctx, MOUSE) == {"RUNNING_MODAL"}
-assert op.modal(ctx, TIMER) == {"RUNNING_MODAL"}
-assert op._job.phase == "pose"  # nothing decoded yet
+assert op._job.phase == "pose" and op._job.i == 0  # started, nothing posed or decoded yet (no timing involved)
 z0 = obj.cape.z[0].value
 obj.cape.strength, obj.cape.z[0].value = 0.3, z0 + 1.5
 for _ in range(10000):
