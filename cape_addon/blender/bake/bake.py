@@ -44,8 +44,7 @@ class BakeJob:
         self.frame0 = (self.scene.frame_current, self.scene.frame_subframe)
         self.pre: list[int] = []  # frames before the range posed for the window (not baked)
         self.motion_source = "none"
-        self.wants_motion = wants_motion(obj, self.dresser)
-        if self.wants_motion:
+        if wants_motion(obj, self.dresser):
             from ..io.poses import scene_fps, why_not_from_action, window_frames
 
             if why_not_from_action(self.arm) is None:
